@@ -1,0 +1,28 @@
+# One-command set-up: every target creates the environment when it is missing.
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test bench clean-venv
+
+$(STAMP): setup.cfg pyproject.toml
+	@if command -v apt-get >/dev/null 2>&1 && ! dpkg -s libusb-1.0-0 >/dev/null 2>&1; then \
+		apt-get update -qq && apt-get install -y -qq libusb-1.0-0 libgomp1; fi
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/cmgpipe reconstruct --shape fandisk --noise 0.006 -o out/demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+bench: $(STAMP)
+	$(PY) benchmarks/pipeline_speed.py
+	$(PY) benchmarks/denoise_quality.py
+
+clean-venv:
+	rm -rf $(VENV)
