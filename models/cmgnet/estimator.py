@@ -1,0 +1,1 @@
+"""CMG-Net estimator (filled in by the CMG-Net module)."""
