@@ -10,6 +10,7 @@ import contextlib
 import logging
 import os
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Iterator, Optional
 
@@ -32,6 +33,9 @@ def atomic_path(path: os.PathLike) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     try:
         yield tmp
         os.replace(tmp, path)
@@ -69,7 +73,9 @@ def _load_table(path: Path) -> np.ndarray:
         with open(path, "r") as fh:
             first = fh.readline().split()
         skip = 1 if len(first) == 1 else 0  # PTS files may start with a point count
-        data = np.loadtxt(path, dtype=np.float64, skiprows=skip, ndmin=2, comments="#")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": reported below
+            data = np.loadtxt(path, dtype=np.float64, skiprows=skip, ndmin=2, comments="#")
     except (ValueError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: not a numeric x y z table ({str(e).splitlines()[0]})") from None
     if data.size == 0:
@@ -166,7 +172,8 @@ def read_mesh(path: os.PathLike) -> Mesh:
 
     path = Path(path)
     _check_file(path, MESH_SUFFIXES, "mesh")
-    m = o3d.io.read_triangle_mesh(str(path))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        m = o3d.io.read_triangle_mesh(str(path))
     if len(m.vertices) == 0:
         raise InputError(f"{path}: no vertices could be read")
     if len(m.triangles) == 0:

@@ -25,7 +25,7 @@ from pipeline.data import Mesh, State, rng_for
 from pipeline.errors import ConfigError, InputError
 from pipeline.registry import STAGES
 from pipeline.stage import Stage
-from stages.reference import closest_on_mesh, raycasting_scene, reference_normals
+from stages.reference import closest_on_mesh, reference_normals
 from stages.shapes import sample_mesh
 
 PGP_THRESHOLDS = (5, 10, 15, 20, 25, 30)

@@ -1,0 +1,303 @@
+"""The ``cmgpipe`` command line: one click group, thin commands over the same stages.
+
+Heavy modules are imported inside commands so that ``cmgpipe --help`` is instant. Errors a user
+can fix print one line (``error: ...``) and exit with status 2.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from pipeline.errors import CmgpipeError
+
+log = logging.getLogger("cmgpipe")
+EXIT_USAGE = 2
+TABLE_KEYS = ("cd", "smd", "hausdorff", "fscore", "normal_rmse_deg", "normal_cnd_deg", "pgp_auc",
+              "orientation_error_rate")
+
+
+def _setup_logging(level: str, quiet: bool) -> None:
+    lvl = logging.WARNING if quiet else getattr(logging, level.upper(), logging.INFO)
+    logging.basicConfig(level=lvl, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True)
+
+
+def common_options(f):
+    """--seed, --device, -v/--log-level, --quiet on every command."""
+    @click.option("--seed", type=int, default=0, show_default=True, help="Seed for every random choice.")
+    @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
+                  help="Torch device for learned estimators.")
+    @click.option("-v", "--log-level", "log_level", default="warning", show_default=True,
+                  type=click.Choice(["debug", "info", "warning", "error"], case_sensitive=False))
+    @click.option("--quiet", is_flag=True, help="Only errors; no table, no progress bars.")
+    @functools.wraps(f)
+    def wrapper(*args, seed, device, log_level, quiet, **kw):
+        _setup_logging(log_level, quiet)
+        ctx = click.get_current_context()
+        ctx.obj = {"seed": seed, "device": device, "quiet": quiet}
+        return f(*args, **kw)
+    return wrapper
+
+
+def _opts(ctx_obj):
+    return ctx_obj or {"seed": 0, "device": "auto", "quiet": False}
+
+
+def _metrics_table(metrics: dict) -> str:
+    rows = [(k, metrics[k]) for k in TABLE_KEYS if k in metrics and metrics[k] is not None]
+    if not rows:
+        return "(no ground truth: no metrics)"
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v:.6g}" for k, v in rows)
+
+
+def _parse_kv(items) -> dict:
+    import yaml
+
+    out = {}
+    for it in items:
+        k, eq, v = it.partition("=")
+        if not eq:
+            raise CmgpipeError(f"option {it!r} must look like key=value")
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+def _estimator_params(method: str, k, opts: tuple, weights, preset, device, precision=None, seeds=None) -> dict:
+    params = _parse_kv(opts)
+    if k is not None:
+        params["k"] = k
+    if method == "cmgnet":
+        params.setdefault("device", device)
+        for key, val in (("weights", weights), ("preset", preset), ("precision", precision), ("seeds", seeds)):
+            if val is not None:
+                params[key] = val
+    return params
+
+
+def _write_outputs(out_dir: Path, state, report) -> None:
+    from pipeline.io import write_cloud, write_mesh, write_text
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if state.mesh is not None:
+        write_mesh(out_dir / "mesh.ply", state.mesh)
+    if state.cloud is not None:
+        write_cloud(out_dir / "points.ply", state.cloud)
+    write_text(out_dir / "report.json", report.to_json())
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="cmgpipe")
+def cli():
+    """cmgpipe: point-cloud normals (PCA, jet, CMG-Net), normal-guided denoising, Poisson
+    reconstruction and scoring (CD, SMD, Hausdorff, F-score, normal RMSE/CND) against ground truth.
+
+    Lengths given as options (noise, radii, F-score tau) are fractions of the clean shape's
+    bounding-box diagonal, as in PCPNet.
+    """
+
+
+@cli.command()
+@click.argument("input", required=False, type=click.Path(dir_okay=False))
+@click.option("--shape", help="Built-in shape instead of INPUT (see `cmgpipe shapes`).")
+@click.option("--points", type=int, default=100_000, show_default=True, help="Points sampled from a shape or mesh.")
+@click.option("--noise", type=float, default=0.0, show_default=True, help="Gaussian sigma, fraction of the diagonal.")
+@click.option("--density", type=click.Choice(["stripes", "gradient"]), help="PCPNet-style density variation.")
+@click.option("--outliers", type=float, default=0.0, help="Uniform outliers, fraction of the point count.")
+@click.option("--gt", type=click.Path(dir_okay=False), help="Ground-truth mesh for scoring a scan.")
+@click.option("--normals", "method", default="pca", show_default=True, help="pca | jet | cmgnet | gt")
+@click.option("--k", type=int, help="Neighbourhood size for pca / jet.")
+@click.option("--opt", "opts", multiple=True, metavar="KEY=VALUE", help="Extra estimator parameter.")
+@click.option("--weights", type=click.Path(dir_okay=False), help="CMG-Net weights file (default: shipped).")
+@click.option("--preset", help="CMG-Net preset of the shipped weights (paper | fast).")
+@click.option("--orient", type=click.Choice(["mst", "viewpoint", "oracle", "none"]),
+              help="Orientation (default: viewpoint if the scan has a sensor origin, else mst).")
+@click.option("--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising.")
+@click.option("--reconstructor", type=click.Choice(["open3d", "meshlab"]), default="open3d", show_default=True)
+@click.option("--depth", type=int, default=8, show_default=True, help="Poisson octree depth (1..12).")
+@click.option("--trim", "trim_quantile", type=float, default=0.0, show_default=True,
+              help="Remove Poisson vertices below this density quantile (open3d).")
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@common_options
+def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, opts, weights, preset, orient,
+                denoise, reconstructor, depth, trim_quantile, out_dir):
+    """Load → normals → orient → denoise → Poisson → score; writes OUT/mesh.ply, points.ply, report.json."""
+    from pipeline.recipes import reconstruct_pipeline
+
+    o = _opts(click.get_current_context().obj)
+    if (input is None) == (shape is None):
+        raise CmgpipeError("give exactly one of INPUT or --shape NAME")
+    pipe = reconstruct_pipeline(input_path=input, shape=shape, points=points, noise=noise, gt=gt, normals=method,
+                                normal_params=_estimator_params(method, k, opts, weights, preset, o["device"]),
+                                orient=orient, denoise=denoise, reconstructor=reconstructor, depth=depth,
+                                trim_quantile=trim_quantile, seed=o["seed"], density=density, outliers=outliers,
+                                has_origin=False)
+    state, report = _run_with_progress(pipe, o["quiet"])
+    _write_outputs(Path(out_dir), state, report)
+    if not o["quiet"]:
+        click.echo(_metrics_table(report.metrics))
+        click.echo(f"wrote {out_dir}/mesh.ply, points.ply, report.json ({report.total_seconds:.1f} s)")
+
+
+def _run_with_progress(pipe, quiet: bool):
+    from tqdm.auto import tqdm
+
+    from pipeline.composition import Pipeline
+
+    bar = tqdm(total=len(pipe), unit="stage", disable=quiet or not sys.stderr.isatty(), leave=False)
+    state, records = None, []
+    report = None
+    for name, stage in pipe.steps:
+        bar.set_description(name)
+        state, rep = Pipeline([(name, stage)], seed=pipe.seed).run(state)
+        records.extend(rep.stages)
+        report = rep
+        bar.update(1)
+    bar.close()
+    report.stages = records
+    return state, report
+
+
+@cli.command()
+@click.argument("input", type=click.Path(dir_okay=False))
+@click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
+              help="Output: .ply/.pcd (points with normals) or .normals (one row per query point).")
+@click.option("--method", default="pca", show_default=True, help="pca | jet | cmgnet | gt")
+@click.option("--k", type=int, help="Neighbourhood size for pca / jet.")
+@click.option("--indices", type=click.Path(dir_okay=False), help="PCPNet .pidx: estimate only these points.")
+@click.option("--opt", "opts", multiple=True, metavar="KEY=VALUE", help="Extra estimator parameter.")
+@click.option("--weights", type=click.Path(dir_okay=False), help="CMG-Net weights file.")
+@click.option("--preset", help="CMG-Net preset of the shipped weights.")
+@click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="CMG-Net arithmetic on CPU.")
+@click.option("--seeds", type=float, help="CMG-Net budget mode: run the network on this fraction of points.")
+@click.option("--orient", type=click.Choice(["mst", "viewpoint", "none"]), default="none", show_default=True)
+@common_options
+def normals(input, out_path, method, k, indices, opts, weights, preset, precision, seeds, orient):
+    """Estimate normals of a point cloud INPUT and write them to OUT."""
+    from pipeline.composition import Pipeline
+    from pipeline.io import read_indices, write_cloud, write_normals
+    from pipeline.stage import stage_from_config
+
+    o = _opts(click.get_current_context().obj)
+    out = Path(out_path)
+    if out.suffix.lower() not in (".ply", ".pcd", ".xyz", ".normals"):
+        raise CmgpipeError(f"{out}: output must be .ply, .pcd, .xyz or .normals")
+    state, _ = Pipeline([("load", stage_from_config("read", {"path": input}))], seed=o["seed"]).run()
+    cloud = state.cloud
+    if indices:
+        cloud = cloud.replace(indices=read_indices(indices, len(cloud)))
+        state = state.replace(cloud=cloud)
+    params = _estimator_params(method, k, opts, weights, preset, o["device"], precision, seeds)
+    steps = [("normals", stage_from_config("normals", {"method": method, "params": params,
+                                                       "queries_only": cloud.indices is not None}))]
+    if orient != "none":
+        steps.append(("orient", stage_from_config("orient", {"method": orient})))
+    state, report = Pipeline(steps, seed=o["seed"]).run(state)
+    c = state.cloud
+    if out.suffix.lower() == ".normals":
+        write_normals(out, c.normals[c.query_indices])
+    else:
+        write_cloud(out, c if c.indices is None else c.subset(c.indices))
+    if not o["quiet"]:
+        click.echo(f"wrote {len(c.query_indices)} normals to {out} ({report.total_seconds:.2f} s)")
+
+
+@cli.command()
+@click.argument("input", type=click.Path(dir_okay=False))
+@click.option("--gt", required=True, type=click.Path(dir_okay=False), help="Ground-truth mesh.")
+@click.option("--samples", type=int, default=100_000, show_default=True, help="Samples per surface.")
+@click.option("--tau", type=float, default=0.01, show_default=True, help="F-score threshold, fraction of diagonal.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@common_options
+def score(input, gt, samples, tau, as_json):
+    """Score a reconstructed mesh or a cloud INPUT against the GT mesh (CD, SMD, Hausdorff, F-score)."""
+    from pipeline.io import is_mesh_file, read_cloud, read_mesh
+    from stages.score import surface_metrics
+
+    o = _opts(click.get_current_context().obj)
+    gt_mesh = read_mesh(gt)
+    target = read_mesh(input) if is_mesh_file(input) else read_cloud(input).points
+    if samples < 1:
+        raise CmgpipeError("--samples must be positive")
+    m = surface_metrics(target, gt_mesh, samples, tau, o["seed"])
+    click.echo(json.dumps(m) if as_json else _metrics_table(m))
+
+
+@cli.command()
+def shapes():
+    """List the built-in shapes."""
+    from stages.shapes import SHAPES
+
+    w = max(map(len, SHAPES))
+    for name, (_, desc) in SHAPES.items():
+        click.echo(f"{name:<{w}}  {desc}")
+
+
+def _load_pipeline(path):
+    from pipeline.composition import Pipeline
+
+    p = Path(path)
+    if not p.exists():
+        raise CmgpipeError(f"{p}: no such file")
+    return Pipeline.from_yaml(p.read_text())
+
+
+@cli.command()
+@click.argument("pipeline_file", type=click.Path(dir_okay=False))
+@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), help="Write outputs and report here.")
+@common_options
+def run(pipeline_file, out_dir):
+    """Run a pipeline described in YAML (steps: [{name, type, params}], seed)."""
+    o = _opts(click.get_current_context().obj)
+    pipe = _load_pipeline(pipeline_file)
+    if click.get_current_context().get_parameter_source("seed").name != "DEFAULT":
+        pipe.seed = o["seed"]
+    state, report = _run_with_progress(pipe, o["quiet"])
+    if out_dir:
+        _write_outputs(Path(out_dir), state, report)
+    if not o["quiet"]:
+        click.echo(_metrics_table(report.metrics))
+
+
+@cli.command()
+@click.argument("pipeline_file", type=click.Path(dir_okay=False))
+def validate(pipeline_file):
+    """Check a pipeline YAML without running it."""
+    pipe = _load_pipeline(pipeline_file)
+    for name, stage in pipe.steps:
+        click.echo(f"{name}: {stage.type_name} {stage.get_params()}")
+    click.echo(f"ok: {len(pipe)} steps")
+
+
+def _register_optional_commands():
+    from pipeline import cli_extra
+
+    cli_extra.register(cli)
+
+
+def main(argv=None):
+    """Console entry point: turns user errors into one line and exit status 2."""
+    _register_optional_commands()
+    try:
+        cli.main(args=argv, standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("aborted", err=True)
+        sys.exit(130)
+    except click.ClickException as e:
+        e.show()
+        sys.exit(e.exit_code)
+    except CmgpipeError as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(EXIT_USAGE)
+    except (OSError, MemoryError) as e:
+        click.echo(f"error: {type(e).__name__}: {e}", err=True)
+        sys.exit(EXIT_USAGE)
+    sys.exit(0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,108 @@
+import numpy as np
+import pytest
+
+from pipeline.data import Mesh, PointCloud
+from pipeline.errors import InputError
+from pipeline.io import (atomic_path, is_mesh_file, read_cloud, read_indices, read_mesh, write_cloud,
+                         write_mesh, write_normals)
+from stages.shapes import make_shape
+from tests.conftest import sphere_points
+
+
+def test_pointcloud_validates_shapes():
+    with pytest.raises(InputError):
+        PointCloud(np.zeros((4, 2)))
+    with pytest.raises(InputError):
+        PointCloud(np.zeros((4, 3)), normals=np.zeros((3, 3)))
+    with pytest.raises(InputError):
+        PointCloud(np.zeros((4, 3)), indices=[5])
+    c = PointCloud(np.arange(12).reshape(4, 3), indices=[1, 3])
+    assert c.points.dtype == np.float32
+    sub = c.subset(np.array([False, True, True, True]))
+    assert sub.indices.tolist() == [0, 2]
+
+
+def test_ply_roundtrip_keeps_normals(tmp_path):
+    p = sphere_points(500)
+    write_cloud(tmp_path / "c.ply", PointCloud(p, normals=p))
+    c = read_cloud(tmp_path / "c.ply")
+    assert np.allclose(c.points, p, atol=1e-6) and np.allclose(c.normals, p, atol=1e-5)
+
+
+def test_xyz_with_pcpnet_siblings(tmp_path):
+    p = sphere_points(300)
+    np.savetxt(tmp_path / "s.xyz", p)
+    np.savetxt(tmp_path / "s.normals", p)
+    np.savetxt(tmp_path / "s.pidx", np.array([0, 5, 7]), fmt="%d")
+    c = read_cloud(tmp_path / "s.xyz")
+    assert np.allclose(c.gt_normals, p, atol=1e-6)
+    assert c.indices.tolist() == [0, 5, 7]
+
+
+def test_pts_with_count_header_and_six_columns(tmp_path):
+    p = sphere_points(50)
+    f = tmp_path / "a.pts"
+    f.write_text("50\n" + "\n".join(" ".join(f"{v:.6f}" for v in np.r_[x, x]) for x in p))
+    c = read_cloud(f)
+    assert len(c) == 50 and c.normals is not None
+
+
+def test_pcd_organized_with_nans_drops_invalid(tmp_path):
+    p = sphere_points(100).astype(np.float64)
+    p[::10] = np.nan
+    lines = ["VERSION .7", "FIELDS x y z", "SIZE 4 4 4", "TYPE F F F", "COUNT 1 1 1", "WIDTH 10", "HEIGHT 10",
+             "VIEWPOINT 0 0 0 1 0 0 0", "POINTS 100", "DATA ascii"] + [" ".join(map(str, r)) for r in p]
+    f = tmp_path / "o.pcd"
+    f.write_text("\n".join(lines) + "\n")
+    c = read_cloud(f)
+    assert len(c) == 90 and c.meta["dropped_invalid"] == 10
+
+
+def test_las_reads_scaled_coordinates(tmp_path):
+    laspy = pytest.importorskip("laspy")
+    hdr = laspy.LasHeader(point_format=3, version="1.2")
+    hdr.scales = np.array([0.001, 0.001, 0.001])
+    hdr.offsets = np.array([1000.0, 2000.0, 0.0])
+    las = laspy.LasData(hdr)
+    p = sphere_points(200).astype(np.float64) + [1000, 2000, 5]
+    las.x, las.y, las.z = p[:, 0], p[:, 1], p[:, 2]
+    las.write(str(tmp_path / "a.las"))
+    c = read_cloud(tmp_path / "a.las")
+    assert np.abs(c.points.astype(np.float64) - p).max() < 0.01
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".off", ".stl"])
+def test_mesh_roundtrip_formats(tmp_path, suffix):
+    m = make_shape("box")
+    write_mesh(tmp_path / f"b{suffix}", m)
+    back = read_mesh(tmp_path / f"b{suffix}")
+    assert abs(back.face_areas.sum() - m.face_areas.sum()) < 1e-4
+    assert is_mesh_file(tmp_path / f"b{suffix}")
+
+
+def test_bad_inputs_raise_one_line(tmp_path):
+    (tmp_path / "e.xyz").write_text("")
+    (tmp_path / "nan.xyz").write_text("0 0 0\nnan 1 2\n1 1 1\n")
+    (tmp_path / "bad.xyz").write_text("a b c\n")
+    (tmp_path / "x.foo").write_text("1 2 3\n")
+    for name, msg in [("e.xyz", "empty"), ("nan.xyz", "NaN"), ("bad.xyz", "numeric"), ("x.foo", "unknown"),
+                      ("missing.ply", "no such file")]:
+        with pytest.raises(InputError, match=msg) as e:
+            read_cloud(tmp_path / name)
+        assert "\n" not in str(e.value)
+    write_cloud(tmp_path / "pc.ply", PointCloud(sphere_points(10)))
+    with pytest.raises(InputError, match="no faces"):
+        read_mesh(tmp_path / "pc.ply")
+    with pytest.raises(InputError):
+        read_indices(tmp_path / "e.xyz", 3) if False else read_indices(tmp_path / "none.pidx")
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.txt"
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("boom")
+    assert not target.exists() and list(tmp_path.iterdir()) == []
+    write_normals(tmp_path / "n.normals", np.eye(3))
+    assert np.allclose(np.loadtxt(tmp_path / "n.normals"), np.eye(3))

@@ -1,0 +1,70 @@
+import numpy as np
+import pytest
+
+from models.pca import PCAEstimator
+from pipeline.data import State
+from stages.corrupt import Corrupt
+from stages.denoise import bilateral_filter, laplacian_smooth
+from stages.load import LoadShape
+from stages.orient import orient_mst, orient_oracle, orient_viewpoint, orientation_error_rate
+from stages.reconstruct import Reconstruct, poisson_meshlab, poisson_open3d
+from stages.reference import closest_on_mesh
+from stages.score import surface_metrics
+from stages.shapes import make_shape, sample_mesh
+from tests.conftest import sphere_points
+
+
+def test_mst_orients_sphere_outward():
+    p = sphere_points(5000)
+    n = PCAEstimator(k=16).estimate(p)
+    flipped = n * np.where(np.random.default_rng(1).random(len(n)) < 0.5, -1, 1)[:, None]
+    o = orient_mst(p, flipped.astype(np.float32), k=12)
+    assert orientation_error_rate(o, p) < 0.001
+
+
+def test_viewpoint_and_oracle():
+    p = sphere_points(1000)
+    n = -p
+    assert orientation_error_rate(orient_viewpoint(p, n, np.array([0, 0, 0.0])), -p) == 0
+    assert orientation_error_rate(orient_oracle(n, p), p) == 0
+
+
+def _edge_and_total_error(name, denoise):
+    s = Corrupt(noise=0.006).apply(LoadShape(name, 30000).apply(State(seed=0)))
+    pts = s.cloud.points
+    n = PCAEstimator(k=32).estimate(pts)
+    out = denoise(pts, n)
+    d_before = closest_on_mesh(s.gt_mesh, pts)[0]
+    d_after = closest_on_mesh(s.gt_mesh, out)[0]
+    clean = s.clean.points
+    # points near a sharp edge: their clean neighbourhood spans faces with different normals
+    from models.base import knn
+
+    idx = knn(clean, clean, 24)
+    gt = s.clean.gt_normals
+    edge = (np.abs(np.einsum("nkd,nd->nk", gt[idx], gt)) < 0.9).any(1)
+    return d_before.mean(), d_after.mean(), d_after[edge].mean() / s.unit
+
+
+@pytest.mark.parametrize("name", ["box", "fandisk"])
+def test_bilateral_denoises_and_keeps_edges_better_than_laplacian(name):
+    before, bil, bil_edge = _edge_and_total_error(name, lambda p, n: bilateral_filter(p, n, iterations=3)[0])
+    _, lap, lap_edge = _edge_and_total_error(name, lambda p, n: laplacian_smooth(p, iterations=3))
+    assert bil < 0.7 * before
+    assert bil_edge < lap_edge
+
+
+@pytest.mark.parametrize("fn", [poisson_open3d, poisson_meshlab])
+def test_poisson_reconstructs_sphere(fn):
+    m = make_shape("sphere")
+    p, n, _ = sample_mesh(m, 20000, np.random.default_rng(0))
+    rec = fn(p, n, depth=6)
+    s = surface_metrics(rec, m, samples=20000)
+    assert s["smd"] < 0.003 and s["fscore"] > 0.99
+
+
+def test_depth_out_of_range():
+    from pipeline.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="out of range"):
+        Reconstruct(depth=0).validate()
