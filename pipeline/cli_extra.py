@@ -2,4 +2,7 @@
 
 
 def register(cli) -> None:
-    return None
+    from models.cmgnet.cli import train
+
+    if "train" not in cli.commands:
+        cli.add_command(train)

@@ -1,1 +1,94 @@
-"""CMG-Net estimator (filled in by the CMG-Net module)."""
+"""The ``cmgnet`` normal estimator: shipped or user weights, device, precision and a CPU budget
+mode (network on a fraction of seed points, the rest from their nearest seeds)."""
+from __future__ import annotations
+
+import logging
+import sys
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from models.base import check_points, knn, normalize
+from pipeline.errors import ConfigError, InputError
+from pipeline.registry import ESTIMATORS
+
+log = logging.getLogger(__name__)
+
+
+def choose_seeds(points: np.ndarray, fraction: float, strategy: str, rng: np.random.Generator) -> np.ndarray:
+    """(S,) sorted seed indices: ``uniform``, or ``adaptive`` (probability rising with PCA surface
+    variation λ₀/(λ₀+λ₁+λ₂) at k=16, so noisy or sharp regions get more seeds)."""
+    n = len(points)
+    s = max(1, int(round(fraction * n)))
+    if strategy == "uniform":
+        return np.sort(rng.choice(n, size=s, replace=False))
+    if strategy != "adaptive":
+        raise ConfigError(f"unknown seed strategy {strategy!r}; valid: uniform, adaptive")
+    nb = points[knn(points, points, 16)].astype(np.float64)
+    c = nb - nb.mean(axis=1, keepdims=True)
+    ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", c, c))
+    var = ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-30)
+    w = 0.5 / n + var / max(var.sum(), 1e-30)  # half uniform, half by variation
+    return np.sort(rng.choice(n, size=s, replace=False, p=w / w.sum()))
+
+
+def spread_from_seeds(points: np.ndarray, seeds: np.ndarray, seed_normals: np.ndarray,
+                      query: np.ndarray) -> np.ndarray:
+    """Normals at (Q,) ``query`` from the nearest seed ((S,) indices with (S, 3) normals)."""
+    near = knn(points[seeds], points[query], 1)[:, 0]
+    return seed_normals[near]
+
+
+@ESTIMATORS.register("cmgnet")
+@dataclass(frozen=True)
+class CMGNetEstimator:
+    """CMG-Net normals.
+
+    Args:
+        weights: a weights file (``.pt`` with ``.json`` metadata); None = the shipped ``preset``.
+        preset: which shipped weights to use when ``weights`` is None (``fast`` or ``paper``).
+        device: auto | cpu | cuda. precision: fp32 | bf16 (autocast).
+        seeds: None, or the fraction of points the network runs on (budget mode).
+        seed_strategy: uniform | adaptive. batch_size: patches per forward pass.
+    """
+
+    weights: Optional[str] = None
+    preset: str = "fast"
+    device: str = "auto"
+    precision: str = "fp32"
+    seeds: Optional[float] = None
+    seed_strategy: str = "adaptive"
+    batch_size: int = 256
+    seed: int = 0
+    name = "cmgnet"
+
+    def __post_init__(self):
+        if self.precision not in ("fp32", "bf16"):
+            raise ConfigError("cmgnet: precision must be fp32 or bf16")
+        if self.seeds is not None and not 0 < self.seeds <= 1:
+            raise ConfigError("cmgnet: seeds must be a fraction in (0, 1]")
+
+    def load(self):
+        from models.cmgnet.inference import resolve_device
+        from models.cmgnet.weights import load_weights, shipped_weights
+
+        path = self.weights or shipped_weights(self.preset)
+        if path is None:
+            raise InputError(f"cmgnet: no trained weights are shipped for preset {self.preset!r}; "
+                             f"train with `cmgpipe train` and pass --weights PATH")
+        return load_weights(path, str(resolve_device(self.device)))
+
+    def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
+        """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
+        from models.cmgnet.inference import predict_cloud
+
+        model, _ = self.load()
+        pts = check_points(points, 3)
+        q = np.arange(len(pts)) if query is None else np.asarray(query, np.int64)
+        progress = sys.stderr.isatty() and log.getEffectiveLevel() <= logging.WARNING
+        if self.seeds is None or self.seeds >= 1:
+            return predict_cloud(model, pts, q, self.batch_size, precision=self.precision, progress=progress)
+        seeds = choose_seeds(pts, self.seeds, self.seed_strategy, np.random.default_rng(self.seed))
+        sn = predict_cloud(model, pts, seeds, self.batch_size, precision=self.precision, progress=progress)
+        return normalize(spread_from_seeds(pts, seeds, sn, q)).astype(np.float32)

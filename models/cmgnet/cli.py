@@ -1,0 +1,80 @@
+"""``cmgpipe train``: train CMG-Net and export a weights entry."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from pipeline.errors import CmgpipeError
+
+
+@click.command()
+@click.option("--data", "data", multiple=True, required=True,
+              help="Training source: builtin:NAME[,NAME], a mesh file or folder, a PCPNet list .txt or .xyz.")
+@click.option("--val", "val", multiple=True, help="Validation source (held-out shapes), same forms as --data.")
+@click.option("--preset", type=click.Choice(["paper", "fast"]), default="fast", show_default=True)
+@click.option("--epochs", type=int, default=20, show_default=True)
+@click.option("--iters-per-epoch", type=int, default=200, show_default=True)
+@click.option("--batch-size", type=int, default=64, show_default=True)
+@click.option("--lr", type=float, default=5e-4, show_default=True)
+@click.option("--target", type=click.Choice(["cnd", "annotated"]), default="cnd", show_default=True,
+              help="cnd: normal of the nearest clean surface point (paper); annotated: the ablation.")
+@click.option("--points", type=int, default=100_000, show_default=True, help="Points sampled per mesh.")
+@click.option("--noise", default="0,0.00125,0.006,0.012", show_default=True, help="Noise levels for meshes.")
+@click.option("--val-queries", type=int, default=400, show_default=True)
+@click.option("--checkpoint-minutes", type=float, default=5.0, show_default=True)
+@click.option("--threads", type=int, default=0, help="torch threads (0: torch's default).")
+@click.option("-o", "--out", "run_dir", type=click.Path(file_okay=False), help="Run folder (new run).")
+@click.option("--resume", "resume_dir", type=click.Path(file_okay=False), help="Resume the run in this folder.")
+@click.option("--export", "export_path", type=click.Path(dir_okay=False), help="Weights file to write at the end.")
+@click.option("--half", is_flag=True, help="Store exported weights as float16.")
+@click.option("--seed", type=int, default=2022, show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--quiet", is_flag=True)
+def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, points, noise, val_queries,
+          checkpoint_minutes, threads, run_dir, resume_dir, export_path, half, seed, device, quiet):
+    """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
+    import logging
+
+    from models.cmgnet.data import load_sources
+    from models.cmgnet.train import TrainConfig, Trainer
+
+    logging.basicConfig(level=logging.WARNING if quiet else logging.INFO, force=True,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if bool(run_dir) == bool(resume_dir):
+        raise CmgpipeError("give exactly one of -o RUN_DIR (new run) or --resume RUN_DIR")
+    folder = Path(resume_dir or run_dir)
+    cfg_file = folder / "train_config.json"
+    if resume_dir:
+        if not cfg_file.exists():
+            raise CmgpipeError(f"{folder}: not a training run (no train_config.json)")
+        saved = json.loads(cfg_file.read_text())
+        cfg = TrainConfig(**saved["train"])
+        noise_levels, points = tuple(saved["noise"]), saved["points"]
+    else:
+        if cfg_file.exists():
+            raise CmgpipeError(f"{folder}: already holds a run; use --resume {folder}")
+        try:
+            noise_levels = tuple(float(x) for x in noise.split(","))
+        except ValueError:
+            raise CmgpipeError(f"--noise {noise!r}: expected comma-separated numbers") from None
+        cfg = TrainConfig(preset=preset, epochs=epochs, iters_per_epoch=iters_per_epoch, batch_size=batch_size,
+                          lr=lr, target=target, seed=seed, device=device, checkpoint_minutes=checkpoint_minutes,
+                          val_queries=val_queries, threads=threads, data=list(data), val_data=list(val))
+        folder.mkdir(parents=True, exist_ok=True)
+        from dataclasses import asdict
+
+        from pipeline.io import write_text
+
+        write_text(cfg_file, json.dumps({"train": asdict(cfg), "noise": noise_levels, "points": points}, indent=2))
+    cache = folder / "data_cache"
+    train_clouds = load_sources(cfg.data, points, noise_levels, cache, cfg.seed)
+    val_clouds = load_sources(cfg.val_data, points, noise_levels, cache, cfg.seed + 1) if cfg.val_data else []
+    trainer = Trainer(cfg, train_clouds, val_clouds, folder)
+    trainer.resume()
+    result = trainer.fit(progress=not quiet)
+    click.echo(json.dumps(result))
+    if export_path:
+        info = trainer.export(Path(export_path), half=half)
+        click.echo(f"exported {export_path} ({info['num_params']} parameters, sha256 {info['sha256'][:12]})")

@@ -1,0 +1,119 @@
+"""CMG-Net configuration and named presets."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Tuple
+
+from pipeline.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class CMGNetConfig:
+    """Every size of the network (defaults = the paper's model, 2,695,880 parameters).
+
+    Attributes:
+        patch_size: N, points per patch (nearest first, query at index 0).
+        knn_small, knn_large: neighbours of the two LFE branches (self excluded).
+        hier_k: neighbours of the four hierarchical stages (self excluded; the paper's
+            s = 32, 32, 16, 16, not the official code's rank-2…k off-by-one).
+        decoder_k: PFF neighbourhood (self included).
+        qstn: QSTN widths (conv1, conv2, conv3, fc1, fc2).
+        lfe_transition, lfe_growth, lfe_layers, lfe_blocks: LFE branch sizes.
+        aff_reduction: AFF squeeze ratio.
+        phi3: widths after AFF; the last is the feature width C of the hierarchy.
+        hier_global: (Conv1D width before max, global feature width).
+        code: encoder code width.
+        pos_dim: position embedding width in the PFF; decoder_hidden, decoder_blocks: PFF ResNet.
+    """
+
+    patch_size: int = 700
+    knn_small: int = 16
+    knn_large: int = 32
+    hier_k: Tuple[int, int, int, int] = (32, 32, 16, 16)
+    decoder_k: int = 16
+    qstn: Tuple[int, int, int, int, int] = (64, 128, 1024, 512, 256)
+    lfe_transition: int = 24
+    lfe_growth: int = 12
+    lfe_layers: int = 3
+    lfe_blocks: int = 4
+    aff_reduction: int = 4
+    phi3: Tuple[int, int] = (128, 256)
+    hier_global: Tuple[int, int] = (512, 128)
+    code: int = 128
+    pos_dim: int = 64
+    decoder_hidden: int = 128
+    decoder_blocks: int = 3
+    eps: float = 1e-8
+
+    @property
+    def lfe_out(self) -> int:
+        return self.lfe_transition + self.lfe_layers * self.lfe_growth
+
+    @property
+    def point_counts(self) -> Tuple[int, int, int, int, int]:
+        """N → M1 → M2 → M3 → M3 (each stage keeps ⌊n/3⌋·2 nearest points; the last keeps all)."""
+        n0 = self.patch_size
+        m1 = n0 // 3 * 2
+        m2 = m1 // 3 * 2
+        m3 = m2 // 3 * 2
+        return n0, m1, m2, m3, m3
+
+    def validate(self) -> "CMGNetConfig":
+        n = self.point_counts
+        if n[3] < max(self.decoder_k, 2):
+            raise ConfigError(f"patch_size {self.patch_size} too small for the hierarchy")
+        need = [self.knn_large + 1, self.hier_k[0] + 1, self.hier_k[1] + 1, self.hier_k[2] + 1, self.hier_k[3] + 1]
+        cands = [n[0], n[0], n[1], n[2], n[3]]
+        if any(k > c for k, c in zip(need, cands)):
+            raise ConfigError("a neighbourhood is larger than its candidate point set")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CMGNetConfig":
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - fields
+        if unknown:
+            raise ConfigError(f"unknown CMG-Net config keys: {', '.join(sorted(unknown))}")
+        d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**d).validate()
+
+
+PAPER = CMGNetConfig()
+
+FAST = CMGNetConfig(
+    patch_size=224,
+    knn_small=8,
+    knn_large=16,
+    hier_k=(16, 16, 8, 8),
+    decoder_k=8,
+    qstn=(32, 64, 256, 128, 64),
+    lfe_transition=12,
+    lfe_growth=6,
+    phi3=(64, 96),
+    hier_global=(192, 48),
+    code=48,
+    pos_dim=32,
+    decoder_hidden=48,
+)
+"""CPU preset: every module kept; patch 224, k halved, widths about halved (QSTN quartered).
+
+Why these numbers (measured with FlopCounterMode and fp32 batch-256 inference on the 2-core dev
+machine): paper 5.54 GFLOP/patch, 3.2 patches/s; patch 256 + halved k and widths: 0.343 GFLOP
+(1/16, too much); patch 200: 0.268 (1/20.6); this preset: 0.205 GFLOP (1/27), 80 patches/s before
+the factorised edge layers. A patch of 224 nearest points on a 100k-point cloud still spans
+about three noise sigmas at PCPNet's high noise (0.012 of the diagonal); accuracy of the
+shipped weights against PCA and jet is in their metadata.
+"""
+
+PRESETS = {"paper": PAPER, "fast": FAST}
+
+
+def get_preset(name: str) -> CMGNetConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown CMG-Net preset {name!r}; valid: {', '.join(PRESETS)}") from None

@@ -1,0 +1,175 @@
+"""Training clouds for CMG-Net: from meshes (built-in shapes, mesh files or folders) and from
+PCPNet folders with list files; each with CND and annotated normal targets.
+
+Targets:
+  ``cnd``: for a mesh, the face normal at the closest point of the clean surface to the noisy
+  point (exact, RaycastingScene); for PCPNet, the annotated normal of the nearest clean point
+  (the paper's definition).
+  ``annotated``: the point's own normal before noise (the "w/o CND" ablation).
+PCPNet noisy variants ``NAME_noise_white_S`` are generated when absent with sigma = 0.12·S of the
+bbox diagonal (so S = 1e-2, 5e-2, 1e-1 give the paper's 0.12 %, 0.6 %, 1.2 %) and cached.
+"""
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+
+from pipeline.data import bbox_diagonal, rng_for
+from pipeline.errors import InputError
+from pipeline.io import MESH_SUFFIXES, read_cloud, read_list, read_mesh
+
+log = logging.getLogger(__name__)
+PCPNET_NOISE = {"1.00e-02": 0.00125, "5.00e-02": 0.006, "1.00e-01": 0.012}
+DEFAULT_NOISE = (0.0, 0.00125, 0.006, 0.012)
+NOISY = re.compile(r"^(?P<clean>.+)_noise_white_(?P<s>[0-9.eE+-]+)$")
+
+
+@dataclass
+class TrainingCloud:
+    """One cloud: points (N, 3), CND targets (N, 3), annotated targets (N, 3)."""
+
+    name: str
+    points: np.ndarray
+    cnd: np.ndarray
+    annotated: np.ndarray
+    noise: float = 0.0
+    _index: Optional[object] = field(default=None, repr=False)
+
+    def targets(self, kind: str) -> np.ndarray:
+        return self.cnd if kind == "cnd" else self.annotated
+
+    @property
+    def index(self):
+        from models.cmgnet.patches import PatchIndex
+
+        if self._index is None:
+            self._index = PatchIndex(self.points)
+        return self._index
+
+
+def clouds_from_mesh(mesh, name: str, points: int = 100_000, noise_levels=DEFAULT_NOISE, seed: int = 0) -> List[TrainingCloud]:
+    """Sample ``mesh`` once, then one TrainingCloud per noise level (sigma × GT diagonal)."""
+    from stages.reference import closest_on_mesh, raycasting_scene
+    from stages.shapes import sample_mesh
+
+    rng = rng_for(seed, f"train:{name}")
+    clean, ann, _ = sample_mesh(mesh, points, rng)
+    diag = mesh.bbox_diagonal()
+    scene = raycasting_scene(mesh)
+    out = []
+    for s in noise_levels:
+        pts = clean if s == 0 else (clean + rng.normal(0, s * diag, clean.shape)).astype(np.float32)
+        cnd = ann if s == 0 else closest_on_mesh(mesh, pts, scene)[1]
+        out.append(TrainingCloud(f"{name}@{s:g}", pts, cnd, ann, s))
+    return out
+
+
+def clouds_from_pcpnet(folder: Path, names: List[str], cache: Optional[Path] = None, seed: int = 0) -> List[TrainingCloud]:
+    """PCPNet shapes ``names`` in ``folder`` (noisy variants generated and cached when absent)."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    clean_cache = {}
+    for name in names:
+        m = NOISY.match(name)
+        clean_name = m.group("clean") if m else name
+        if clean_name not in clean_cache:
+            c = read_cloud(folder / f"{clean_name}.xyz")
+            if c.gt_normals is None:
+                raise InputError(f"{folder / clean_name}.normals: PCPNet shapes need their .normals")
+            clean_cache[clean_name] = c
+        clean = clean_cache[clean_name]
+        if not m:
+            out.append(TrainingCloud(name, clean.points, clean.gt_normals, clean.gt_normals, 0.0))
+            continue
+        sigma = PCPNET_NOISE.get(m.group("s"), 0.12 * float(m.group("s")))
+        path = folder / f"{name}.xyz"
+        cached = cache / f"{name}.xyz" if cache else None
+        if path.exists():
+            pts = read_cloud(path).points
+        elif cached is not None and cached.exists():
+            pts = read_cloud(cached).points
+        else:
+            rng = rng_for(seed, f"pcpnet:{name}")
+            pts = (clean.points + rng.normal(0, sigma * bbox_diagonal(clean.points), clean.points.shape)).astype(np.float32)
+            if cached is not None:
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                np.savetxt(cached, pts, fmt="%.6f")
+        _, nearest = cKDTree(clean.points).query(pts, k=1, workers=-1)
+        out.append(TrainingCloud(name, pts, clean.gt_normals[nearest], clean.gt_normals, sigma))
+    return out
+
+
+def load_sources(specs: List[str], points: int = 100_000, noise_levels=DEFAULT_NOISE, cache: Optional[Path] = None,
+                 seed: int = 0) -> List[TrainingCloud]:
+    """Training clouds from source specs:
+
+    ``builtin:NAME[,NAME...]`` built-in shapes; a mesh file; a folder of meshes; ``LIST.txt`` in a
+    PCPNet folder (its shapes); a PCPNet ``.xyz`` file (that shape, clean).
+    """
+    from stages.shapes import make_shape
+
+    clouds: List[TrainingCloud] = []
+    for spec in specs:
+        if spec.startswith("builtin:"):
+            for name in filter(None, spec[len("builtin:"):].split(",")):
+                clouds += clouds_from_mesh(make_shape(name), name, points, noise_levels, seed)
+            continue
+        p = Path(spec)
+        if not p.exists():
+            raise InputError(f"{p}: training data not found")
+        if p.is_dir():
+            meshes = sorted(f for f in p.iterdir() if f.suffix.lower() in MESH_SUFFIXES)
+            if not meshes:
+                raise InputError(f"{p}: no meshes ({', '.join(MESH_SUFFIXES)}) in this folder")
+            for f in meshes:
+                clouds += clouds_from_mesh(read_mesh(f), f.stem, points, noise_levels, seed)
+        elif p.suffix == ".txt":
+            folder = p.parent.parent if p.parent.name == "lists" else p.parent
+            clouds += clouds_from_pcpnet(folder, read_list(p), cache, seed)
+        elif p.suffix == ".xyz":
+            clouds += clouds_from_pcpnet(p.parent, [p.stem], cache, seed)
+        else:
+            clouds += clouds_from_mesh(read_mesh(p), p.stem, points, noise_levels, seed)
+    if not clouds:
+        raise InputError("no training clouds")
+    return clouds
+
+
+class PatchSampler:
+    """Per epoch, ``iters × batch`` (cloud, point) pairs drawn uniformly without replacement over
+    all points of all clouds (spec §8), reproducible from (seed, epoch)."""
+
+    def __init__(self, clouds: List[TrainingCloud], batch_size: int, iters: int, seed: int):
+        self.clouds, self.batch_size, self.iters, self.seed = clouds, batch_size, iters, seed
+        self.offsets = np.cumsum([0] + [len(c.points) for c in clouds])
+
+    def epoch_draw(self, epoch: int) -> np.ndarray:
+        rng = np.random.default_rng([self.seed, epoch])
+        total = int(self.offsets[-1])
+        n = min(self.iters * self.batch_size, total)
+        return rng.choice(total, size=n, replace=False)
+
+    def patches(self, flat: np.ndarray, patch_size: int, target: str = "cnd"):
+        """Flat point ids (B,) → (patches (B, N, 3), targets (B, 3) in the PCA frame, U (B, 3, 3))."""
+        import torch
+
+        from models.cmgnet.patches import normalize_patches
+
+        cid = np.searchsorted(self.offsets, flat, side="right") - 1
+        raw = np.empty((len(flat), patch_size, 3), np.float32)
+        tgt = np.empty((len(flat), 3), np.float32)
+        for c in np.unique(cid):
+            sel = np.flatnonzero(cid == c)
+            cloud = self.clouds[c]
+            local = flat[sel] - self.offsets[c]
+            raw[sel] = cloud.points[cloud.index.neighbors(local, patch_size)]
+            tgt[sel] = cloud.targets(target)[local]
+        p, u = normalize_patches(torch.from_numpy(raw))
+        t = (torch.from_numpy(tgt).unsqueeze(1) @ u).squeeze(1)
+        return p, t, u

@@ -1,0 +1,70 @@
+"""Batched full-cloud CMG-Net inference with bounded memory.
+
+Queries are processed in chunks: one KD-tree query per chunk, patches built in torch, the network
+run in mini-batches under ``torch.inference_mode`` (optionally bf16 autocast on CPU), predictions
+rotated back n_world = n'·Rᵀ·Uᵀ. Peak memory ≈ chunk × patch_size × 3 floats plus one batch of
+activations, independent of the cloud size.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+from typing import Optional
+
+import numpy as np
+import torch
+
+from models.cmgnet.network import CMGNet
+from models.cmgnet.patches import PatchIndex, make_patches
+
+log = logging.getLogger(__name__)
+
+
+def resolve_device(device: str = "auto") -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        from pipeline.errors import ConfigError
+
+        raise ConfigError("--device cuda requested but CUDA is not available")
+    return torch.device(device)
+
+
+def _autocast(device: torch.device, precision: str):
+    if precision == "bf16":
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+@torch.inference_mode()
+def predict_patches(model: CMGNet, patches: torch.Tensor, batch_size: int = 256, precision: str = "fp32") -> torch.Tensor:
+    """(Q, N, 3) PCA-frame patches → (Q, 3) float32 normals in the PCA frame."""
+    dev = next(model.parameters()).device
+    out = []
+    for s in range(0, len(patches), batch_size):
+        x = patches[s:s + batch_size].to(dev)
+        with _autocast(dev, precision):
+            n = model.predict_pca_frame(x)
+        out.append(n.float().cpu())
+    return torch.cat(out) if out else torch.zeros((0, 3))
+
+
+def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray] = None, batch_size: int = 256,
+                  chunk: int = 8192, precision: str = "fp32", progress: bool = True,
+                  index: Optional[PatchIndex] = None) -> np.ndarray:
+    """(N, 3) points → (Q, 3) float32 unoriented unit normals at ``query`` (all points when None)."""
+    from tqdm.auto import tqdm
+
+    model.eval()
+    index = index or PatchIndex(points)
+    q = np.arange(len(points)) if query is None else np.asarray(query, np.int64)
+    out = np.empty((len(q), 3), np.float32)
+    bar = tqdm(total=len(q), unit="pt", desc="cmgnet", disable=not progress, leave=False, mininterval=1.0)
+    for s in range(0, len(q), chunk):
+        sel = q[s:s + chunk]
+        patches, u = make_patches(index, sel, model.cfg.patch_size)
+        n = predict_patches(model, patches, batch_size, precision)
+        out[s:s + len(sel)] = (n.unsqueeze(1) @ u.transpose(1, 2)).squeeze(1).numpy()
+        bar.update(len(sel))
+    bar.close()
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)

@@ -1,0 +1,89 @@
+"""Channels-last building blocks: every point-wise layer is one large GEMM over (..., C).
+
+``Dense`` = Linear → BatchNorm → ReLU (the repository's Conv1D / Conv2D / FC / FCL units, which
+are the same arithmetic on 1×1 kernels). In eval mode the BatchNorm is folded into the Linear
+weights, so inference runs GEMM + ReLU only.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class ChannelBN(nn.BatchNorm1d):
+    """BatchNorm over the last axis of a (..., C) tensor; statistics over all other axes."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        return super().forward(x.reshape(-1, shape[-1])).reshape(shape)
+
+
+class Dense(nn.Module):
+    """(..., C_in) → (..., C_out): Linear, optional BatchNorm (folded in eval), optional ReLU."""
+
+    def __init__(self, c_in: int, c_out: int, bn: bool = True, relu: bool = True, bias: bool = True):
+        super().__init__()
+        self.linear = nn.Linear(c_in, c_out, bias=bias)
+        self.bn = ChannelBN(c_out) if bn else None
+        self.relu = relu
+
+    def pre_activation(self, x: torch.Tensor) -> torch.Tensor:
+        """Linear + BN without the ReLU."""
+        if self.bn is None:
+            return self.linear(x)
+        if self.training:
+            return self.bn(self.linear(x))
+        w, b = self.folded()
+        return F.linear(x, w, b)
+
+    def folded(self):
+        """(weight, bias) of Linear∘BN with BN's running statistics (eval mode)."""
+        bn = self.bn
+        s = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+        b = self.linear.bias if self.linear.bias is not None else torch.zeros_like(bn.running_mean)
+        return self.linear.weight * s[:, None], (b - bn.running_mean) * s + bn.bias
+
+    def weight_bias(self):
+        """Effective (weight, bias) to apply before ``finish``: raw in training, BN-folded in eval."""
+        if self.bn is not None and not self.training:
+            return self.folded()
+        b = self.linear.bias if self.linear.bias is not None else torch.zeros_like(self.linear.weight[:, 0])
+        return self.linear.weight, b
+
+    def finish(self, pre: torch.Tensor, relu: bool = True) -> torch.Tensor:
+        """BN (training only; folded otherwise) then ReLU on a pre-activation built from ``weight_bias``."""
+        if self.bn is not None and self.training:
+            pre = self.bn(pre)
+        return F.relu(pre, inplace=True) if (relu and self.relu) else pre
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.pre_activation(x)
+        return F.relu(y, inplace=True) if self.relu else y
+
+
+def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (B, N, C), idx (B, M, k) int64 → (B, M, k, C): x[b, idx[b, m, j]]."""
+    b, n, c = x.shape
+    offset = (torch.arange(b, device=x.device) * n).view(b, 1, 1)
+    return x.reshape(b * n, c)[(idx + offset).reshape(-1)].reshape(*idx.shape, c)
+
+
+def pairwise_sq_dist(p: torch.Tensor) -> torch.Tensor:
+    """p (B, N, 3) → (B, N, N) squared distances (‖a‖² + ‖b‖² − 2ab, clamped at 0; exact 0 on the diagonal)."""
+    sq = (p * p).sum(-1)
+    d = sq[:, :, None] + sq[:, None, :] - 2.0 * p @ p.transpose(1, 2)
+    d = d.clamp_min_(0.0)
+    d.diagonal(dim1=1, dim2=2).zero_()
+    return d
+
+
+def knn_from_dist(d: torch.Tensor, m: int, n: int, k: int, include_self: bool = False) -> torch.Tensor:
+    """Nearest neighbours of the first ``m`` points among the first ``n`` → (B, m, k) int64.
+
+    Ranks 1…k (self excluded) or 0…k−1 (self included). Uses top-k, not a full sort.
+    """
+    sub = d[:, :m, :n]
+    kk = k if include_self else k + 1
+    idx = sub.topk(kk, dim=-1, largest=False, sorted=True).indices
+    return idx if include_self else idx[..., 1:]

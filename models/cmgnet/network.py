@@ -1,0 +1,339 @@
+"""CMG-Net (Wu et al., AAAI 2024), implemented from ../shared/design/cmgnet-spec.md.
+
+Shapes: B patches, N points per patch (nearest first, query at index 0, PCA frame), C channels,
+k neighbours. Points are row vectors; a rotation R acts as P·R.
+
+Parts (paper names): QSTN → two-scale Local Feature Extraction (LFE) fused by Attentional Feature
+Fusion (AFF) → four-stage Hierarchical Geometric Information Fusion (odd stages geometric, even
+stages semantic local features) → Position Feature Fusion (PFF) → Weighted Normal Prediction (WNP).
+"""
+from __future__ import annotations
+
+from typing import Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from models.cmgnet.config import CMGNetConfig
+from models.cmgnet.layers import ChannelBN, Dense, gather, knn_from_dist, pairwise_sq_dist
+
+
+def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """q (B, 4) = (w, x, y, z), any non-zero scale → (B, 3, 3) rotation (s = 2/|q|² normalises)."""
+    w, x, y, z = q.unbind(-1)
+    s = 2.0 / (q * q).sum(-1).clamp_min(1e-12)
+    return torch.stack([
+        1 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y),
+        s * (x * y + w * z), 1 - s * (x * x + z * z), s * (y * z - w * x),
+        s * (x * z - w * y), s * (y * z + w * x), 1 - s * (x * x + y * y),
+    ], dim=-1).view(-1, 3, 3)
+
+
+class QSTN(nn.Module):
+    """Quaternion spatial transformer: (B, N, 3) → R (B, 3, 3). Global max over all N points."""
+
+    def __init__(self, widths=(64, 128, 1024, 512, 256)):
+        super().__init__()
+        c1, c2, c3, f1, f2 = widths
+        self.point_mlp = nn.Sequential(Dense(3, c1), Dense(c1, c2), Dense(c2, c3))
+        self.fc = nn.Sequential(Dense(c3, f1), Dense(f1, f2))
+        self.out = nn.Linear(f2, 4)
+        self.register_buffer("identity_q", torch.tensor([1.0, 0.0, 0.0, 0.0]), persistent=False)
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        g = self.point_mlp(p).amax(dim=1)
+        return quaternion_to_matrix(self.out(self.fc(g)) + self.identity_q)
+
+
+class EdgeBlock(nn.Module):
+    """One LFE block: transition to T channels, edge features, dense edge MLP, max over k.
+
+    x (B, N, C_in), pos (B, N, 3), idx (B, N, k) → (B, N, T + L·G).
+    Block 0 edges: [p_j − p_i, h_j − h_i]; later blocks: [h_i, h_j, h_j − h_i].
+    """
+
+    def __init__(self, c_in: int, transition: int, growth: int, layers: int, first: bool):
+        super().__init__()
+        self.first = first
+        self.transition = Dense(c_in, transition)
+        c = (3 + transition) if first else 3 * transition
+        mlp = []
+        for i in range(layers):
+            last = i == layers - 1
+            mlp.append(Dense(c, growth, bn=not last, relu=not last))
+            c = growth + (transition if i == 0 else c)
+        self.mlp = nn.ModuleList(mlp)
+
+    factorized = True
+
+    def forward(self, x, pos, idx):
+        if self.factorized:
+            return self._forward_factorized(x, pos, idx)
+        h = self.transition(x)
+        hj = gather(h, idx)
+        hi = h.unsqueeze(2).expand_as(hj)
+        if self.first:
+            e = torch.cat([gather(pos, idx) - pos.unsqueeze(2), hj - hi], dim=-1)
+        else:
+            e = torch.cat([hi, hj, hj - hi], dim=-1)
+        u = hi
+        for i, layer in enumerate(self.mlp):
+            a = layer(e if i == 0 else u)
+            u = torch.cat([a, u], dim=-1)
+        return u.amax(dim=2)
+
+    def _forward_factorized(self, x, pos, idx):
+        """Same arithmetic without materialising edge concatenations: the first layer acts on
+        per-point projections (W[h_i, h_j, h_j − h_i] = (W₁ − W₃)h_i + (W₂ + W₃)h_j), and every
+        h_i term of the dense layers is computed once per point instead of once per edge."""
+        h = self.transition(x)
+        t = h.shape[-1]
+        first = self.mlp[0]
+        w, b = first.weight_bias()
+        if self.first:
+            g = F.linear(torch.cat([pos, h], dim=-1), w)
+            pre = gather(g, idx) - (g - b).unsqueeze(2)
+        else:
+            w1, w2, w3 = w[:, :t], w[:, t:2 * t], w[:, 2 * t:]
+            pre = gather(F.linear(h, w2 + w3), idx) + F.linear(h, w1 - w3, b).unsqueeze(2)
+        acts = [first.finish(pre)]
+        for layer in self.mlp[1:]:
+            w, b = layer.weight_bias()
+            e = acts[0] if len(acts) == 1 else torch.cat(acts[::-1], dim=-1)
+            ne = e.shape[-1]
+            pre = F.linear(e, w[:, :ne]) + F.linear(h, w[:, ne:], b).unsqueeze(2)
+            acts.append(layer.finish(pre))
+        return torch.cat([a.amax(dim=2) for a in acts[::-1]] + [h], dim=-1)
+
+
+class LFEBranch(nn.Module):
+    """Local feature extraction at one scale: ``blocks`` EdgeBlocks on a static kNN graph."""
+
+    def __init__(self, cfg: CMGNetConfig):
+        super().__init__()
+        t, g, n = cfg.lfe_transition, cfg.lfe_growth, cfg.lfe_layers
+        self.blocks = nn.ModuleList([EdgeBlock(3 if b == 0 else cfg.lfe_out, t, g, n, first=b == 0)
+                                     for b in range(cfg.lfe_blocks)])
+
+    def forward(self, pos, idx):
+        """pos (B, N, 3), idx (B, N, k) → (B, N, C_lfe)."""
+        x = pos
+        for blk in self.blocks:
+            x = blk(x, pos, idx)
+        return x
+
+
+class AFF(nn.Module):
+    """Attentional feature fusion: one sigmoid weight per channel from the mean of both scales."""
+
+    def __init__(self, c: int, reduction: int = 4):
+        super().__init__()
+        self.squeeze = nn.Linear(c, c // reduction, bias=False)
+        self.excite = nn.Linear(c // reduction, c, bias=False)
+
+    def forward(self, y1, y2):
+        """y1, y2 (B, N, C) → (B, N, C) = a·y1 + (1 − a)·y2."""
+        a = torch.sigmoid(self.excite(F.relu(self.squeeze((y1 + y2).mean(dim=1))))).unsqueeze(1)
+        return a * y1 + (1 - a) * y2
+
+
+class HierarchicalStage(nn.Module):
+    """One stage of hierarchical geometric information fusion (the code's HierarchicalLayer).
+
+    F (B, N_h, C) and QSTN-frame positions (B, N, 3) → F' (B, M_h, C) and the global G_h (B, C_g).
+    Odd stages use geometric local features [p_i, d̂_ij, φ(d̂_ij)]; even stages semantic ones
+    [p_i, d̂_ij, Δ̂f_ij]; both normalised per centre by their largest neighbour length (+eps).
+    """
+
+    def __init__(self, c: int, c_global_in: int, c_global: int, geometric: bool, has_previous: bool, eps: float):
+        super().__init__()
+        self.geometric, self.has_previous, self.eps = geometric, has_previous, eps
+        self.global_conv = Dense(c, c_global_in)
+        self.global_fc = Dense(c_global_in, c_global)
+        if geometric:
+            self.phi_in = Dense(3, 64)
+            self.phi_res = Dense(64, 64)
+            c_edge = 3 + 3 + 64
+        else:
+            c_edge = 3 + 3 + c
+        self.local = Dense(c_edge, c)
+        self.fuse = Dense(c_global * (2 if has_previous else 1) + c, c)
+
+    factorized = True
+
+    def forward(self, f, pos, idx, m: int, g_prev=None):
+        """f (B, N_h, C), pos (B, N, 3), idx (B, m, k) into the first N_h points."""
+        g = self.global_fc(self.global_conv(f).amax(dim=1))  # (B, C_g)
+        local = (self._local_factorized if self.factorized else self._local_direct)(f, pos, idx, m)
+        parts = [g.unsqueeze(1).expand(-1, m, -1)]
+        if self.has_previous:
+            parts.append(g_prev.unsqueeze(1).expand(-1, m, -1))
+        z = torch.cat(parts + [local], dim=-1)
+        return self.fuse(z) + f[:, :m], g
+
+    def _local_direct(self, f, pos, idx, m):
+        pi = pos[:, :m]
+        d = gather(pos, idx) - pi.unsqueeze(2)
+        d = d / (d.norm(dim=-1, keepdim=True).amax(dim=2, keepdim=True) + self.eps)
+        tiled = pi.unsqueeze(2).expand_as(d)
+        if self.geometric:
+            t = self.phi_in(d)
+            edge = torch.cat([tiled, d, self.phi_res(t) + t], dim=-1)
+        else:
+            delta = gather(f, idx) - f[:, :m].unsqueeze(2)
+            delta = delta / (delta.norm(dim=-1, keepdim=True).amax(dim=2, keepdim=True) + self.eps)
+            edge = torch.cat([tiled, d, delta], dim=-1)
+        return self.local(edge).amax(dim=2) + f[:, :m]
+
+    def _local_factorized(self, f, pos, idx, m):
+        """Same arithmetic as ``_local_direct``: the p_i term is computed once per centre, and for
+        semantic stages W·(f_j − f_i)/r_i = (Q_j − Q_i)/r_i with Q = W·f computed once per point;
+        the per-centre normaliser r_i comes from a Gram matrix instead of gathered differences."""
+        w, b = self.local.weight_bias()
+        pi = pos[:, :m]
+        d = gather(pos, idx) - pi.unsqueeze(2)
+        d = d / (d.norm(dim=-1, keepdim=True).amax(dim=2, keepdim=True) + self.eps)
+        if self.geometric:
+            t = self.phi_in(d)
+            pre = F.linear(torch.cat([d, self.phi_res(t) + t], dim=-1), w[:, 3:])
+        else:
+            q = F.linear(f, w[:, 6:])
+            sq = (f * f).sum(-1)
+            gram = torch.gather(f[:, :m] @ f.transpose(1, 2), 2, idx)
+            dist2 = sq[:, :m, None] + torch.gather(sq.unsqueeze(1).expand(-1, m, -1), 2, idx) - 2 * gram
+            r = dist2.clamp_min(0).amax(dim=2).sqrt() + self.eps  # (B, m)
+            pre = F.linear(d, w[:, 3:6]) + (gather(q, idx) - q[:, :m].unsqueeze(2)) / r[..., None, None]
+        pre = pre + F.linear(pi, w[:, :3], b).unsqueeze(2)
+        if self.local.bn is not None and self.training:
+            pre = self.local.bn(pre)
+        return F.relu(pre.amax(dim=2)) + f[:, :m]
+
+
+class Encoder(nn.Module):
+    """QSTN + LFE/AFF + hierarchy + head: patch (B, N, 3) → code (B, M3, C_code), R, P', kNN lists."""
+
+    def __init__(self, cfg: CMGNetConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.qstn = QSTN(cfg.qstn)
+        self.lfe_small = LFEBranch(cfg)
+        self.lfe_large = LFEBranch(cfg)
+        self.aff = AFF(cfg.lfe_out, cfg.aff_reduction)
+        self.phi3 = nn.Sequential(Dense(cfg.lfe_out, cfg.phi3[0]), Dense(cfg.phi3[0], cfg.phi3[1]))
+        c, (cgi, cg) = cfg.phi3[1], cfg.hier_global
+        self.stages = nn.ModuleList([HierarchicalStage(c, cgi, cg, geometric=h % 2 == 0, has_previous=h > 0,
+                                                       eps=cfg.eps) for h in range(4)])
+        self.head_res = Dense(c, c)
+        self.head_code = Dense(c, cfg.code)
+
+    def forward(self, p):
+        cfg = self.cfg
+        counts = cfg.point_counts
+        d = pairwise_sq_dist(p)  # rotation-invariant: reused after the QSTN
+        k_all = max(cfg.knn_small, cfg.knn_large, cfg.decoder_k - 1)
+        full = knn_from_dist(d, counts[0], counts[0], k_all + 1, include_self=True)  # ranks 0…k_all, one top-k
+        idx_s, idx_l = full[..., 1:cfg.knn_small + 1], full[..., 1:cfg.knn_large + 1]
+        r = self.qstn(p)
+        pr = p @ r
+        f = self.phi3(self.aff(self.lfe_small(pr, idx_s), self.lfe_large(pr, idx_l)))
+        g = None
+        for h, stage in enumerate(self.stages):
+            idx = knn_from_dist(d, counts[h + 1], counts[h], cfg.hier_k[h])
+            f, g = stage(f, pr, idx, counts[h + 1], g)
+        f = self.head_res(f) + f
+        return self.head_code(f), r, pr, full[:, :counts[3], :cfg.decoder_k]
+
+
+class PFF(nn.Module):
+    """Position feature fusion: per innermost point, a conditioned pre-activation ResNet over its
+    k nearest patch points (self included), max-pooled → (B, M3, H)."""
+
+    def __init__(self, cfg: CMGNetConfig):
+        super().__init__()
+        h, c_in = cfg.decoder_hidden, 3 + cfg.pos_dim + cfg.code
+        self.pos = nn.Sequential(nn.Linear(3, cfg.pos_dim), nn.ReLU(), nn.Linear(cfg.pos_dim, cfg.pos_dim))
+        self.inp = nn.Linear(c_in, h)
+        self.blocks = nn.ModuleList([nn.ModuleDict({"bn1": ChannelBN(h), "fc1": nn.Linear(h, h), "bn2": ChannelBN(h),
+                                                    "fc2": nn.Linear(h, h), "cond": nn.Linear(c_in, h)})
+                                     for _ in range(cfg.decoder_blocks)])
+        self.out_bn = ChannelBN(h)
+        self.out = nn.Linear(h, h)
+
+    factorized = True
+
+    def forward(self, code, pr, idx):
+        """code (B, M, C_code), pr (B, N, 3), idx (B, M, k) → (B, M, H)."""
+        delta = gather(pr, idx) - pr[:, : idx.shape[1]].unsqueeze(2)
+        pf = torch.cat([delta, self.pos(delta)], dim=-1)
+        if self.factorized:  # input and conditioning layers: code terms once per point, not per edge
+            lins = [self.inp] + [b["cond"] for b in self.blocks]
+            npf = pf.shape[-1]
+            w_pf = torch.cat([lin.weight[:, :npf] for lin in lins])
+            w_code = torch.cat([lin.weight[:, npf:] for lin in lins])
+            bias = torch.cat([lin.bias for lin in lins])
+            allx = (F.linear(pf, w_pf) + F.linear(code, w_code, bias).unsqueeze(2)).split(self.inp.out_features, -1)
+            net, conds = allx[0], allx[1:]
+        else:
+            xi = torch.cat([pf, code.unsqueeze(2).expand(-1, -1, idx.shape[2], -1)], dim=-1)
+            net, conds = self.inp(xi), [b["cond"](xi) for b in self.blocks]
+        for b, c in zip(self.blocks, conds):
+            y = b["fc1"](F.relu(b["bn1"](net)))
+            net = net + b["fc2"](F.relu(b["bn2"](y))) + c
+        return self.out(F.relu(self.out_bn(net))).amax(dim=2)
+
+
+class WNP(nn.Module):
+    """Weighted normal prediction: per-point weights w = 0.01 + sigmoid(·), weighted features,
+    max over points, Linear → unit normal (B, 3) and weights (B, M)."""
+
+    def __init__(self, h: int):
+        super().__init__()
+        self.conv1 = Dense(h, h)
+        self.weight = nn.Linear(h, 1)
+        self.conv2 = Dense(h, h)
+        self.normal = nn.Linear(h, 3)
+
+    def forward(self, f):
+        hf = self.conv1(f)
+        w = 0.01 + torch.sigmoid(self.weight(hf))  # (B, M, 1)
+        n = self.normal(self.conv2(hf * w).amax(dim=1))
+        return F.normalize(n, dim=-1, eps=1e-12), w.squeeze(-1)
+
+
+class CMGNet(nn.Module):
+    """The whole network. forward(patch (B, N, 3) in the PCA frame) →
+    (normal n' (B, 3) in the QSTN frame, weights (B, M3), R (B, 3, 3)).
+
+    The normal in the PCA frame is n'·Rᵀ (``predict_pca_frame``)."""
+
+    def __init__(self, cfg: CMGNetConfig = CMGNetConfig()):
+        super().__init__()
+        self.cfg = cfg.validate()
+        self.encoder = Encoder(cfg)
+        self.pff = PFF(cfg)
+        self.wnp = WNP(cfg.decoder_hidden)
+
+    def forward(self, p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if p.dim() != 3 or p.shape[1:] != (self.cfg.patch_size, 3):
+            raise ValueError(f"expected patches (B, {self.cfg.patch_size}, 3), got {tuple(p.shape)}")
+        code, r, pr, idx = self.encoder(p)  # idx: decoder neighbourhoods (self + k − 1 nearest)
+        n, w = self.wnp(self.pff(code, pr, idx))
+        return n, w, r
+
+    def set_factorized(self, on: bool = True) -> "CMGNet":
+        """Factorised edge layers (default, fast) or the literal concatenate-then-GEMM form (the
+        spec's FLOP count). Both compute the same function."""
+        for mod in self.modules():
+            if hasattr(type(mod), "factorized"):
+                mod.factorized = on
+        return self
+
+    def predict_pca_frame(self, p: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) → (B, 3) unit normals in the input (PCA) frame: n'·Rᵀ."""
+        n, _, r = self(p)
+        return (n.unsqueeze(1) @ r.transpose(1, 2)).squeeze(1)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -1,0 +1,56 @@
+"""Patch extraction for CMG-Net: nearest-first, centred on the query, scaled to the unit ball,
+rotated into the PCA frame (spec §1). Batched: one KD-tree query for a whole chunk of queries."""
+from __future__ import annotations
+
+from typing import Tuple
+
+import numpy as np
+import torch
+
+
+class PatchIndex:
+    """A KD-tree (Open3D NearestNeighborSearch) over one cloud's (N, 3) points."""
+
+    def __init__(self, points: np.ndarray):
+        import open3d as o3d
+
+        self.points = np.ascontiguousarray(points, dtype=np.float32)
+        self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.points))
+        self._nns.knn_index()
+
+    def neighbors(self, query: np.ndarray, k: int) -> np.ndarray:
+        """(Q,) query indices → (Q, k) int64 nearest-first neighbour indices (query first)."""
+        import open3d as o3d
+
+        k = min(int(k), len(self.points))
+        idx, _ = self._nns.knn_search(o3d.core.Tensor(self.points[query]), k)
+        idx = idx.numpy().astype(np.int64)
+        # a duplicate point may come before the query itself: put the query at rank 0
+        idx[:, 0] = np.where(idx[:, 0] == query, idx[:, 0], query)
+        return idx
+
+
+def normalize_patches(raw: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """(B, N, 3) raw neighbourhoods (query first) → (PCA-frame patches (B, N, 3), U (B, 3, 3)).
+
+    Centre on the query, divide by the largest distance (farthest point has norm 1), then P·U with
+    U's columns the principal directions by decreasing variance (z ≈ the PCA normal).
+    """
+    p = raw - raw[:, :1]
+    r = p.norm(dim=-1).amax(dim=1).clamp_min(1e-12)
+    p = p / r[:, None, None]
+    c = p - p.mean(dim=1, keepdim=True)
+    cov = c.transpose(1, 2) @ c
+    _, u = torch.linalg.eigh(cov.double())
+    u = u.flip(-1).to(p.dtype)
+    return p @ u, u
+
+
+def make_patches(index: PatchIndex, query: np.ndarray, patch_size: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """PCA-frame patches (Q, N, 3) float32 and U (Q, 3, 3) for (Q,) query indices."""
+    nb = index.neighbors(query, patch_size)
+    raw = torch.from_numpy(index.points[nb])
+    if raw.shape[1] < patch_size:  # tiny cloud: repeat the farthest points
+        pad = raw[:, -1:].expand(-1, patch_size - raw.shape[1], -1)
+        raw = torch.cat([raw, pad], dim=1)
+    return normalize_patches(raw)

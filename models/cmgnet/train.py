@@ -1,0 +1,198 @@
+"""CMG-Net training: the spec's loss, Adam and warm-up + cosine schedule, validation CND each epoch,
+CSV log, checkpoints every few minutes, exact resume, export to a weights entry."""
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import torch
+
+from models.cmgnet.config import get_preset
+from models.cmgnet.data import PatchSampler, TrainingCloud
+from models.cmgnet.inference import resolve_device
+from models.cmgnet.loss import cmgnet_loss
+from models.cmgnet.network import CMGNet
+
+log = logging.getLogger(__name__)
+
+
+def lr_factor(epoch: int, epochs: int) -> float:
+    """The official schedule scaled to ``epochs`` (900 in the paper): linear warm-up over the
+    first 1/9 (1 % → 100 %), cosine over the next 7/9, floor 0.2 % (spec §8). ``epoch`` from 0."""
+    warm = max(1, round(epochs * 100 / 900))
+    cos_len = max(1, round(epochs * 700 / 900))
+    if epoch < warm:
+        return 0.01 + 0.99 * epoch / warm
+    f = 0.5 * (1 + math.cos(math.pi * (epoch - warm) / cos_len)) if epoch - warm <= cos_len else 0.0
+    return max(f, 0.002)
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "fast"
+    epochs: int = 20
+    iters_per_epoch: int = 200
+    batch_size: int = 64
+    lr: float = 5e-4
+    target: str = "cnd"
+    seed: int = 2022
+    device: str = "auto"
+    checkpoint_minutes: float = 5.0
+    val_queries: int = 400
+    threads: int = 0
+    data: List[str] = field(default_factory=list)
+    val_data: List[str] = field(default_factory=list)
+
+
+class Trainer:
+    """Owns the model, optimiser, sampler and run folder; ``fit()`` runs or resumes to the end."""
+
+    def __init__(self, cfg: TrainConfig, train: List[TrainingCloud], val: List[TrainingCloud], run_dir: Path):
+        self.cfg, self.train_clouds, self.val_clouds, self.run_dir = cfg, train, val, Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.device = resolve_device(cfg.device)
+        self.model = CMGNet(get_preset(cfg.preset)).to(self.device)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.sampler = PatchSampler(train, cfg.batch_size, cfg.iters_per_epoch, cfg.seed)
+        self.epoch, self.step_in_epoch, self.samples_seen = 0, 0, 0
+        self.best_val, self.history = float("inf"), []
+        self._val_sets = self._make_val_sets()
+        self.ckpt = self.run_dir / "checkpoint.pt"
+
+    # --- state ---
+    def state_dict(self) -> dict:
+        return {"model": self.model.state_dict(), "opt": self.opt.state_dict(), "epoch": self.epoch,
+                "step_in_epoch": self.step_in_epoch, "samples_seen": self.samples_seen,
+                "best_val": self.best_val, "history": json.dumps(self.history),
+                "train_config": json.dumps(asdict(self.cfg)), "torch_rng": torch.get_rng_state()}
+
+    def save(self):
+        from pipeline.io import atomic_path
+
+        with atomic_path(self.ckpt) as tmp:
+            torch.save(self.state_dict(), tmp)
+        log.info("checkpoint: epoch %d step %d", self.epoch, self.step_in_epoch)
+
+    def resume(self) -> bool:
+        if not self.ckpt.exists():
+            return False
+        s = torch.load(self.ckpt, map_location=self.device, weights_only=True)
+        self.model.load_state_dict(s["model"])
+        self.opt.load_state_dict(s["opt"])
+        self.epoch, self.step_in_epoch = int(s["epoch"]), int(s["step_in_epoch"])
+        self.samples_seen, self.best_val = int(s["samples_seen"]), float(s["best_val"])
+        self.history = json.loads(s["history"])
+        torch.set_rng_state(s["torch_rng"])
+        log.info("resumed at epoch %d step %d", self.epoch, self.step_in_epoch)
+        return True
+
+    # --- validation ---
+    def _make_val_sets(self):
+        out = []
+        for i, c in enumerate(self.val_clouds):
+            rng = np.random.default_rng([self.cfg.seed, 7, i])
+            q = rng.choice(len(c.points), size=min(self.cfg.val_queries, len(c.points)), replace=False)
+            out.append((c, q))
+        return out
+
+    def validate(self) -> dict:
+        """RMS unoriented angle to the CND targets (degrees), per noise level and overall."""
+        from models.cmgnet.inference import predict_cloud
+        from stages.score import rms, unoriented_angles_deg
+
+        if not self._val_sets:
+            return {}
+        per = {}
+        for c, q in self._val_sets:
+            n = predict_cloud(self.model, c.points, q, batch_size=128, progress=False, index=c.index)
+            per.setdefault(c.noise, []).append(rms(unoriented_angles_deg(n, c.cnd[q])))
+        self.model.train()
+        res = {f"val_cnd@{k:g}": float(np.mean(v)) for k, v in sorted(per.items())}
+        res["val_cnd"] = float(np.mean(list(res.values())))
+        return res
+
+    # --- loop ---
+    def fit(self, progress: bool = True) -> dict:
+        from tqdm.auto import tqdm
+
+        cfg = self.cfg
+        csv_path = self.run_dir / "log.csv"
+        fields = ["epoch", "step", "lr", "loss", "normal", "weight", "ortho", "zdir", "samples_per_s"]
+        new_csv = not csv_path.exists()
+        fh = open(csv_path, "a", newline="")
+        writer = csv.DictWriter(fh, fieldnames=fields + ["val_cnd"], extrasaction="ignore")
+        if new_csv:
+            writer.writeheader()
+        last_ckpt = time.time()
+        total_steps = cfg.epochs * cfg.iters_per_epoch
+        bar = tqdm(total=total_steps, initial=self.epoch * cfg.iters_per_epoch + self.step_in_epoch,
+                   disable=not progress, unit="it", desc="train")
+        self.model.train()
+        while self.epoch < cfg.epochs:
+            for g in self.opt.param_groups:
+                g["lr"] = cfg.lr * lr_factor(self.epoch, cfg.epochs)
+            draw = self.sampler.epoch_draw(self.epoch)
+            n_steps = len(draw) // cfg.batch_size
+            while self.step_in_epoch < n_steps:
+                t0 = time.perf_counter()
+                sl = draw[self.step_in_epoch * cfg.batch_size:(self.step_in_epoch + 1) * cfg.batch_size]
+                p, t, _ = self.sampler.patches(sl, self.model.cfg.patch_size, cfg.target)
+                p, t = p.to(self.device), t.to(self.device)
+                n, w, r = self.model(p)
+                terms = cmgnet_loss(n, w, r, t, p)
+                self.opt.zero_grad(set_to_none=True)
+                terms["total"].backward()
+                self.opt.step()
+                self.step_in_epoch += 1
+                self.samples_seen += len(sl)
+                sps = len(sl) / (time.perf_counter() - t0)
+                row = {"epoch": self.epoch, "step": self.step_in_epoch, "lr": self.opt.param_groups[0]["lr"],
+                       "loss": float(terms["total"]), "samples_per_s": sps,
+                       **{k: float(v) for k, v in terms.items() if k != "total"}}
+                if self.step_in_epoch % 10 == 0:
+                    writer.writerow(row)
+                    fh.flush()
+                bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{sps:.1f}")
+                bar.update(1)
+                if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
+                    self.save()
+                    last_ckpt = time.time()
+            val = self.validate()
+            self.history.append({"epoch": self.epoch, "samples_seen": self.samples_seen, **val})
+            writer.writerow({"epoch": self.epoch, "step": self.step_in_epoch, "val_cnd": val.get("val_cnd")})
+            fh.flush()
+            log.info("epoch %d: %s", self.epoch, val)
+            if val and val["val_cnd"] < self.best_val:
+                self.best_val = val["val_cnd"]
+                torch.save(self.model.state_dict(), self.run_dir / "best.pt")
+            self.epoch += 1
+            self.step_in_epoch = 0
+            self.save()
+            last_ckpt = time.time()
+        bar.close()
+        fh.close()
+        return self.history[-1] if self.history else {}
+
+    def export(self, path: Path, meta: Optional[dict] = None, use_best: bool = True, half: bool = False) -> dict:
+        """Write a weights entry (best validation state by default) with its training record."""
+        from models.cmgnet.weights import save_weights
+
+        best = self.run_dir / "best.pt"
+        if use_best and best.exists():
+            self.model.load_state_dict(torch.load(best, map_location=self.device, weights_only=True))
+        info = {"training": {"recipe": asdict(self.cfg), "samples_seen": self.samples_seen,
+                             "epochs_done": self.epoch, "train_clouds": [c.name for c in self.train_clouds],
+                             "val_clouds": [c.name for c in self.val_clouds], "history": self.history,
+                             "selected": "best validation CND" if use_best and best.exists() else "last"},
+                **(meta or {})}
+        return save_weights(path, self.model.cpu(), self.cfg.preset, info, half=half)

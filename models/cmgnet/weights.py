@@ -1,0 +1,78 @@
+"""Weights entries: a ``state_dict`` file plus JSON metadata (torchvision-style).
+
+``NAME.pt`` holds the state_dict (loaded with ``weights_only=True``); ``NAME.json`` holds the
+preset, the full config, patch size, training data and recipe, metrics, num_params and the
+sha256 of the ``.pt`` file. A mismatch between metadata and the built model is a clear error.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Optional, Tuple
+
+import torch
+
+from models.cmgnet.config import CMGNetConfig
+from models.cmgnet.network import CMGNet, count_parameters
+from pipeline.errors import InputError
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def shipped_weights(preset: str) -> Optional[Path]:
+    """Path of the weights shipped in the package for ``preset``, or None."""
+    p = WEIGHTS_DIR / f"cmgnet_{preset}.pt"
+    return p if p.exists() else None
+
+
+def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
+    """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns the metadata."""
+    from pipeline.io import atomic_path, write_text
+
+    path = Path(path).with_suffix(".pt")
+    sd = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().clone()
+          for k, v in model.state_dict().items()}
+    with atomic_path(path) as tmp:
+        torch.save(sd, tmp)
+    info = {"preset": preset, "config": model.cfg.to_dict(), "patch_size": model.cfg.patch_size,
+            "num_params": count_parameters(model), "storage": "float16" if half else "float32",
+            **(meta or {}), "sha256": sha256(path)}
+    write_text(path.with_suffix(".json"), json.dumps(info, indent=2))
+    return info
+
+
+def load_weights(path, device: str = "cpu") -> Tuple[CMGNet, dict]:
+    """Build the model described by ``path``'s metadata and load its state_dict (eval mode, float32)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: weights file not found")
+    meta_path = path.with_suffix(".json")
+    if not meta_path.exists():
+        raise InputError(f"{path}: missing metadata file {meta_path.name}")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"{meta_path}: invalid JSON ({e.msg})") from None
+    if meta.get("sha256") and meta["sha256"] != sha256(path):
+        raise InputError(f"{path}: sha256 does not match its metadata (corrupt or replaced file)")
+    cfg = CMGNetConfig.from_dict(meta.get("config", {}))
+    model = CMGNet(cfg)
+    if meta.get("num_params") not in (None, count_parameters(model)):
+        raise InputError(f"{path}: metadata says {meta['num_params']} parameters, the config builds "
+                         f"{count_parameters(model)}")
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
+    except (RuntimeError, KeyError, EOFError, ValueError) as e:
+        raise InputError(f"{path}: state_dict does not match the {meta.get('preset', '?')} model "
+                         f"({str(e).splitlines()[0]})") from None
+    return model.to(device).eval(), meta
