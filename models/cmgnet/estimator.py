@@ -34,10 +34,19 @@ def choose_seeds(points: np.ndarray, fraction: float, strategy: str, rng: np.ran
 
 
 def spread_from_seeds(points: np.ndarray, seeds: np.ndarray, seed_normals: np.ndarray,
-                      query: np.ndarray) -> np.ndarray:
-    """Normals at (Q,) ``query`` from the nearest seed ((S,) indices with (S, 3) normals)."""
-    near = knn(points[seeds], points[query], 1)[:, 0]
-    return seed_normals[near]
+                      query: np.ndarray, k: int = 3) -> np.ndarray:
+    """Normals at (Q,) ``query`` interpolated from the k nearest seeds ((S,) indices, (S, 3) normals):
+    inverse-square-distance weights, signs aligned to the nearest seed; a query that is a seed
+    keeps its own normal."""
+    k = min(k, len(seeds))
+    sp, qp = points[seeds], points[query]
+    near = knn(sp, qp, k)
+    d2 = ((sp[near] - qp[:, None]).astype(np.float64) ** 2).sum(-1)
+    w = 1.0 / np.maximum(d2, 1e-12 * max(float(d2.mean()), 1e-300))
+    w /= w.max(axis=1, keepdims=True)  # ∝ 1/d², largest weight 1 (a seed itself dominates)
+    nb = seed_normals[near]
+    nb = nb * np.sign(np.einsum("qkd,qd->qk", nb, nb[:, 0]) + 1e-12)[..., None]
+    return normalize(np.einsum("qk,qkd->qd", w, nb.astype(np.float64))).astype(np.float32)
 
 
 @ESTIMATORS.register("cmgnet")
@@ -91,4 +100,4 @@ class CMGNetEstimator:
             return predict_cloud(model, pts, q, self.batch_size, precision=self.precision, progress=progress)
         seeds = choose_seeds(pts, self.seeds, self.seed_strategy, np.random.default_rng(self.seed))
         sn = predict_cloud(model, pts, seeds, self.batch_size, precision=self.precision, progress=progress)
-        return normalize(spread_from_seeds(pts, seeds, sn, q)).astype(np.float32)
+        return spread_from_seeds(pts, seeds, sn, q).astype(np.float32)

@@ -34,7 +34,10 @@ def normalize_patches(raw: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     """(B, N, 3) raw neighbourhoods (query first) → (PCA-frame patches (B, N, 3), U (B, 3, 3)).
 
     Centre on the query, divide by the largest distance (farthest point has norm 1), then P·U with
-    U's columns the principal directions by decreasing variance (z ≈ the PCA normal).
+    U's columns the principal directions by decreasing variance (z ≈ the PCA normal). Each column's
+    sign is fixed so the patch's third moment along it is positive, making the frame (and hence
+    the prediction) follow any rotation of the input; U may then be a reflection, which is harmless
+    because every loss and metric is unoriented and the inverse is always Uᵀ.
     """
     p = raw - raw[:, :1]
     r = p.norm(dim=-1).amax(dim=1).clamp_min(1e-12)
@@ -43,6 +46,8 @@ def normalize_patches(raw: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     cov = c.transpose(1, 2) @ c
     _, u = torch.linalg.eigh(cov.double())
     u = u.flip(-1).to(p.dtype)
+    skew = ((c @ u) ** 3).sum(dim=1)  # (B, 3)
+    u = u * torch.where(skew < 0, -1.0, 1.0).unsqueeze(1)
     return p @ u, u
 
 

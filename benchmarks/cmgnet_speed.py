@@ -1,0 +1,134 @@
+"""CMG-Net inference speed and arithmetic efficiency (prints figures; ``--json`` one object).
+
+For both presets, fp32 and bf16, batch sizes 1/64/256: patches per second, nominal GFLOP per patch
+(FlopCounterMode on the literal concatenate-then-GEMM form, i.e. the spec's count), achieved GFLOPS
+(nominal GFLOP × patches/s), and efficiency = achieved ÷ fp32 GFLOPS of a 4096×4096 matmul measured
+in the same run. The network runs its factorised form, which computes the same function with fewer
+operations, so efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all
+points, and ``--seeds 0.1``), the CND cost of each seed fraction, and bf16's mean angle change.
+
+    python benchmarks/cmgnet_speed.py [--json] [--quick] [--weights-fast PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+
+def matmul_gflops(n=4096, reps=3) -> float:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
+
+
+def nominal_gflop(model) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model.set_factorized(False)
+    with torch.inference_mode(), FlopCounterMode(display=False) as fc:
+        model(torch.randn(1, model.cfg.patch_size, 3))
+    model.set_factorized(True)
+    return fc.get_total_flops() / 1e9
+
+
+def patches_per_s(model, batch, precision, min_patches) -> float:
+    from models.cmgnet.inference import _autocast
+
+    x = torch.randn(batch, model.cfg.patch_size, 3)
+    x = x / x.norm(dim=-1).amax(1)[:, None, None]
+    with torch.inference_mode(), _autocast(torch.device("cpu"), precision):
+        model(x)
+        n, t = 0, time.perf_counter()
+        while n < min_patches:
+            model(x)
+            n += batch
+    return n / (time.perf_counter() - t)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="fewer patches per timing, 20k-point cloud")
+    ap.add_argument("--weights-fast", default=None)
+    a = ap.parse_args()
+
+    from models.cmgnet.config import get_preset
+    from models.cmgnet.estimator import choose_seeds, spread_from_seeds
+    from models.cmgnet.inference import predict_cloud
+    from models.cmgnet.network import CMGNet
+    from models.cmgnet.weights import load_weights, shipped_weights
+    from pipeline.data import State
+    from stages.corrupt import Corrupt
+    from stages.load import LoadShape
+    from stages.reference import reference_normals
+    from stages.score import rms, unoriented_angles_deg
+
+    torch.manual_seed(0)
+    res = {"matmul_gflops": matmul_gflops(), "torch_threads": torch.get_num_threads(), "table": []}
+    for preset in ("paper", "fast"):
+        model = CMGNet(get_preset(preset)).eval()
+        g = nominal_gflop(model)
+        for precision in ("fp32", "bf16"):
+            for batch in (1, 64, 256):
+                if a.quick and batch == 256 and preset == "paper":
+                    continue
+                need = batch if preset == "paper" else 2 * batch
+                pps = patches_per_s(model, batch, precision, need)
+                res["table"].append({"preset": preset, "precision": precision, "batch": batch,
+                                     "patches_per_s": pps, "gflop_per_patch": g, "achieved_gflops": g * pps,
+                                     "efficiency": g * pps / res["matmul_gflops"]})
+    best = lambda p, prec: max((r for r in res["table"] if r["preset"] == p and r["precision"] == prec),  # noqa
+                               key=lambda r: r["patches_per_s"])
+    res.update({"paper_fp32_patches_per_s": best("paper", "fp32")["patches_per_s"],
+                "paper_fp32_efficiency": best("paper", "fp32")["efficiency"],
+                "paper_bf16_patches_per_s": best("paper", "bf16")["patches_per_s"],
+                "fast_fp32_patches_per_s": best("fast", "fp32")["patches_per_s"]})
+
+    wpath = a.weights_fast or shipped_weights("fast")
+    model = load_weights(wpath)[0] if wpath else CMGNet(get_preset("fast")).eval()
+    res["fast_weights"] = str(wpath) if wpath else "random init (no shipped weights)"
+    n_pts = 20_000 if a.quick else 100_000
+    s = Corrupt(noise=0.006).apply(LoadShape("fandisk", n_pts).apply(State(seed=0)))
+    pts, ref = s.cloud.points, reference_normals(s)
+    t = time.perf_counter()
+    full = predict_cloud(model, pts, progress=False)
+    res["fast_100k_seconds" if n_pts == 100_000 else "fast_20k_seconds"] = time.perf_counter() - t
+    res["fast_all_points_cnd_deg"] = rms(unoriented_angles_deg(full, ref))
+    res["seed_fractions"] = {}
+    for frac in (0.05, 0.1, 0.25, 0.5):
+        t = time.perf_counter()
+        seeds = choose_seeds(pts, frac, "adaptive", np.random.default_rng(0))
+        n = spread_from_seeds(pts, seeds, predict_cloud(model, pts, seeds, progress=False), np.arange(len(pts)))
+        dt = time.perf_counter() - t
+        res["seed_fractions"][str(frac)] = {"seconds": dt, "cnd_deg": rms(unoriented_angles_deg(n, ref)),
+                                            "cnd_cost_deg": rms(unoriented_angles_deg(n, ref)) - res["fast_all_points_cnd_deg"]}
+        if frac == 0.1:
+            res["fast_100k_seeds_seconds" if n_pts == 100_000 else "fast_20k_seeds_seconds"] = dt
+    q = np.random.default_rng(1).choice(len(pts), 2000, replace=False)
+    n32 = predict_cloud(model, pts, q, progress=False)
+    n16 = predict_cloud(model, pts, q, precision="bf16", progress=False)
+    res["bf16_mean_angle_delta_deg"] = float(unoriented_angles_deg(n16, n32).mean())
+    if a.json:
+        print(json.dumps(res))
+        return
+    print(f"matmul 4096² fp32: {res['matmul_gflops']:.1f} GFLOPS on {res['torch_threads']} threads")
+    print(f"{'preset':<7}{'prec':<6}{'batch':>6}{'patch/s':>10}{'GFLOP/p':>9}{'GFLOPS':>9}{'effic.':>8}")
+    for r in res["table"]:
+        print(f"{r['preset']:<7}{r['precision']:<6}{r['batch']:>6}{r['patches_per_s']:>10.2f}"
+              f"{r['gflop_per_patch']:>9.3f}{r['achieved_gflops']:>9.1f}{r['efficiency']:>8.3f}")
+    for k, v in res.items():
+        if k not in ("table", "seed_fractions") and not isinstance(v, dict):
+            print(f"{k}: {v if isinstance(v, str) else round(v, 4)}")
+    for f, v in res["seed_fractions"].items():
+        print(f"seeds {f}: {v['seconds']:.1f} s, CND {v['cnd_deg']:.2f} deg (cost {v['cnd_cost_deg']:+.2f})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,214 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from models.cmgnet.config import PAPER, CMGNetConfig, get_preset
+from models.cmgnet.inference import predict_cloud
+from models.cmgnet.loss import cmgnet_loss, sine_loss, true_weights
+from models.cmgnet.network import CMGNet, count_parameters, quaternion_to_matrix
+from models.cmgnet.patches import PatchIndex, make_patches, normalize_patches
+from models.cmgnet.weights import load_weights, save_weights
+from pipeline.errors import ConfigError, InputError
+from stages.score import unoriented_angles_deg
+from tests.conftest import sphere_points
+
+TINY = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
+                    qstn=(8, 16, 32, 16, 8), lfe_transition=6, lfe_growth=3, phi3=(16, 24), hier_global=(32, 8),
+                    code=8, pos_dim=8, decoder_hidden=12)
+
+
+def tiny(seed=0):
+    torch.manual_seed(seed)
+    return CMGNet(TINY).eval()
+
+
+def unit_patches(b, n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(b, n, 3, generator=g)
+    x[:, 0] = 0
+    return x / x.norm(dim=-1).amax(1)[:, None, None]
+
+
+def test_paper_parameter_count_matches_authors():
+    assert count_parameters(CMGNet(PAPER)) == 2_695_880
+
+
+def test_paper_flops_within_5_percent_of_spec():
+    from torch.utils.flop_counter import FlopCounterMode
+
+    m = CMGNet(PAPER).eval().set_factorized(False)
+    with torch.inference_mode(), FlopCounterMode(display=False) as fc:
+        m(unit_patches(1, 700))
+    assert abs(fc.get_total_flops() / 5.43e9 - 1) < 0.05
+
+
+def test_fast_preset_has_at_most_a_twentieth_of_the_flops():
+    from torch.utils.flop_counter import FlopCounterMode
+
+    flops = {}
+    for name in ("paper", "fast"):
+        cfg = get_preset(name)
+        m = CMGNet(cfg).eval().set_factorized(False)
+        with torch.inference_mode(), FlopCounterMode(display=False) as fc:
+            m(unit_patches(1, cfg.patch_size))
+        flops[name] = fc.get_total_flops()
+    assert flops["fast"] * 20 <= flops["paper"]
+    fast = CMGNet(get_preset("fast"))
+    assert {n for n, _ in fast.named_children()} == {n for n, _ in CMGNet(PAPER).named_children()}
+
+
+def test_output_shapes_and_unit_length():
+    n, w, r = tiny()(unit_patches(5, 64))
+    assert n.shape == (5, 3) and w.shape == (5, TINY.point_counts[3]) and r.shape == (5, 3, 3)
+    assert torch.allclose(n.norm(dim=-1), torch.ones(5), atol=1e-5)
+    assert ((w > 0.01) & (w < 1.01)).all()
+    assert torch.allclose(r @ r.transpose(1, 2), torch.eye(3).expand(5, 3, 3), atol=1e-5)
+
+
+def test_factorised_and_direct_forms_agree():
+    m = tiny()
+    x = unit_patches(6, 64)
+    for train in (False, True):
+        m.train(train)
+        a = m.set_factorized(False)(x)[0]
+        b = m.set_factorized(True)(x)[0]
+        assert (a - b).abs().max() < 1e-4
+
+
+def test_batch_size_invariance_in_eval():
+    m = tiny()
+    x = unit_patches(12, 64)
+    with torch.inference_mode():
+        full = m.predict_pca_frame(x)
+        parts = torch.cat([m.predict_pca_frame(x[i:i + 5]) for i in range(0, 12, 5)])
+    assert (full - parts).abs().max() < 1e-5
+
+
+def test_determinism_under_seed():
+    x = unit_patches(3, 64)
+    assert torch.equal(tiny(3)(x)[0], tiny(3)(x)[0])
+    assert not torch.equal(tiny(3)(x)[0], tiny(4)(x)[0])
+
+
+def test_rotating_the_cloud_rotates_the_prediction():
+    pts = sphere_points(3000) * np.array([1.0, 0.6, 0.3], np.float32)  # no symmetric degeneracy
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_euler("xyz", [30, -50, 70], degrees=True).as_matrix().astype(np.float32)
+    q = np.arange(0, 3000, 97)
+    m = tiny()
+    a = predict_cloud(m, pts, q, progress=False)
+    b = predict_cloud(m, pts @ rot.T, q, progress=False)
+    assert unoriented_angles_deg(b, a @ rot.T).max() < 0.5
+
+
+def test_no_nan_on_duplicate_points():
+    pts = np.repeat(sphere_points(40), 4, axis=0)  # every point four times
+    n = predict_cloud(tiny(), pts, np.arange(0, 160, 7), progress=False)
+    assert np.isfinite(n).all()
+    p, u = normalize_patches(torch.zeros(2, 64, 3))
+    assert torch.isfinite(p).all() and torch.isfinite(tiny()(p)[0]).all()
+
+
+def test_patches_are_nearest_first_unit_ball_pca_frame():
+    pts = sphere_points(2000)
+    p, u = make_patches(PatchIndex(pts), np.array([0, 5]), 64)
+    assert torch.allclose(p[:, 0], torch.zeros(2, 3), atol=1e-6)
+    norms = p.norm(dim=-1)
+    assert torch.allclose(norms.amax(1), torch.ones(2), atol=1e-5) and (norms.diff(dim=1) >= -1e-5).all()
+    # z of the PCA frame is the sphere normal at the query
+    z = (torch.tensor([0.0, 0, 1]) @ u.transpose(1, 2)).numpy()
+    assert unoriented_angles_deg(z, pts[[0, 5]]).max() < 5
+
+
+def test_quaternion_to_matrix_is_rotation():
+    r = quaternion_to_matrix(torch.tensor([[2.0, 0, 0, 0], [0.3, -1.0, 0.2, 0.5]]))
+    assert torch.allclose(r[0], torch.eye(3))
+    assert torch.allclose(r @ r.transpose(1, 2), torch.eye(3).expand(2, 3, 3), atol=1e-6)
+    assert torch.allclose(torch.det(r), torch.ones(2), atol=1e-6)
+
+
+def test_loss_terms_against_hand_computed_case():
+    target = torch.tensor([[0.0, 0.0, 1.0]])
+    ang = np.radians(30)
+    normal = torch.tensor([[np.sin(ang), 0.0, np.cos(ang)]], dtype=torch.float32)
+    rot = torch.eye(3).unsqueeze(0)
+    patch = torch.zeros(1, 10, 3)
+    patch[0, :, 2] = torch.linspace(0, 0.3, 10)  # heights above the tangent plane
+    w_true = true_weights(patch, target, 4)
+    d = torch.linspace(0, 0.3, 10)[:4] ** 2
+    sigma = max(0.05 ** 2, 0.3 * d.mean().item() + 1e-5)
+    assert torch.allclose(w_true[0], torch.exp(-d / sigma), atol=1e-6)
+    terms = cmgnet_loss(normal, w_true.clone(), rot, -target, patch)  # sign of target must not matter
+    assert terms["normal"].item() == pytest.approx(0.1 * np.sin(ang), rel=1e-5)
+    assert terms["weight"].item() == pytest.approx(0.0, abs=1e-10)
+    assert terms["ortho"].item() == pytest.approx(0.0, abs=1e-10)
+    assert terms["zdir"].item() == pytest.approx(0.0, abs=1e-6)  # R = I: z already along the target
+    rz = torch.tensor([[[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]])  # 90° about x: z axis → y
+    assert cmgnet_loss(normal, w_true, rz, target, patch)["zdir"].item() == pytest.approx(0.5, rel=1e-5)
+    assert sine_loss(target, target).item() == 0
+
+
+def test_weights_roundtrip_and_mismatch(tmp_path):
+    m = tiny(1)
+    meta = save_weights(tmp_path / "w.pt", m, "tiny", {"training": {"data": "unit test"}})
+    assert meta["num_params"] == count_parameters(m) and len(meta["sha256"]) == 64
+    back, meta2 = load_weights(tmp_path / "w.pt")
+    x = unit_patches(2, 64)
+    assert torch.allclose(back(x)[0], m(x)[0], atol=1e-6)
+    assert meta2["training"]["data"] == "unit test"
+    info = json.loads((tmp_path / "w.json").read_text())
+    info["config"]["code"] = 16
+    (tmp_path / "w.json").write_text(json.dumps(info))
+    with pytest.raises(InputError, match="parameters"):
+        load_weights(tmp_path / "w.pt")
+    del info["num_params"]
+    (tmp_path / "w.json").write_text(json.dumps(info))
+    with pytest.raises(InputError, match="does not match"):
+        load_weights(tmp_path / "w.pt")
+    (tmp_path / "w.pt").write_bytes(b"garbage")
+    with pytest.raises(InputError, match="sha256"):
+        load_weights(tmp_path / "w.pt")
+    with pytest.raises(ConfigError):
+        get_preset("huge")
+
+
+def test_cli_normals_with_user_checkpoint(tmp_path):
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+    from pipeline.data import PointCloud
+    from pipeline.io import read_cloud, write_cloud
+
+    save_weights(tmp_path / "user.pt", tiny(2), "tiny")
+    write_cloud(tmp_path / "s.ply", PointCloud(sphere_points(500)))
+
+    class M:
+        name = "cmgpipe"
+
+        def main(self, args=None, **kw):
+            main(list(args))
+
+    r = CliRunner().invoke(M(), ["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "n.ply"), "--method",
+                                 "cmgnet", "--weights", str(tmp_path / "user.pt"), "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    c = read_cloud(tmp_path / "n.ply")
+    assert c.normals.shape == (500, 3) and np.isfinite(c.normals).all()
+    r = CliRunner().invoke(M(), ["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "m.ply"), "--method",
+                                 "cmgnet", "--weights", str(tmp_path / "nope.pt")])
+    assert r.exit_code == 2 and "not found" in r.stderr
+
+
+def test_budget_mode_spreads_seed_normals():
+    from models.cmgnet.estimator import choose_seeds, spread_from_seeds
+
+    pts = sphere_points(4000)
+    rng = np.random.default_rng(0)
+    for strategy in ("uniform", "adaptive"):
+        seeds = choose_seeds(pts, 0.1, strategy, rng)
+        assert len(seeds) == 400 and len(np.unique(seeds)) == 400
+        n = spread_from_seeds(pts, seeds, pts[seeds], np.arange(4000))
+        a = unoriented_angles_deg(n, pts)
+        assert np.median(a) < 4 and np.percentile(a, 95) < 8.5
