@@ -273,6 +273,67 @@ def validate(pipeline_file):
     click.echo(f"ok: {len(pipe)} steps")
 
 
+def split_estimators(text: str) -> list:
+    """"pca:k=16,radius=0.1,jet,cmgnet" → ["pca:k=16,radius=0.1", "jet", "cmgnet"] (a ``key=value``
+    token without ``:`` continues the previous estimator's parameters)."""
+    out = []
+    for tok in filter(None, (t.strip() for t in text.split(","))):
+        if "=" in tok and ":" not in tok and out:
+            out[-1] += "," + tok
+        else:
+            out.append(tok)
+    return out
+
+
+def _floats(text: str, what: str) -> list:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise CmgpipeError(f"{what}: expected comma-separated numbers, got {text!r}") from None
+
+
+@cli.command()
+@click.option("--shapes", required=True, help="Comma-separated built-in names, mesh files/folders, PCPNet list files.")
+@click.option("--noise", default="0,0.00125,0.006,0.012", show_default=True, help="Noise levels (fractions of diagonal).")
+@click.option("--estimators", default="pca:k=16,pca:k=64,jet", show_default=True,
+              help="Comma-separated estimator specs, e.g. pca:k=16,jet,cmgnet:preset=fast,gt.")
+@click.option("--density", default="none", show_default=True, help="Density variants: none,stripes,gradient.")
+@click.option("--outliers", default="0", show_default=True, help="Outlier fractions, comma-separated.")
+@click.option("--orient", type=click.Choice(["oracle", "mst", "viewpoint"]), default="oracle", show_default=True)
+@click.option("--denoise", type=click.Choice(["off", "on", "both"]), default="off", show_default=True)
+@click.option("--reconstructor", type=click.Choice(["open3d", "meshlab"]), default="open3d", show_default=True)
+@click.option("--depth", type=int, default=8, show_default=True)
+@click.option("--points", type=int, default=20_000, show_default=True)
+@click.option("--downstream/--no-downstream", default=True, show_default=True, help="Reconstruct and score surfaces.")
+@click.option("--jobs", type=int, default=1, show_default=True, help="Cells in parallel processes.")
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False))
+@common_options
+def compare(shapes, noise, estimators, density, outliers, orient, denoise, reconstructor, depth, points, downstream,
+            jobs, out_dir):
+    """Compare normal estimators on normal accuracy and downstream reconstruction (resumable)."""
+    from pipeline.compare import build_grid, expand_shapes, run_grid, write_tables
+    from pipeline.plots import make_plots, write_html
+
+    o = _opts(click.get_current_context().obj)
+    dens = [None if d.strip() in ("none", "") else d.strip() for d in density.split(",")]
+    cells = build_grid(expand_shapes([s for s in shapes.split(",") if s.strip()]), _floats(noise, "--noise"),
+                       split_estimators(estimators), dens, _floats(outliers, "--outliers"), orient,
+                       {"off": [False], "on": [True], "both": [False, True]}[denoise], reconstructor, depth, points,
+                       o["seed"], downstream)
+    rows = run_grid(cells, out_dir, jobs=jobs, progress=not o["quiet"] and sys.stderr.isatty())
+    write_tables(rows, out_dir)
+    write_html(rows, make_plots(rows, out_dir), out_dir)
+    bad = [r for r in rows if r["status"] != "ok"]
+    if not o["quiet"]:
+        click.echo((Path(out_dir) / "summary.md").read_text())
+        click.echo(f"wrote {out_dir}/results.csv, results.json, summary.md, report.html")
+    if bad:
+        for r in bad:
+            click.echo(f"failed: {r['shape_name']} noise {r['noise']:g} {r['estimator']}: {r['error']}", err=True)
+        click.echo(f"error: {len(bad)} of {len(rows)} cells failed", err=True)
+        sys.exit(1)
+
+
 def _register_optional_commands():
     from pipeline import cli_extra
 

@@ -1,0 +1,172 @@
+"""Comparison plots (matplotlib, headless Agg) and the self-contained HTML report."""
+from __future__ import annotations
+
+import base64
+import html
+from pathlib import Path
+from typing import Dict, List
+
+import numpy as np
+
+from pipeline.compare import PGP_CURVE, paper_table
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> str:
+    from pipeline.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    _plt().close(fig)
+    return path.name
+
+
+def pgp_curves(rows, out: Path) -> List[str]:
+    """One PNG per noise level: PGP(α) for α = 0…30°, mean over shapes, one line per estimator."""
+    plt = _plt()
+    names = []
+    ok = [r for r in rows if r["status"] == "ok" and r.get("pgp_curve")]
+    for noise in sorted({r["noise"] for r in ok}):
+        fig, ax = plt.subplots(figsize=(5, 3.6))
+        for est in dict.fromkeys(r["estimator"] for r in ok):
+            curves = [r["pgp_curve"] for r in ok if r["noise"] == noise and r["estimator"] == est]
+            if curves:
+                ax.plot(PGP_CURVE, np.mean(curves, axis=0), label=est)
+        ax.set(xlabel="angle threshold (deg)", ylabel="PGP (fraction below)", title=f"PGP, noise {noise:g}",
+               ylim=(0, 1))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        names.append(_save(fig, out / f"pgp_noise_{noise:g}.png"))
+    return names
+
+
+def metrics_vs_noise(rows, out: Path) -> str:
+    plt = _plt()
+    ok = [r for r in rows if r["status"] == "ok"]
+    keys = [k for k in ("normal_cnd_deg", "normal_rmse_deg", "smd", "fscore") if any(k in r for r in ok)] or ["normals_seconds"]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4), squeeze=False)
+    noises = sorted({r["noise"] for r in ok})
+    for ax, k in zip(axes[0], keys):
+        for est in dict.fromkeys(r["estimator"] for r in ok):
+            ys = [np.nanmean([r.get(k, np.nan) for r in ok if r["estimator"] == est and r["noise"] == n] or [np.nan])
+                  for n in noises]
+            ax.plot(noises, ys, marker="o", label=est)
+        ax.set(xlabel="noise (fraction of diagonal)", title=k)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    return _save(fig, out / "metrics_vs_noise.png")
+
+
+def pareto(rows, out: Path) -> str:
+    """Accuracy (CND) against seconds of the normals stage, one point per estimator (mean)."""
+    plt = _plt()
+    ok = [r for r in rows if r["status"] == "ok" and r.get("normal_cnd_deg") is not None]
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    for est in dict.fromkeys(r["estimator"] for r in ok):
+        rs = [r for r in ok if r["estimator"] == est]
+        x, y = np.mean([r["normals_seconds"] for r in rs]), np.mean([r["normal_cnd_deg"] for r in rs])
+        ax.scatter([x], [y], s=40)
+        ax.annotate(est, (x, y), fontsize=8, xytext=(4, 4), textcoords="offset points")
+    ax.set(xscale="log", xlabel="normals seconds (mean per cloud)", ylabel="CND (deg, mean)",
+           title="accuracy vs time (lower left is better)")
+    ax.grid(alpha=0.3, which="both")
+    return _save(fig, out / "pareto.png")
+
+
+def _scatter_view(ax, pts, vals, vmax, title):
+    order = np.argsort(pts[:, 1])  # paint far-to-near along the view axis
+    sc = ax.scatter(pts[order, 0], pts[order, 2], c=vals[order], s=1.5, cmap="inferno", vmin=0, vmax=vmax)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=8)
+    return sc
+
+
+def error_images(rows, out: Path, max_cells: int = 12) -> List[str]:
+    """Per cell: the cloud coloured by angle error and the reconstruction's vertices coloured by
+    distance to ground truth (orthographic front view, matplotlib, headless)."""
+    plt = _plt()
+    names = []
+    ok = [r for r in rows if r["status"] == "ok"]
+    # prefer the noisiest level: where estimators differ most
+    ok.sort(key=lambda r: (-r["noise"], r["shape_name"], r["estimator"]))
+    for r in ok[:max_cells]:
+        f = out / "cells" / f"{r['key']}.npz"
+        if not f.exists():
+            continue
+        d = np.load(f)
+        has_mesh = "mesh_dist" in d
+        fig, axes = plt.subplots(1, 2 if has_mesh else 1, figsize=(7 if has_mesh else 3.6, 3.4), squeeze=False)
+        if "angle_err" in d:
+            err = np.nan_to_num(d["angle_err"], nan=90.0)
+            sc = _scatter_view(axes[0][0], d["points"], err, 30, f"angle error (deg) {r['estimator']}")
+            fig.colorbar(sc, ax=axes[0][0], shrink=0.7)
+        if has_mesh:
+            v, dist = d["mesh_vertices"], d["mesh_dist"]
+            sel = np.random.default_rng(0).choice(len(v), size=min(30_000, len(v)), replace=False)
+            sc = _scatter_view(axes[0][1], v[sel], dist[sel], 0.01, "recon. distance to GT (/diag)")
+            fig.colorbar(sc, ax=axes[0][1], shrink=0.7)
+        fig.suptitle(f"{r['shape_name']}  noise {r['noise']:g}  {r['estimator']}", fontsize=9)
+        names.append(_save(fig, out / "images" / f"{r['key']}.png"))
+    return [f"images/{n}" for n in names]
+
+
+def make_plots(rows, out_dir) -> Dict[str, List[str]]:
+    out = Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    if not any(r["status"] == "ok" for r in rows):
+        return {"pgp": [], "noise": [], "pareto": [], "errors": []}
+    return {"pgp": pgp_curves(rows, out), "noise": [metrics_vs_noise(rows, out)], "pareto": [pareto(rows, out)],
+            "errors": error_images(rows, out)}
+
+
+def _md_table_to_html(md: str) -> str:
+    lines = [ln for ln in md.splitlines() if ln.startswith("|") and not ln.startswith("|---")]
+    cells = [[html.escape(c.strip()) for c in ln.strip("|").split("|")] for ln in lines]
+    head = "".join(f"<th>{c}</th>" for c in cells[0])
+    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in row) + "</tr>" for row in cells[1:])
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def write_html(rows, plots: Dict[str, List[str]], out_dir) -> Path:
+    """One self-contained report.html: tables and every image embedded as base64."""
+    from pipeline.io import write_text
+
+    out = Path(out_dir)
+    ok = [r for r in rows if r["status"] == "ok"]
+    bad = [r for r in rows if r["status"] != "ok"]
+
+    def img(name):
+        data = base64.b64encode((out / name).read_bytes()).decode()
+        return f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(name)}</figcaption></figure>'
+
+    sections = []
+    for metric, fmt in (("normal_cnd_deg", "{:.2f}"), ("normal_rmse_deg", "{:.2f}"), ("pgp_auc", "{:.3f}"),
+                        ("smd", "{:.5f}"), ("cd", "{:.2e}"), ("fscore", "{:.3f}"), ("normals_seconds", "{:.2f}")):
+        if any(metric in r for r in ok):
+            sections.append(f"<h3>{metric}</h3>" + _md_table_to_html(paper_table(rows, metric, fmt)))
+    orient = ", ".join(sorted({r["orient"] for r in rows}))
+    doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>cmgpipe compare</title>
+<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}
+td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}figure{{display:inline-block;margin:6px}}
+img{{max-width:560px}}</style></head><body>
+<h1>Normal estimators: accuracy and downstream quality</h1>
+<p>{len(ok)} cells ok, {len(bad)} failed. Orientation: {html.escape(orient)} (oracle: sign from ground truth).
+Angles are unoriented, in degrees; lengths are fractions of the GT bounding-box diagonal. Values are means over shapes.</p>
+<h2>Tables</h2>{''.join(sections)}
+<h2>PGP curves</h2>{''.join(img(n) for n in plots['pgp'])}
+<h2>Metrics against noise</h2>{''.join(img(n) for n in plots['noise'])}
+<h2>Accuracy against time</h2>{''.join(img(n) for n in plots['pareto'])}
+<h2>Per-point errors</h2>{''.join(img(n) for n in plots['errors'])}
+{"<h2>Failed cells</h2><ul>" + "".join(f"<li>{html.escape(r['shape_name'])} {r['noise']:g} {html.escape(r['estimator'])}: {html.escape(r['error'])}</li>" for r in bad) + "</ul>" if bad else ""}
+</body></html>"""
+    write_text(out / "report.html", doc)
+    return out / "report.html"

@@ -1,0 +1,99 @@
+import csv
+import json
+import re
+
+import pytest
+
+import pipeline.compare as cmp
+from pipeline.cli import split_estimators
+from pipeline.plots import make_plots, write_html
+
+
+def small_grid(estimators=("pca:k=12", "jet")):
+    return cmp.build_grid(["sphere", "box"], [0.0, 0.01], list(estimators), points=3000, depth=5)
+
+
+def test_split_estimators():
+    assert split_estimators("pca:k=16,radius=0.1,jet,cmgnet:preset=fast") == [
+        "pca:k=16,radius=0.1", "jet", "cmgnet:preset=fast"]
+
+
+def test_same_noisy_sample_for_every_estimator(tmp_path):
+    rows = cmp.run_grid(small_grid(), tmp_path, progress=False)
+    import numpy as np
+
+    a = np.load(tmp_path / "cells" / f"{rows[2]['key']}.npz")["points"]  # sphere σ=0.01 pca
+    b = np.load(tmp_path / "cells" / f"{rows[3]['key']}.npz")["points"]  # sphere σ=0.01 jet
+    assert rows[2]["estimator"] != rows[3]["estimator"] and (a == b).all()
+
+
+def test_resume_skips_finished_cells(tmp_path, monkeypatch):
+    cells = small_grid()
+    calls = []
+    real = cmp.run_cell
+
+    def interrupted(cell, out):
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # the run is killed after three cells
+        calls.append(cell.key)
+        return real(cell, out)
+
+    monkeypatch.setattr(cmp, "run_cell", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        cmp.run_grid(cells, tmp_path, progress=False)
+    assert len(calls) == 3
+    calls.clear()
+    monkeypatch.setattr(cmp, "run_cell", lambda c, o: (calls.append(c.key), real(c, o))[1])
+    rows = cmp.run_grid(cells, tmp_path, progress=False)
+    assert len(calls) == len(cells) - 3 and all(r["status"] == "ok" for r in rows)
+    calls.clear()
+    cmp.run_grid(cells, tmp_path, progress=False)
+    assert calls == []
+
+
+def test_failing_cell_is_recorded_and_run_goes_on(tmp_path):
+    cells = cmp.build_grid(["sphere"], [0.0], ["pca:k=12", "cmgnet:weights=missing.pt"], points=2000, depth=5)
+    rows = cmp.run_grid(cells, tmp_path, progress=False)
+    assert rows[0]["status"] == "ok"
+    assert rows[1]["status"] == "error" and "missing.pt" in rows[1]["error"]
+
+
+def test_tables_schema_and_report_references_every_image(tmp_path):
+    rows = cmp.run_grid(small_grid(), tmp_path, progress=False)
+    cmp.write_tables(rows, tmp_path)
+    with open(tmp_path / "results.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 8 and set(cmp.CSV_COLUMNS) == set(table[0])
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert {"versions", "seed", "seconds", "pgp_curve", "normal_cnd_deg", "smd"} <= set(data[0])
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| pca:k=12 |" in summary and "σ=0.01" in summary
+    plots = make_plots(rows, tmp_path)
+    html = write_html(rows, plots, tmp_path).read_text()
+    images = [n for group in plots.values() for n in group]
+    assert len(images) >= 5 and all((tmp_path / n).exists() for n in images)
+    assert all(f'alt="{n}"' in html for n in images)
+    assert len(re.findall(r'src="data:image/png;base64,', html)) == len(images)
+    assert 'src="http' not in html and "src=\"images/" not in html  # self-contained
+
+
+def test_cli_compare_exit_codes(tmp_path):
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    class M:
+        name = "cmgpipe"
+
+        def main(self, args=None, **kw):
+            main(list(args))
+
+    r = CliRunner().invoke(M(), ["compare", "--shapes", "torus", "--noise", "0.006", "--estimators", "pca:k=16,jet",
+                                 "--points", "3000", "--depth", "5", "-o", str(tmp_path / "c")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "c" / "report.html").exists()
+    r = CliRunner().invoke(M(), ["compare", "--shapes", "torus", "--noise", "0", "--estimators",
+                                 "cmgnet:weights=nope.pt", "--points", "2000", "--no-downstream", "-o", str(tmp_path / "d")])
+    assert r.exit_code == 1 and "1 of 1 cells failed" in r.stderr
+    r = CliRunner().invoke(M(), ["compare", "--shapes", "nosuchshape", "-o", str(tmp_path / "e")])
+    assert r.exit_code == 2 and "unknown shape" in r.stderr
