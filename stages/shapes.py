@@ -87,7 +87,7 @@ def fandisk() -> Mesh:
 
 def star() -> Mesh:
     """Smooth star: a sphere with six rounded spikes along the axes."""
-    v, f = _icosphere(6)
+    v, f = _icosphere(5)
     axes = np.vstack([np.eye(3), -np.eye(3)])
     r = 1.0 + 0.9 * (np.clip(v @ axes.T, 0, None) ** 8).sum(axis=1)
     return Mesh(v * r[:, None], f, meta={"shape": "star"})

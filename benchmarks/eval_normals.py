@@ -1,0 +1,53 @@
+"""Paper-style table of the shipped CMG-Net weights against PCA (validated k) and jet on held-out
+shapes (prints markdown; ``--json`` for the raw result; ``--update-metadata`` writes it into the
+weights' JSON metadata).
+
+    python benchmarks/eval_normals.py [--weights PATH] [--queries 2000] [--points 100000]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--weights", default=None)
+    ap.add_argument("--points", type=int, default=100_000)
+    ap.add_argument("--queries", type=int, default=2000)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--update-metadata", action="store_true")
+    a = ap.parse_args()
+
+    from models.cmgnet.estimator import CMGNetEstimator
+    from models.cmgnet.evaluate import evaluate, markdown_table
+    from models.cmgnet.weights import shipped_weights
+    from models.jet import JetEstimator
+
+    weights = a.weights or str(shipped_weights("fast"))
+    test = ["builtin:sphere,cylinder,genus2"]
+    val = ["builtin:star"]
+    if SHARED.exists():
+        test += [str(SHARED / "rocker-arm.obj"), str(SHARED / "libigl_fandisk.off")]
+        val += [str(SHARED / "spot.obj")]
+    est = {"jet (k=64)": JetEstimator(k=64), "cmgnet fast": CMGNetEstimator(weights=weights, device="cpu")}
+    res = evaluate(test, val, est, points=a.points, queries=a.queries)
+    res["weights"] = weights
+    if a.json:
+        print(json.dumps(res))
+    else:
+        print(markdown_table(res))
+        print(f"test shapes: {', '.join(res['test_clouds'])}; validation: {', '.join(res['val_clouds'])}")
+    if a.update_metadata:
+        meta_path = Path(weights).with_suffix(".json")
+        meta = json.loads(meta_path.read_text())
+        meta["evaluation"] = {**res, "markdown": markdown_table(res),
+                              "command": "python benchmarks/eval_normals.py --update-metadata"}
+        meta_path.write_text(json.dumps(meta, indent=2))
+
+
+if __name__ == "__main__":
+    main()
