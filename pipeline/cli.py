@@ -114,8 +114,10 @@ def cli():
 @click.option("--opt", "opts", multiple=True, metavar="KEY=VALUE", help="Extra estimator parameter.")
 @click.option("--weights", type=click.Path(dir_okay=False), help="CMG-Net weights file (default: shipped).")
 @click.option("--preset", help="CMG-Net preset of the shipped weights (paper | fast).")
-@click.option("--orient", type=click.Choice(["mst", "viewpoint", "oracle", "none"]),
-              help="Orientation (default: viewpoint if the scan has a sensor origin, else mst).")
+@click.option("--orient", type=click.Choice(["auto", "mst", "viewpoint", "oracle", "none"]), default="auto",
+              show_default=True, help="auto: viewpoint if the scan has a sensor origin (PCD VIEWPOINT), else mst.")
+@click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="CMG-Net arithmetic on CPU.")
+@click.option("--seeds", type=float, help="CMG-Net budget mode: run the network on this fraction of points.")
 @click.option("--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising.")
 @click.option("--reconstructor", type=click.Choice(["open3d", "meshlab"]), default="open3d", show_default=True)
 @click.option("--depth", type=int, default=8, show_default=True, help="Poisson octree depth (1..12).")
@@ -124,7 +126,7 @@ def cli():
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @common_options
 def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, opts, weights, preset, orient,
-                denoise, reconstructor, depth, trim_quantile, out_dir):
+                precision, seeds, denoise, reconstructor, depth, trim_quantile, out_dir):
     """Load → normals → orient → denoise → Poisson → score; writes OUT/mesh.ply, points.ply, report.json."""
     from pipeline.recipes import reconstruct_pipeline
 
@@ -132,10 +134,9 @@ def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, o
     if (input is None) == (shape is None):
         raise CmgpipeError("give exactly one of INPUT or --shape NAME")
     pipe = reconstruct_pipeline(input_path=input, shape=shape, points=points, noise=noise, gt=gt, normals=method,
-                                normal_params=_estimator_params(method, k, opts, weights, preset, o["device"]),
+                                normal_params=_estimator_params(method, k, opts, weights, preset, o["device"], precision, seeds),
                                 orient=orient, denoise=denoise, reconstructor=reconstructor, depth=depth,
-                                trim_quantile=trim_quantile, seed=o["seed"], density=density, outliers=outliers,
-                                has_origin=False)
+                                trim_quantile=trim_quantile, seed=o["seed"], density=density, outliers=outliers)
     state, report = _run_with_progress(pipe, o["quiet"])
     _write_outputs(Path(out_dir), state, report)
     if not o["quiet"]:
@@ -174,7 +175,7 @@ def _run_with_progress(pipe, quiet: bool):
 @click.option("--preset", help="CMG-Net preset of the shipped weights.")
 @click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="CMG-Net arithmetic on CPU.")
 @click.option("--seeds", type=float, help="CMG-Net budget mode: run the network on this fraction of points.")
-@click.option("--orient", type=click.Choice(["mst", "viewpoint", "none"]), default="none", show_default=True)
+@click.option("--orient", type=click.Choice(["auto", "mst", "viewpoint", "none"]), default="none", show_default=True)
 @common_options
 def normals(input, out_path, method, k, indices, opts, weights, preset, precision, seeds, orient):
     """Estimate normals of a point cloud INPUT and write them to OUT."""

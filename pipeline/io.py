@@ -117,6 +117,7 @@ def read_cloud(path: os.PathLike) -> PointCloud:
         normals = np.asarray(pc.normals) if pc.has_normals() else None
         colors = np.asarray(pc.colors) if pc.has_colors() else None
         if suf == ".pcd":
+            origin = _pcd_viewpoint(path)
             good = np.isfinite(pts).all(axis=1)
             if not good.all():
                 log.warning("%s: dropped %d invalid (NaN/Inf) points of %d", path, int((~good).sum()), len(pts))
@@ -132,7 +133,24 @@ def read_cloud(path: os.PathLike) -> PointCloud:
         normals = normals / np.maximum(ln, 1e-12)
         if not np.isfinite(normals).all():
             normals = None
-    return PointCloud(pts, normals=normals, colors=colors, gt_normals=gt, indices=indices, meta=meta)
+    return PointCloud(pts, normals=normals, colors=colors, gt_normals=gt, indices=indices, meta=meta,
+                      origin=origin if suf == ".pcd" else None)
+
+
+def _pcd_viewpoint(path: Path) -> Optional[np.ndarray]:
+    """Sensor position from a PCD header's ``VIEWPOINT tx ty tz qw qx qy qz`` line, or None."""
+    with open(path, "rb") as fh:
+        for _ in range(20):
+            line = fh.readline()
+            if line.startswith(b"VIEWPOINT"):
+                vals = line.split()[1:4]
+                try:
+                    return np.array([float(v) for v in vals], np.float32) if len(vals) == 3 else None
+                except ValueError:
+                    return None
+            if line.startswith(b"DATA") or not line:
+                break
+    return None
 
 
 def _read_las(path: Path):

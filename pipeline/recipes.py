@@ -12,10 +12,10 @@ def reconstruct_pipeline(input_path: Optional[str] = None, shape: Optional[str] 
                          normal_params: Optional[dict] = None, orient: Optional[str] = None,
                          denoise: bool = True, reconstructor: str = "open3d", depth: int = 8,
                          trim_quantile: float = 0.0, seed: int = 0, density: Optional[str] = None,
-                         outliers: float = 0.0, has_origin: bool = False) -> Pipeline:
+                         outliers: float = 0.0) -> Pipeline:
     """load → corrupt → normals → orient → score_normals → denoise → reconstruct → score.
 
-    ``orient`` None picks ``viewpoint`` when the scan carries a sensor origin, else ``mst``.
+    ``orient`` None (``auto``) picks ``viewpoint`` when the scan carries a sensor origin, else ``mst``.
     """
     steps = []
     if shape is not None:
@@ -26,7 +26,7 @@ def reconstruct_pipeline(input_path: Optional[str] = None, shape: Optional[str] 
         steps.append(("corrupt", stage_from_config("corrupt", {"noise": noise, "density": density,
                                                                "outliers": outliers})))
     steps.append(("normals", stage_from_config("normals", {"method": normals, "params": dict(normal_params or {})})))
-    orient = orient or ("viewpoint" if has_origin else "mst")
+    orient = orient or "auto"
     steps.append(("orient", stage_from_config("orient", {"method": orient})))
     steps.append(("score_normals", stage_from_config("score_normals")))
     if denoise:

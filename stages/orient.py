@@ -18,7 +18,7 @@ from pipeline.stage import Stage
 from stages.reference import reference_normals
 
 log = logging.getLogger(__name__)
-METHODS = ("mst", "viewpoint", "oracle", "none")
+METHODS = ("auto", "mst", "viewpoint", "oracle", "none")
 
 
 def orient_mst(points: np.ndarray, normals: np.ndarray, k: int = 16) -> np.ndarray:
@@ -84,9 +84,10 @@ def orientation_error_rate(normals: np.ndarray, reference: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class Orient(Stage):
-    """Orient the cloud's normals. ``viewpoint`` defaults to the cloud's sensor origin."""
+    """Orient the cloud's normals. ``viewpoint`` defaults to the cloud's sensor origin; ``auto`` is
+    ``viewpoint`` when the scan carries a sensor origin (PCD VIEWPOINT) and ``mst`` otherwise."""
 
-    method: str = "mst"
+    method: str = "auto"
     k: int = 16
     viewpoint: Optional[Sequence[float]] = None
     type_name = "orient"
@@ -102,14 +103,15 @@ class Orient(Stage):
             raise InputError("orient: the cloud has no normals (add a normals stage first)")
         n = cloud.normals
         ref = None
-        if self.method == "mst":
+        method = self.resolved(cloud)
+        if method == "mst":
             n = orient_mst(cloud.points, n, self.k)
-        elif self.method == "viewpoint":
+        elif method == "viewpoint":
             vp = self.viewpoint if self.viewpoint is not None else cloud.origin
             if vp is None:
                 raise InputError("orient viewpoint: the scan has no sensor origin; give a viewpoint x,y,z")
             n = orient_viewpoint(cloud.points, n, np.asarray(vp, np.float32))
-        elif self.method == "oracle":
+        elif method == "oracle":
             ref = reference_normals(state)
             if ref is None:
                 raise InputError("orient oracle: needs ground truth (a built-in shape or --gt MESH)")
@@ -121,9 +123,14 @@ class Orient(Stage):
                 state = state.with_metrics(orientation_error_rate=orientation_error_rate(n, ref))
         return state
 
+    def resolved(self, cloud) -> str:
+        if self.method == "auto":
+            return "viewpoint" if (self.viewpoint is not None or cloud.origin is not None) else "mst"
+        return self.method
+
     def summary(self, state):
         e = state.metrics.get("orientation_error_rate")
-        return f"{self.method}" + (f", {100 * e:.2f}% against ground truth" if e is not None else "")
+        return f"{self.resolved(state.cloud)}" + (f", {100 * e:.2f}% against ground truth" if e is not None else "")
 
 
 STAGES.register("orient")(Orient)

@@ -56,6 +56,7 @@ def test_pcd_organized_with_nans_drops_invalid(tmp_path):
     f.write_text("\n".join(lines) + "\n")
     c = read_cloud(f)
     assert len(c) == 90 and c.meta["dropped_invalid"] == 10
+    assert np.array_equal(c.origin, np.zeros(3))  # the sensor position from VIEWPOINT
 
 
 def test_las_reads_scaled_coordinates(tmp_path):

@@ -68,3 +68,17 @@ def test_depth_out_of_range():
 
     with pytest.raises(ConfigError, match="out of range"):
         Reconstruct(depth=0).validate()
+
+
+def test_auto_orientation_uses_sensor_origin():
+    from pipeline.data import PointCloud
+    from stages.orient import Orient
+
+    p = sphere_points(2000) + np.float32(5.0)
+    n = PCAEstimator(k=16).estimate(p)
+    st = State(cloud=PointCloud(p, normals=n, origin=np.array([5.0, 5, 5])))
+    out = Orient("auto").apply(st)
+    # the sensor sits at the centre: every normal must face it (inwards)
+    assert orientation_error_rate(out.cloud.normals, -(p - 5.0)) == 0
+    assert Orient("auto").resolved(st.cloud) == "viewpoint"
+    assert Orient("auto").resolved(st.cloud.replace(origin=None)) == "mst"

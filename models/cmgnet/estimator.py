@@ -49,6 +49,13 @@ def spread_from_seeds(points: np.ndarray, seeds: np.ndarray, seed_normals: np.nd
     return normalize(np.einsum("qk,qkd->qd", w, nb.astype(np.float64))).astype(np.float32)
 
 
+def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
+    """Patches per batch so the largest per-edge tensor (stage 1: M1 × k × C floats per patch)
+    stays within ``budget_bytes``; 16 for ``paper``, 256 for ``fast``."""
+    per_patch = cfg.point_counts[1] * cfg.hier_k[0] * cfg.phi3[1] * 4
+    return int(max(8, min(256, budget_bytes // per_patch)))
+
+
 @ESTIMATORS.register("cmgnet")
 @dataclass(frozen=True)
 class CMGNetEstimator:
@@ -59,7 +66,8 @@ class CMGNetEstimator:
         preset: which shipped weights to use when ``weights`` is None (``fast`` or ``paper``).
         device: auto | cpu | cuda. precision: fp32 | bf16 (autocast).
         seeds: None, or the fraction of points the network runs on (budget mode).
-        seed_strategy: uniform | adaptive. batch_size: patches per forward pass.
+        seed_strategy: uniform | adaptive. batch_size: patches per forward pass (0: sized so one
+            batch's largest edge tensor stays near 64 MB, which bounds memory for any preset).
     """
 
     weights: Optional[str] = None
@@ -68,7 +76,7 @@ class CMGNetEstimator:
     precision: str = "fp32"
     seeds: Optional[float] = None
     seed_strategy: str = "adaptive"
-    batch_size: int = 256
+    batch_size: int = 0
     seed: int = 0
     name = "cmgnet"
 
@@ -93,11 +101,13 @@ class CMGNetEstimator:
         from models.cmgnet.inference import predict_cloud
 
         model, _ = self.load()
+        cfg = model.cfg
+        batch = self.batch_size or auto_batch_size(cfg)
         pts = check_points(points, 3)
         q = np.arange(len(pts)) if query is None else np.asarray(query, np.int64)
         progress = sys.stderr.isatty() and log.getEffectiveLevel() <= logging.WARNING
         if self.seeds is None or self.seeds >= 1:
-            return predict_cloud(model, pts, q, self.batch_size, precision=self.precision, progress=progress)
+            return predict_cloud(model, pts, q, batch, precision=self.precision, progress=progress)
         seeds = choose_seeds(pts, self.seeds, self.seed_strategy, np.random.default_rng(self.seed))
-        sn = predict_cloud(model, pts, seeds, self.batch_size, precision=self.precision, progress=progress)
+        sn = predict_cloud(model, pts, seeds, batch, precision=self.precision, progress=progress)
         return spread_from_seeds(pts, seeds, sn, q).astype(np.float32)
