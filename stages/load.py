@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Optional
 
 from pipeline.data import PointCloud, State, rng_for
-from pipeline.errors import ConfigError, InputError
+from pipeline.errors import ConfigError
 from pipeline.io import is_mesh_file, read_cloud, read_mesh
 from pipeline.registry import STAGES
 from pipeline.stage import Stage

@@ -1,4 +1,3 @@
-import os
 from pathlib import Path
 
 import numpy as np
@@ -29,3 +28,20 @@ def plane_points(n=4000, seed=0, noise=0.0):
     r = np.random.default_rng(seed)
     p = np.c_[r.uniform(-1, 1, n), r.uniform(-1, 1, n), noise * r.normal(size=n)]
     return p.astype(np.float32)
+
+
+def run_cli(args):
+    """Run ``cmgpipe ARGS`` through ``pipeline.cli.main`` (its error handling included) in-process.
+
+    Returns the click Result (exit_code, stdout, stderr)."""
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    class _Entry:  # what CliRunner needs of a command: a ``main`` taking the arguments
+        name = "cmgpipe"
+
+        def main(self, args=None, **_):
+            main(list(args))
+
+    return CliRunner().invoke(_Entry(), args, catch_exceptions=False)

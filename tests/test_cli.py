@@ -5,27 +5,17 @@ import time
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from pipeline.cli import cli, main
 from pipeline.data import PointCloud
 from pipeline.io import write_cloud, write_mesh
 from stages.shapes import make_shape, sample_mesh
+from tests.conftest import run_cli
 
 
-def invoke(args, tmp_path):
-    """Run main() the way the console script does; returns (exit code, stdout, stderr)."""
-    res = CliRunner().invoke(_Main(), args, catch_exceptions=False)
+def invoke(args, _tmp=None):
+    """(exit code, stdout, stderr) of ``cmgpipe ARGS``."""
+    res = run_cli(args)
     return res.exit_code, res.stdout, res.stderr
-
-
-class _Main:
-    """Adapter so CliRunner can drive ``main`` (its error handling included)."""
-
-    name = "cmgpipe"
-
-    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
-        main(list(args))
 
 
 @pytest.fixture

@@ -12,7 +12,7 @@ from models.cmgnet.patches import PatchIndex, make_patches, normalize_patches
 from models.cmgnet.weights import load_weights, save_weights
 from pipeline.errors import ConfigError, InputError
 from stages.score import unoriented_angles_deg
-from tests.conftest import sphere_points
+from tests.conftest import run_cli, sphere_points
 
 TINY = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
                     qstn=(8, 16, 32, 16, 8), lfe_transition=6, lfe_growth=3, phi3=(16, 24), hier_global=(32, 8),
@@ -176,27 +176,17 @@ def test_weights_roundtrip_and_mismatch(tmp_path):
 
 
 def test_cli_normals_with_user_checkpoint(tmp_path):
-    from click.testing import CliRunner
-
-    from pipeline.cli import main
     from pipeline.data import PointCloud
     from pipeline.io import read_cloud, write_cloud
 
     save_weights(tmp_path / "user.pt", tiny(2), "tiny")
     write_cloud(tmp_path / "s.ply", PointCloud(sphere_points(500)))
-
-    class M:
-        name = "cmgpipe"
-
-        def main(self, args=None, **kw):
-            main(list(args))
-
-    r = CliRunner().invoke(M(), ["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "n.ply"), "--method",
+    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "n.ply"), "--method",
                                  "cmgnet", "--weights", str(tmp_path / "user.pt"), "--device", "cpu"])
     assert r.exit_code == 0, r.output
     c = read_cloud(tmp_path / "n.ply")
     assert c.normals.shape == (500, 3) and np.isfinite(c.normals).all()
-    r = CliRunner().invoke(M(), ["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "m.ply"), "--method",
+    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "m.ply"), "--method",
                                  "cmgnet", "--weights", str(tmp_path / "nope.pt")])
     assert r.exit_code == 2 and "not found" in r.stderr
 

@@ -7,6 +7,7 @@ import pytest
 import pipeline.compare as cmp
 from pipeline.cli import split_estimators
 from pipeline.plots import make_plots, write_html
+from tests.conftest import run_cli
 
 
 def small_grid(estimators=("pca:k=12", "jet")):
@@ -78,22 +79,12 @@ def test_tables_schema_and_report_references_every_image(tmp_path):
 
 
 def test_cli_compare_exit_codes(tmp_path):
-    from click.testing import CliRunner
-
-    from pipeline.cli import main
-
-    class M:
-        name = "cmgpipe"
-
-        def main(self, args=None, **kw):
-            main(list(args))
-
-    r = CliRunner().invoke(M(), ["compare", "--shapes", "torus", "--noise", "0.006", "--estimators", "pca:k=16,jet",
+    r = run_cli(["compare", "--shapes", "torus", "--noise", "0.006", "--estimators", "pca:k=16,jet",
                                  "--points", "3000", "--depth", "5", "-o", str(tmp_path / "c")])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "c" / "report.html").exists()
-    r = CliRunner().invoke(M(), ["compare", "--shapes", "torus", "--noise", "0", "--estimators",
+    r = run_cli(["compare", "--shapes", "torus", "--noise", "0", "--estimators",
                                  "cmgnet:weights=nope.pt", "--points", "2000", "--no-downstream", "-o", str(tmp_path / "d")])
     assert r.exit_code == 1 and "1 of 1 cells failed" in r.stderr
-    r = CliRunner().invoke(M(), ["compare", "--shapes", "nosuchshape", "-o", str(tmp_path / "e")])
+    r = run_cli(["compare", "--shapes", "nosuchshape", "-o", str(tmp_path / "e")])
     assert r.exit_code == 2 and "unknown shape" in r.stderr

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pipeline.data import Mesh, PointCloud
+from pipeline.data import PointCloud
 from pipeline.errors import InputError
 from pipeline.io import (atomic_path, is_mesh_file, read_cloud, read_indices, read_mesh, write_cloud,
                          write_mesh, write_normals)

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from pipeline.composition import Pipeline
-from pipeline.data import State
 from pipeline.errors import ConfigError
 from pipeline.registry import ESTIMATORS, STAGES, Registry
 from pipeline.stage import stage_from_config
