@@ -76,7 +76,8 @@ class Denoise(Stage):
     Args:
         sigma_spatial: spatial kernel width as a fraction of the bbox diagonal; None = adaptive.
         sigma_normal_deg: normal kernel width in degrees.
-        reestimate_normals: re-estimate PCA normals between iterations (signs kept).
+        reestimate_normals: re-estimate PCA normals between iterations (signs kept); on by default
+            because it measured better (benchmarks/denoise_quality.py).
     """
 
     method: str = "bilateral"
@@ -84,7 +85,7 @@ class Denoise(Stage):
     k: int = 32
     sigma_spatial: Optional[float] = None
     sigma_normal_deg: float = 25.0
-    reestimate_normals: bool = False
+    reestimate_normals: bool = True
     lam: float = 0.5
     type_name = "denoise"
 

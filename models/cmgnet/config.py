@@ -14,6 +14,9 @@ class CMGNetConfig:
 
     Attributes:
         patch_size: N, points per patch (nearest first, query at index 0).
+        patch_support: 0 for a dense patch (the N nearest points, as in the paper). Otherwise the
+            patch spans the ``patch_support`` nearest points: the nearest N/4 densely, then ranks
+            spaced evenly up to ``patch_support`` − 1 (still nearest first; see ``patch_ranks``).
         knn_small, knn_large: neighbours of the two LFE branches (self excluded).
         hier_k: neighbours of the four hierarchical stages (self excluded; the paper's
             s = 32, 32, 16, 16, not the official code's rank-2…k off-by-one).
@@ -28,6 +31,7 @@ class CMGNetConfig:
     """
 
     patch_size: int = 700
+    patch_support: int = 0
     knn_small: int = 16
     knn_large: int = 32
     hier_k: Tuple[int, int, int, int] = (32, 32, 16, 16)
@@ -49,6 +53,20 @@ class CMGNetConfig:
     @property
     def lfe_out(self) -> int:
         return self.lfe_transition + self.lfe_layers * self.lfe_growth
+
+    def patch_ranks(self):
+        """(N,) int64 neighbour ranks that form a patch (0 = the query itself)."""
+        import numpy as np
+
+        n, s = self.patch_size, self.patch_support
+        if s <= n:
+            return np.arange(n, dtype=np.int64)
+        core = n // 4
+        return np.concatenate([np.arange(core), np.round(np.linspace(core, s - 1, n - core))]).astype(np.int64)
+
+    @property
+    def neighbours_needed(self) -> int:
+        return max(self.patch_size, self.patch_support)
 
     @property
     def point_counts(self) -> Tuple[int, int, int, int, int]:
@@ -86,6 +104,7 @@ PAPER = CMGNetConfig()
 
 FAST = CMGNetConfig(
     patch_size=224,
+    patch_support=700,
     knn_small=8,
     knn_large=16,
     hier_k=(16, 16, 8, 8),
@@ -100,6 +119,11 @@ FAST = CMGNetConfig(
     decoder_hidden=48,
 )
 """CPU preset: every module kept; patch 224, k halved, widths about halved (QSTN quartered).
+
+The 224 points are drawn from the 700 nearest (the paper patch's support): the nearest 56 densely,
+the rest at evenly spaced ranks. Measured reason: with a dense 224-point patch the network sees
+less support than PCA's best k at PCPNet's medium/high noise (k = 256 on our validation shapes:
+5.8° CND at σ = 0.006 vs 10.4° for the dense-224 network after 14k samples), so it could not beat it.
 
 Why these numbers (measured with FlopCounterMode and fp32 batch-256 inference on the 2-core dev
 machine): paper 5.54 GFLOP/patch, 3.2 patches/s; patch 256 + halved k and widths: 0.343 GFLOP

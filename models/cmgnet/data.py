@@ -155,20 +155,21 @@ class PatchSampler:
         n = min(self.iters * self.batch_size, total)
         return rng.choice(total, size=n, replace=False)
 
-    def patches(self, flat: np.ndarray, patch_size: int, target: str = "cnd"):
-        """Flat point ids (B,) → (patches (B, N, 3), targets (B, 3) in the PCA frame, U (B, 3, 3))."""
+    def patches(self, flat: np.ndarray, ranks: np.ndarray, target: str = "cnd"):
+        """Flat point ids (B,) and (N,) patch ranks → (patches (B, N, 3), targets (B, 3) in the PCA
+        frame, U (B, 3, 3))."""
         import torch
 
-        from models.cmgnet.patches import normalize_patches
+        from models.cmgnet.patches import gather_patch_points, normalize_patches
 
         cid = np.searchsorted(self.offsets, flat, side="right") - 1
-        raw = np.empty((len(flat), patch_size, 3), np.float32)
+        raw = np.empty((len(flat), len(ranks), 3), np.float32)
         tgt = np.empty((len(flat), 3), np.float32)
         for c in np.unique(cid):
             sel = np.flatnonzero(cid == c)
             cloud = self.clouds[c]
             local = flat[sel] - self.offsets[c]
-            raw[sel] = cloud.points[cloud.index.neighbors(local, patch_size)]
+            raw[sel] = gather_patch_points(cloud.index, local, ranks)
             tgt[sel] = cloud.targets(target)[local]
         p, u = normalize_patches(torch.from_numpy(raw))
         t = (torch.from_numpy(tgt).unsqueeze(1) @ u).squeeze(1)

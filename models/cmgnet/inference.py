@@ -62,7 +62,7 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
     bar = tqdm(total=len(q), unit="pt", desc="cmgnet", disable=not progress, leave=False, mininterval=1.0)
     for s in range(0, len(q), chunk):
         sel = q[s:s + chunk]
-        patches, u = make_patches(index, sel, model.cfg.patch_size)
+        patches, u = make_patches(index, sel, model.cfg.patch_ranks())
         n = predict_patches(model, patches, batch_size, precision)
         out[s:s + len(sel)] = (n.unsqueeze(1) @ u.transpose(1, 2)).squeeze(1).numpy()
         bar.update(len(sel))

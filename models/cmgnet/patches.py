@@ -51,11 +51,18 @@ def normalize_patches(raw: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     return p @ u, u
 
 
-def make_patches(index: PatchIndex, query: np.ndarray, patch_size: int) -> Tuple[torch.Tensor, torch.Tensor]:
-    """PCA-frame patches (Q, N, 3) float32 and U (Q, 3, 3) for (Q,) query indices."""
-    nb = index.neighbors(query, patch_size)
-    raw = torch.from_numpy(index.points[nb])
-    if raw.shape[1] < patch_size:  # tiny cloud: repeat the farthest points
-        pad = raw[:, -1:].expand(-1, patch_size - raw.shape[1], -1)
-        raw = torch.cat([raw, pad], dim=1)
-    return normalize_patches(raw)
+def gather_patch_points(index: PatchIndex, query: np.ndarray, ranks: np.ndarray) -> np.ndarray:
+    """(Q,) queries → (Q, N, 3) raw neighbourhoods at the given neighbour ``ranks`` (N,), nearest first.
+
+    A cloud with fewer points than the ranks need repeats its farthest neighbour."""
+    nb = index.neighbors(query, int(ranks[-1]) + 1)
+    cols = np.minimum(ranks, nb.shape[1] - 1)
+    return index.points[nb[:, cols]]
+
+
+def make_patches(index: PatchIndex, query: np.ndarray, ranks) -> Tuple[torch.Tensor, torch.Tensor]:
+    """PCA-frame patches (Q, N, 3) float32 and U (Q, 3, 3) for (Q,) query indices.
+
+    ``ranks``: (N,) neighbour ranks (``CMGNetConfig.patch_ranks()``), or an int N for the N nearest."""
+    ranks = np.arange(ranks) if np.isscalar(ranks) else np.asarray(ranks)
+    return normalize_patches(torch.from_numpy(gather_patch_points(index, query, ranks)))

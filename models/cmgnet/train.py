@@ -62,6 +62,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.device = resolve_device(cfg.device)
         self.model = CMGNet(get_preset(cfg.preset)).to(self.device)
+        self.ranks = self.model.cfg.patch_ranks()
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sampler = PatchSampler(train, cfg.batch_size, cfg.iters_per_epoch, cfg.seed)
         self.epoch, self.step_in_epoch, self.samples_seen = 0, 0, 0
@@ -146,7 +147,7 @@ class Trainer:
             while self.step_in_epoch < n_steps:
                 t0 = time.perf_counter()
                 sl = draw[self.step_in_epoch * cfg.batch_size:(self.step_in_epoch + 1) * cfg.batch_size]
-                p, t, _ = self.sampler.patches(sl, self.model.cfg.patch_size, cfg.target)
+                p, t, _ = self.sampler.patches(sl, self.ranks, cfg.target)
                 p, t = p.to(self.device), t.to(self.device)
                 n, w, r = self.model(p)
                 terms = cmgnet_loss(n, w, r, t, p)
