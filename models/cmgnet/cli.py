@@ -10,7 +10,7 @@ from pipeline.errors import CmgpipeError
 
 
 @click.command()
-@click.option("--data", "data", multiple=True, required=True,
+@click.option("--data", "data", multiple=True,
               help="Training source: builtin:NAME[,NAME], a mesh file or folder, a PCPNet list .txt or .xyz.")
 @click.option("--val", "val", multiple=True, help="Validation source (held-out shapes), same forms as --data.")
 @click.option("--preset", type=click.Choice(["paper", "fast"]), default="fast", show_default=True)
@@ -55,6 +55,8 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
     else:
         if cfg_file.exists():
             raise CmgpipeError(f"{folder}: already holds a run; use --resume {folder}")
+        if not data:
+            raise CmgpipeError("give at least one --data source")
         try:
             noise_levels = tuple(float(x) for x in noise.split(","))
         except ValueError:

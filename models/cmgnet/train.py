@@ -49,6 +49,7 @@ class TrainConfig:
     threads: int = 0
     data: List[str] = field(default_factory=list)
     val_data: List[str] = field(default_factory=list)
+    model_config: Optional[dict] = None  # overrides the preset's sizes (e.g. tiny models in tests)
 
 
 class Trainer:
@@ -61,7 +62,10 @@ class Trainer:
             torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.device = resolve_device(cfg.device)
-        self.model = CMGNet(get_preset(cfg.preset)).to(self.device)
+        from models.cmgnet.config import CMGNetConfig
+
+        mcfg = CMGNetConfig.from_dict(cfg.model_config) if cfg.model_config else get_preset(cfg.preset)
+        self.model = CMGNet(mcfg).to(self.device)
         self.ranks = self.model.cfg.patch_ranks()
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sampler = PatchSampler(train, cfg.batch_size, cfg.iters_per_epoch, cfg.seed)
@@ -158,8 +162,8 @@ class Trainer:
                 self.samples_seen += len(sl)
                 sps = len(sl) / (time.perf_counter() - t0)
                 row = {"epoch": self.epoch, "step": self.step_in_epoch, "lr": self.opt.param_groups[0]["lr"],
-                       "loss": float(terms["total"]), "samples_per_s": sps,
-                       **{k: float(v) for k, v in terms.items() if k != "total"}}
+                       "loss": float(terms["total"].detach()), "samples_per_s": sps,
+                       **{k: float(v.detach()) for k, v in terms.items() if k != "total"}}
                 if self.step_in_epoch % 10 == 0:
                     writer.writerow(row)
                     fh.flush()

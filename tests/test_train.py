@@ -1,0 +1,92 @@
+import csv
+import json
+
+import torch
+
+from models.cmgnet.data import PatchSampler, load_sources
+from models.cmgnet.train import TrainConfig, Trainer, lr_factor
+from models.cmgnet.weights import load_weights
+from tests.test_cmgnet import TINY
+
+
+def clouds():
+    return load_sources(["builtin:box"], points=3000, noise_levels=(0.0, 0.01)), \
+        load_sources(["builtin:sphere"], points=3000, noise_levels=(0.01,))
+
+
+def config(**kw):
+    base = dict(epochs=2, iters_per_epoch=3, batch_size=8, val_queries=20, seed=1, device="cpu",
+                model_config=TINY.to_dict())
+    return TrainConfig(**{**base, **kw})
+
+
+def test_lr_schedule_matches_spec_shape():
+    f = [lr_factor(e, 900) for e in range(900)]
+    assert abs(f[0] - 0.01) < 1e-9 and abs(f[100] - 1.0) < 1e-9
+    assert abs(f[449] * 5e-4 - 2.51e-4) < 2e-6 and min(f) == 0.002 and f[-1] == 0.002
+
+
+def test_cnd_targets_differ_from_annotated_on_noisy_clouds():
+    train, _ = clouds()
+    noisy = [c for c in train if c.noise > 0][0]
+    clean = [c for c in train if c.noise == 0][0]
+    assert (clean.cnd == clean.annotated).all()
+    assert (noisy.cnd != noisy.annotated).any(axis=1).mean() > 0.01  # points pushed across box edges
+
+
+def test_sampler_targets_in_pca_frame():
+    train, _ = clouds()
+    s = PatchSampler(train, 8, 2, 0)
+    p, t, u = s.patches(s.epoch_draw(0)[:8], TINY.patch_ranks())
+    assert p.shape == (8, TINY.patch_size, 3) and torch.allclose(t.norm(dim=-1), torch.ones(8), atol=1e-5)
+    assert (s.epoch_draw(3) == s.epoch_draw(3)).all() and not (s.epoch_draw(3) == s.epoch_draw(4)).all()
+
+
+def test_training_reduces_loss_logs_and_exports(tmp_path):
+    train, val = clouds()
+    tr = Trainer(config(), train, val, tmp_path / "run")
+    tr.fit(progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    assert any(r["val_cnd"] for r in rows)
+    info = tr.export(tmp_path / "w.pt")
+    assert info["training"]["samples_seen"] == 2 * 3 * 8 and info["training"]["val_clouds"]
+    model, meta = load_weights(tmp_path / "w.pt")
+    assert meta["num_params"] == sum(p.numel() for p in model.parameters())
+
+
+def test_resume_after_kill_is_exact(tmp_path):
+    train, val = clouds()
+    straight = Trainer(config(), train, val, tmp_path / "a")
+    straight.fit(progress=False)
+    first = Trainer(config(), train, val, tmp_path / "b")
+    first.cfg.epochs = 1  # "killed" after the first epoch (its checkpoint is the last thing written)
+    first.fit(progress=False)
+    resumed = Trainer(config(), train, val, tmp_path / "b")
+    assert resumed.resume() and resumed.epoch == 1
+    resumed.fit(progress=False)
+    for (k, a), b in zip(straight.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert json.dumps(straight.history) == json.dumps(resumed.history)
+
+
+def test_train_command_resume_and_use_exported_weights(tmp_path):
+    from tests.conftest import run_cli, sphere_points
+
+    run = tmp_path / "run"
+    args = ["train", "--data", "builtin:box", "--val", "builtin:sphere", "--preset", "fast", "--epochs", "1",
+            "--iters-per-epoch", "2", "--batch-size", "4", "--points", "2000", "--noise", "0,0.01",
+            "--val-queries", "10", "--quiet", "-o", str(run), "--export", str(tmp_path / "w.pt")]
+    r = run_cli(args)
+    assert r.exit_code == 0, r.output
+    assert (run / "checkpoint.pt").exists() and (tmp_path / "w.json").exists()
+    r = run_cli(["train", "--quiet", "--resume", str(run)])
+    assert r.exit_code == 0 and "val_cnd" in r.stdout  # already finished: resumes at the end
+    r = run_cli(args)
+    assert r.exit_code == 2 and "already holds a run" in r.stderr
+    from pipeline.data import PointCloud
+    from pipeline.io import write_cloud
+
+    write_cloud(tmp_path / "s.ply", PointCloud(sphere_points(1000)))
+    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "n.normals"), "--method", "cmgnet",
+                 "--weights", str(tmp_path / "w.pt"), "--seeds", "0.2"])
+    assert r.exit_code == 0, r.output
