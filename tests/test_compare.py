@@ -88,3 +88,11 @@ def test_cli_compare_exit_codes(tmp_path):
     assert r.exit_code == 1 and "1 of 1 cells failed" in r.stderr
     r = run_cli(["compare", "--shapes", "nosuchshape", "-o", str(tmp_path / "e")])
     assert r.exit_code == 2 and "unknown shape" in r.stderr
+
+
+def test_parallel_jobs_give_the_same_rows(tmp_path):
+    cells = cmp.build_grid(["torus"], [0.006], ["pca:k=12", "jet"], points=2000, downstream=False)
+    serial = cmp.run_grid(cells, tmp_path / "a", progress=False)
+    parallel = cmp.run_grid(cells, tmp_path / "b", jobs=2, progress=False)
+    for a, b in zip(serial, parallel):
+        assert a["key"] == b["key"] and a["normal_cnd_deg"] == b["normal_cnd_deg"]
