@@ -14,12 +14,12 @@ from pipeline.registry import ESTIMATORS
 @ESTIMATORS.register("pca")
 @dataclass(frozen=True)
 class PCAEstimator:
-    """Smallest-eigenvector normal of the k-nearest (or radius, absolute units) neighbourhood.
+    """Smallest-eigenvector normal of the k-nearest (or radius) neighbourhood.
 
     Args:
         k: neighbourhood size (self included), used when ``radius`` is None; with a radius, the
             maximum number of neighbours (Open3D hybrid search).
-        radius: absolute search radius, or None for pure kNN.
+        radius: search radius as a fraction of the points' bbox diagonal, or None for pure kNN.
     """
 
     k: int = 32
@@ -41,7 +41,9 @@ class PCAEstimator:
         if self.radius is None:
             param = o3d.geometry.KDTreeSearchParamKNN(int(self.k))
         else:
-            param = o3d.geometry.KDTreeSearchParamHybrid(float(self.radius), int(self.k))
+            from pipeline.data import bbox_diagonal
+
+            param = o3d.geometry.KDTreeSearchParamHybrid(float(self.radius) * bbox_diagonal(pts), int(self.k))
         pc.estimate_normals(param, fast_normal_computation=False)
         n = np.asarray(pc.normals, dtype=np.float32)
         n = n if query is None else n[query]

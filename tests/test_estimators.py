@@ -18,7 +18,7 @@ def test_sphere_normals_are_positions(est):
     assert np.percentile(unoriented_angles_deg(n, p), 99) < 3.0
 
 
-@pytest.mark.parametrize("est", [PCAEstimator(k=16), JetEstimator(k=24)])
+@pytest.mark.parametrize("est", [PCAEstimator(k=16), PCAEstimator(k=64, radius=0.03), JetEstimator(k=24)])
 def test_plane_normals_are_constant(est):
     n = est.estimate(plane_points(3000))
     assert unoriented_angles_deg(n, np.tile([0, 0, 1], (len(n), 1))).max() < 1e-2
