@@ -24,7 +24,11 @@ def main():
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
 
-    from benchmarks.cmgnet_speed import matmul_gflops, nominal_gflop
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling benchmark script
+    from cmgnet_speed import matmul_gflops, nominal_gflop
     from models.cmgnet.config import get_preset
     from models.cmgnet.loss import cmgnet_loss
     from models.cmgnet.network import CMGNet

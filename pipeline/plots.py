@@ -81,9 +81,19 @@ def pareto(rows, out: Path) -> str:
     return _save(fig, out / "pareto.png")
 
 
+def _view(pts, azim=35.0, elev=25.0):
+    """(N, 3) → screen (N, 2) and depth (N,) of an orthographic oblique view (azimuth about z, then elevation)."""
+    a, e = np.radians(azim), np.radians(elev)
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, np.cos(e), -np.sin(e)], [0, np.sin(e), np.cos(e)]])
+    q = (pts - pts.mean(0)) @ (rx @ rz).T
+    return q[:, [0, 2]], q[:, 1]
+
+
 def _scatter_view(ax, pts, vals, vmax, title):
-    order = np.argsort(pts[:, 1])  # paint far-to-near along the view axis
-    sc = ax.scatter(pts[order, 0], pts[order, 2], c=vals[order], s=1.5, cmap="inferno", vmin=0, vmax=vmax)
+    xy, depth = _view(pts)
+    order = np.argsort(-depth)  # paint far to near
+    sc = ax.scatter(xy[order, 0], xy[order, 1], c=vals[order], s=1.5, cmap="inferno", vmin=0, vmax=vmax)
     ax.set_aspect("equal")
     ax.set_axis_off()
     ax.set_title(title, fontsize=8)
@@ -92,7 +102,7 @@ def _scatter_view(ax, pts, vals, vmax, title):
 
 def error_images(rows, out: Path, max_cells: int = 12) -> List[str]:
     """Per cell: the cloud coloured by angle error and the reconstruction's vertices coloured by
-    distance to ground truth (orthographic front view, matplotlib, headless)."""
+    distance to ground truth (orthographic oblique view, matplotlib, headless)."""
     plt = _plt()
     names = []
     ok = [r for r in rows if r["status"] == "ok"]
