@@ -51,9 +51,10 @@ def spread_from_seeds(points: np.ndarray, seeds: np.ndarray, seed_normals: np.nd
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
     """Patches per batch so the largest per-edge tensor (stage 1: M1 × k × C floats per patch)
-    stays within ``budget_bytes``; 16 for ``paper``, 256 for ``fast``."""
+    stays within ``budget_bytes``, at most 64 (the fastest fast-preset batch measured on CPU):
+    16 for ``paper``, 64 for ``fast``."""
     per_patch = cfg.point_counts[1] * cfg.hier_k[0] * cfg.phi3[1] * 4
-    return int(max(8, min(256, budget_bytes // per_patch)))
+    return int(max(8, min(64, budget_bytes // per_patch)))
 
 
 @ESTIMATORS.register("cmgnet")
