@@ -202,3 +202,23 @@ def test_budget_mode_spreads_seed_normals():
         n = spread_from_seeds(pts, seeds, pts[seeds], np.arange(4000))
         a = unoriented_angles_deg(n, pts)
         assert np.median(a) < 4 and np.percentile(a, 95) < 8.5
+
+
+def test_shipped_fast_weights_load_and_predict_sensible_normals():
+    from models.cmgnet.estimator import CMGNetEstimator
+    from models.cmgnet.weights import shipped_weights
+    from pipeline.data import State
+    from stages.corrupt import Corrupt
+    from stages.load import LoadShape
+    from stages.reference import reference_normals
+
+    path = shipped_weights("fast")
+    assert path is not None
+    model, meta = load_weights(path)
+    assert meta["preset"] == "fast" and meta["num_params"] == count_parameters(model)
+    assert meta["training"]["command"].startswith("cmgpipe train") and "evaluation" in meta
+    s = Corrupt(noise=0.006).apply(LoadShape("torus", 30000).apply(State(seed=5)))
+    q = np.arange(0, 30000, 100)
+    n = CMGNetEstimator(device="cpu").estimate(s.cloud.points, q)
+    err = unoriented_angles_deg(n, reference_normals(s)[q])
+    assert np.sqrt(np.mean(err ** 2)) < 15
