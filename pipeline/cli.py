@@ -137,30 +137,11 @@ def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, o
                                 normal_params=_estimator_params(method, k, opts, weights, preset, o["device"], precision, seeds),
                                 orient=orient, denoise=denoise, reconstructor=reconstructor, depth=depth,
                                 trim_quantile=trim_quantile, seed=o["seed"], density=density, outliers=outliers)
-    state, report = _run_with_progress(pipe, o["quiet"])
+    state, report = pipe.run(progress=not o["quiet"] and sys.stderr.isatty())
     _write_outputs(Path(out_dir), state, report)
     if not o["quiet"]:
         click.echo(_metrics_table(report.metrics))
         click.echo(f"wrote {out_dir}/mesh.ply, points.ply, report.json ({report.total_seconds:.1f} s)")
-
-
-def _run_with_progress(pipe, quiet: bool):
-    from tqdm.auto import tqdm
-
-    from pipeline.composition import Pipeline
-
-    bar = tqdm(total=len(pipe), unit="stage", disable=quiet or not sys.stderr.isatty(), leave=False)
-    state, records = None, []
-    report = None
-    for name, stage in pipe.steps:
-        bar.set_description(name)
-        state, rep = Pipeline([(name, stage)], seed=pipe.seed).run(state)
-        records.extend(rep.stages)
-        report = rep
-        bar.update(1)
-    bar.close()
-    report.stages = records
-    return state, report
 
 
 @cli.command()
@@ -257,7 +238,7 @@ def run(pipeline_file, out_dir):
     pipe = _load_pipeline(pipeline_file)
     if click.get_current_context().get_parameter_source("seed").name != "DEFAULT":
         pipe.seed = o["seed"]
-    state, report = _run_with_progress(pipe, o["quiet"])
+    state, report = pipe.run(progress=not o["quiet"] and sys.stderr.isatty())
     if out_dir:
         _write_outputs(Path(out_dir), state, report)
     if not o["quiet"]:

@@ -128,11 +128,16 @@ class Pipeline:
         return dict(self.steps)
 
     def run(self, state: Optional[State] = None, progress: bool = False) -> Tuple[State, Report]:
+        """Apply every stage in order → (final state, report). ``progress``: a bar over stages."""
+        from tqdm.auto import tqdm
+
         state = state if state is not None else State(seed=self.seed)
         if state.seed != self.seed:
             state = state.replace(seed=self.seed)
         report = Report(seed=self.seed)
-        for name, stage in self.steps:
+        bar = tqdm(self.steps, unit="stage", disable=not progress, leave=False)
+        for name, stage in bar:
+            bar.set_description(name)
             t0 = time.perf_counter()
             state = stage.apply(state)
             dt = time.perf_counter() - t0

@@ -80,7 +80,6 @@ def fandisk() -> Mesh:
     cx, half = 0.2, 0.6
     arc = np.c_[cx + half * np.cos(arc_t), 0.7 + 0.3 * np.sin(arc_t)]  # smooth elliptic bump, (0.8,0.7)→(-0.4,0.7)
     profile = np.vstack([[[-1.0, 0.0], [1.0, 0.0], [1.0, 0.5], [0.8, 0.7]], arc[1:-1], [[-0.4, 0.7], [-1.0, 0.7]]])
-    # a smooth concave groove along the extrusion is added by bending z: keep exact planes instead.
     v, f = _extrude(profile, np.array([0.0, 0.35]), -0.6, 0.6)
     return Mesh(v, f, meta={"shape": "fandisk"})
 

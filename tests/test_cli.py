@@ -12,7 +12,7 @@ from stages.shapes import make_shape, sample_mesh
 from tests.conftest import run_cli
 
 
-def invoke(args, _tmp=None):
+def invoke(args):
     """(exit code, stdout, stderr) of ``cmgpipe ARGS``."""
     res = run_cli(args)
     return res.exit_code, res.stdout, res.stderr
@@ -36,7 +36,7 @@ def test_help_is_fast():
 
 
 def test_shapes_lists_all():
-    code, out, _ = invoke(["shapes"], None)
+    code, out, _ = invoke(["shapes"])
     assert code == 0 and {"sphere", "torus", "box", "cylinder", "fandisk", "star", "sheet", "genus2"} <= {
         ln.split()[0] for ln in out.splitlines()}
 
@@ -44,7 +44,7 @@ def test_shapes_lists_all():
 def test_reconstruct_shape_writes_outputs(tmp_path):
     out = tmp_path / "o"
     code, stdout, _ = invoke(["reconstruct", "--shape", "sphere", "--points", "8000", "--noise", "0.002",
-                              "--depth", "6", "-o", str(out)], tmp_path)
+                              "--depth", "6", "-o", str(out)])
     assert code == 0, stdout
     rep = json.loads((out / "report.json").read_text())
     assert [s["name"] for s in rep["stages"]][:3] == ["load", "corrupt", "normals"]
@@ -58,13 +58,13 @@ def test_reconstruct_shape_writes_outputs(tmp_path):
 def test_reconstruct_scan_file_with_gt(sphere_cloud):
     out = sphere_cloud / "o"
     code, stdout, _ = invoke(["reconstruct", str(sphere_cloud / "s.ply"), "--gt", str(sphere_cloud / "gt.ply"),
-                              "--normals", "jet", "--depth", "6", "--reconstructor", "meshlab", "-o", str(out)], None)
+                              "--normals", "jet", "--depth", "6", "--reconstructor", "meshlab", "-o", str(out)])
     assert code == 0
     assert json.loads((out / "report.json").read_text())["metrics"]["smd"] < 0.005
 
 
 def test_normals_command_ply_and_pcpnet(sphere_cloud, tmp_path):
-    code, _, _ = invoke(["normals", str(sphere_cloud / "s.ply"), "-o", str(tmp_path / "n.ply"), "--k", "12"], None)
+    code, _, _ = invoke(["normals", str(sphere_cloud / "s.ply"), "-o", str(tmp_path / "n.ply"), "--k", "12"])
     assert code == 0
     from pipeline.io import read_cloud
 
@@ -72,13 +72,13 @@ def test_normals_command_ply_and_pcpnet(sphere_cloud, tmp_path):
     assert np.percentile(np.degrees(np.arccos(np.abs((c.normals * c.points).sum(1)).clip(0, 1))), 95) < 3
     np.savetxt(tmp_path / "q.pidx", [0, 10, 20], fmt="%d")
     code, _, _ = invoke(["normals", str(sphere_cloud / "s.ply"), "-o", str(tmp_path / "n.normals"),
-                         "--method", "jet", "--indices", str(tmp_path / "q.pidx")], None)
+                         "--method", "jet", "--indices", str(tmp_path / "q.pidx")])
     assert code == 0 and np.loadtxt(tmp_path / "n.normals").shape == (3, 3)
 
 
 def test_score_command_json(sphere_cloud):
     code, out, _ = invoke(["score", str(sphere_cloud / "gt.ply"), "--gt", str(sphere_cloud / "gt.ply"),
-                           "--samples", "5000", "--json"], None)
+                           "--samples", "5000", "--json"])
     assert code == 0 and json.loads(out)["cd"] < 1e-9
 
 
@@ -88,9 +88,9 @@ def test_run_and_validate_yaml(tmp_path):
                  "  - {name: normals, type: normals, params: {method: pca, params: {k: 16}}}\n"
                  "  - {name: orient, type: orient, params: {method: oracle}}\n"
                  "  - {name: poisson, type: reconstruct, params: {depth: 5}}\n  - {name: score, type: score}\n")
-    code, out, _ = invoke(["validate", str(y)], None)
+    code, out, _ = invoke(["validate", str(y)])
     assert code == 0 and "ok: 5 steps" in out
-    code, out, _ = invoke(["run", str(y), "-o", str(tmp_path / "r")], None)
+    code, out, _ = invoke(["run", str(y), "-o", str(tmp_path / "r")])
     assert code == 0 and "smd" in out and (tmp_path / "r" / "mesh.ply").exists()
 
 
@@ -125,7 +125,7 @@ def test_bad_input_one_line_exit_2_no_output(tmp_path, monkeypatch, args, needle
     write_cloud(tmp_path / "PC.ply", PointCloud(r.random((50, 3))))
     (tmp_path / "BADSTEP.yaml").write_text("steps:\n  - {type: teleport}\n")
     before = set(p.name for p in tmp_path.rglob("*"))
-    code, out, err = invoke(args, tmp_path)
+    code, out, err = invoke(args)
     assert code == 2
     assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert set(p.name for p in tmp_path.rglob("*")) == before  # nothing written, not even a folder

@@ -95,7 +95,7 @@ def test_bad_inputs_raise_one_line(tmp_path):
     with pytest.raises(InputError, match="no faces"):
         read_mesh(tmp_path / "pc.ply")
     with pytest.raises(InputError):
-        read_indices(tmp_path / "e.xyz", 3) if False else read_indices(tmp_path / "none.pidx")
+        read_indices(tmp_path / "none.pidx")
 
 
 def test_atomic_write_leaves_nothing_on_failure(tmp_path):
