@@ -67,14 +67,39 @@ def test_output_shapes_and_unit_length():
     assert torch.allclose(r @ r.transpose(1, 2), torch.eye(3).expand(5, 3, 3), atol=1e-5)
 
 
+def randomise_batchnorm(m, seed=0):
+    """Non-trivial BN statistics and affine parameters, so that folding them is really exercised."""
+    g = torch.Generator().manual_seed(seed)
+    for mod in m.modules():
+        if isinstance(mod, torch.nn.BatchNorm1d):
+            c = mod.num_features
+            mod.running_mean.copy_(torch.randn(c, generator=g) * 0.3)
+            mod.running_var.copy_(torch.rand(c, generator=g) + 0.5)
+            mod.weight.data.copy_(torch.rand(c, generator=g) + 0.5)
+            mod.bias.data.copy_(torch.randn(c, generator=g) * 0.2)
+    return m
+
+
 def test_factorised_and_direct_forms_agree():
-    m = tiny()
+    m = randomise_batchnorm(tiny())
     x = unit_patches(6, 64)
     for train in (False, True):
         m.train(train)
         a = m.set_factorized(False)(x)[0]
         b = m.set_factorized(True)(x)[0]
         assert (a - b).abs().max() < 1e-4
+
+
+def test_factorised_training_step_matches_direct_gradients():
+    x = unit_patches(6, 64)
+    grads = []
+    for factorized in (False, True):
+        m = randomise_batchnorm(tiny()).train().set_factorized(factorized)
+        n, w, r = m(x)
+        (n.sum() + w.sum()).backward()
+        grads.append(torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]))
+    assert grads[0].shape == grads[1].shape
+    assert (grads[0] - grads[1]).abs().max() < 1e-3 * max(1.0, grads[0].abs().max().item())
 
 
 def test_batch_size_invariance_in_eval():

@@ -28,12 +28,14 @@ from pipeline.errors import CmgpipeError
 @click.option("-o", "--out", "run_dir", type=click.Path(file_okay=False), help="Run folder (new run).")
 @click.option("--resume", "resume_dir", type=click.Path(file_okay=False), help="Resume the run in this folder.")
 @click.option("--export", "export_path", type=click.Path(dir_okay=False), help="Weights file to write at the end.")
+@click.option("--init", "init", type=click.Path(dir_okay=False),
+              help="Start from this weights entry (fine-tuning; same preset).")
 @click.option("--half", is_flag=True, help="Store exported weights as float16.")
 @click.option("--seed", type=int, default=2022, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--quiet", is_flag=True)
 def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, points, noise, val_queries,
-          checkpoint_minutes, threads, run_dir, resume_dir, export_path, half, seed, device, quiet):
+          checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, half, seed, device, quiet):
     """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
     import logging
 
@@ -63,7 +65,8 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
             raise CmgpipeError(f"--noise {noise!r}: expected comma-separated numbers") from None
         cfg = TrainConfig(preset=preset, epochs=epochs, iters_per_epoch=iters_per_epoch, batch_size=batch_size,
                           lr=lr, target=target, seed=seed, device=device, checkpoint_minutes=checkpoint_minutes,
-                          val_queries=val_queries, threads=threads, data=list(data), val_data=list(val))
+                          val_queries=val_queries, threads=threads, data=list(data), val_data=list(val),
+                          init=init)
         folder.mkdir(parents=True, exist_ok=True)
         from dataclasses import asdict
 

@@ -16,6 +16,7 @@ import torch
 
 from models.cmgnet.network import CMGNet
 from models.cmgnet.patches import PatchIndex, make_patches
+from models.cmgnet.runtime import tune_allocator
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +41,8 @@ def _autocast(device: torch.device, precision: str):
 def predict_patches(model: CMGNet, patches: torch.Tensor, batch_size: int = 256, precision: str = "fp32") -> torch.Tensor:
     """(Q, N, 3) PCA-frame patches → (Q, 3) float32 normals in the PCA frame."""
     dev = next(model.parameters()).device
+    if dev.type == "cpu":
+        tune_allocator()
     out = []
     for s in range(0, len(patches), batch_size):
         x = patches[s:s + batch_size].to(dev)

@@ -189,25 +189,48 @@ class HierarchicalStage(nn.Module):
     def _local_factorized(self, f, pos, idx, m):
         """Same arithmetic as ``_local_direct``: the p_i term is computed once per centre, and for
         semantic stages W·(f_j − f_i)/r_i = (Q_j − Q_i)/r_i with Q = W·f computed once per point;
-        the per-centre normaliser r_i comes from a Gram matrix instead of gathered differences."""
+        the per-centre normaliser r_i comes from a Gram matrix instead of gathered differences.
+        In eval mode (BN folded) every per-centre term moves past the max over k, which commutes
+        with adding a constant and with dividing by r_i > 0."""
         w, b = self.local.weight_bias()
         pi = pos[:, :m]
         d = gather(pos, idx) - pi.unsqueeze(2)
         d = d / (d.norm(dim=-1, keepdim=True).amax(dim=2, keepdim=True) + self.eps)
+        centre = F.linear(pi, w[:, :3], b)  # (B, m, C)
         if self.geometric:
             t = self.phi_in(d)
-            pre = F.linear(torch.cat([d, self.phi_res(t) + t], dim=-1), w[:, 3:])
+            phi = self.phi_res(t)
+            phi = phi + t if self.training else phi.add_(t)
+            pre = F.linear(phi, w[:, 6:])
+            _addmm_(pre, d, w[:, 3:6])
         else:
             q = F.linear(f, w[:, 6:])
             sq = (f * f).sum(-1)
             gram = torch.gather(f[:, :m] @ f.transpose(1, 2), 2, idx)
             dist2 = sq[:, :m, None] + torch.gather(sq.unsqueeze(1).expand(-1, m, -1), 2, idx) - 2 * gram
-            r = dist2.clamp_min(0).amax(dim=2).sqrt() + self.eps  # (B, m)
-            pre = F.linear(d, w[:, 3:6]) + (gather(q, idx) - q[:, :m].unsqueeze(2)) / r[..., None, None]
-        pre = pre + F.linear(pi, w[:, :3], b).unsqueeze(2)
-        if self.local.bn is not None and self.training:
-            pre = self.local.bn(pre)
-        return F.relu(pre.amax(dim=2)) + f[:, :m]
+            r = (dist2.clamp_min(0).amax(dim=2).sqrt() + self.eps)[..., None]  # (B, m, 1)
+            pre = gather(q, idx)  # (B, m, k, C); r_i·W·d_ij is added so that one division by r_i follows the max
+            _addmm_(pre, d * r.unsqueeze(2), w[:, 3:6])
+            if self.training:
+                pre = (pre - q[:, :m].unsqueeze(2)) / r.unsqueeze(2)
+            else:
+                centre = centre - q[:, :m] / r
+        if self.training:
+            pre = pre + centre.unsqueeze(2)
+            if self.local.bn is not None:
+                pre = self.local.bn(pre)
+            return F.relu(pre.amax(dim=2)) + f[:, :m]
+        top = pre.amax(dim=2)
+        if not self.geometric:
+            top = top / r
+        return F.relu(top + centre) + f[:, :m]
+
+
+def _addmm_(out: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """out (..., C_out) += x (..., C_in) · wᵀ, in place (one GEMM with beta = 1), for contiguous ``out``
+    (in out's dtype: in-place ops are outside autocast's casting)."""
+    out.view(-1, out.shape[-1]).addmm_(x.reshape(-1, x.shape[-1]).to(out.dtype), w.t().to(out.dtype))
+    return out
 
 
 class Encoder(nn.Module):
@@ -277,10 +300,36 @@ class PFF(nn.Module):
         else:
             xi = torch.cat([pf, code.unsqueeze(2).expand(-1, -1, idx.shape[2], -1)], dim=-1)
             net, conds = self.inp(xi), [b["cond"](xi) for b in self.blocks]
+        if not self.training and self.factorized:
+            return self._blocks_eval(net.contiguous(), conds)
         for b, c in zip(self.blocks, conds):
             y = b["fc1"](F.relu(b["bn1"](net)))
             net = net + b["fc2"](F.relu(b["bn2"](y))) + c
         return self.out(F.relu(self.out_bn(net))).amax(dim=2)
+
+    def _blocks_eval(self, net, conds):
+        """The ResNet blocks in eval mode, in place: bn2 folded into fc1, fc2 accumulated into the
+        residual stream by one GEMM with beta = 1, and the output layer applied after the max
+        (its bias is constant over k; its weights are not, so only the bias moves)."""
+        for b, c in zip(self.blocks, conds):
+            x = F.relu_(_bn_eval(b["bn1"], net))
+            s2, t2 = _bn_affine(b["bn2"])
+            y = F.relu_(F.linear(x, b["fc1"].weight * s2[:, None], b["fc1"].bias * s2 + t2))
+            net.add_(c).add_(b["fc2"].bias)
+            _addmm_(net, y, b["fc2"].weight)
+        x = F.relu_(_bn_eval(self.out_bn, net))
+        return F.linear(x, self.out.weight).amax(dim=2) + self.out.bias
+
+
+def _bn_affine(bn: nn.BatchNorm1d):
+    """(scale, shift) of an eval-mode BatchNorm: bn(x) = x·scale + shift."""
+    s = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    return s, bn.bias - bn.running_mean * s
+
+
+def _bn_eval(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+    s, t = _bn_affine(bn)
+    return torch.addcmul(t, x, s)
 
 
 class WNP(nn.Module):

@@ -19,6 +19,8 @@ from models.cmgnet.data import PatchSampler, TrainingCloud
 from models.cmgnet.inference import resolve_device
 from models.cmgnet.loss import cmgnet_loss
 from models.cmgnet.network import CMGNet
+from models.cmgnet.runtime import tune_allocator
+from pipeline.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +52,8 @@ class TrainConfig:
     data: List[str] = field(default_factory=list)
     val_data: List[str] = field(default_factory=list)
     model_config: Optional[dict] = None  # overrides the preset's sizes (e.g. tiny models in tests)
+    init: Optional[str] = None  # weights entry to start from (fine-tuning); recorded with its sha256
+    init_sha256: Optional[str] = None
 
 
 class Trainer:
@@ -60,19 +64,40 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
+        tune_allocator()
         torch.manual_seed(cfg.seed)
         self.device = resolve_device(cfg.device)
         from models.cmgnet.config import CMGNetConfig
 
         mcfg = CMGNetConfig.from_dict(cfg.model_config) if cfg.model_config else get_preset(cfg.preset)
         self.model = CMGNet(mcfg).to(self.device)
+        self.ckpt = self.run_dir / "checkpoint.pt"
+        self.init_meta = self._load_init(cfg.init) if cfg.init else None
         self.ranks = self.model.cfg.patch_ranks()
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sampler = PatchSampler(train, cfg.batch_size, cfg.iters_per_epoch, cfg.seed)
         self.epoch, self.step_in_epoch, self.samples_seen = 0, 0, 0
         self.best_val, self.history = float("inf"), []
         self._val_sets = self._make_val_sets()
-        self.ckpt = self.run_dir / "checkpoint.pt"
+
+    def _load_init(self, path: str) -> dict:
+        """Start from a weights entry (same architecture; a resumed run takes its checkpoint instead).
+        Returns what the export records: path, sha256, and the entry's own training summary."""
+        from models.cmgnet.weights import load_weights, sha256
+
+        model, meta = load_weights(path)
+        if model.cfg != self.model.cfg:
+            raise ConfigError(f"{path}: its {meta.get('preset', '?')} config differs from this run's model")
+        digest = sha256(Path(path))
+        if self.cfg.init_sha256 and self.cfg.init_sha256 != digest:
+            raise ConfigError(f"{path}: changed since this run started (sha256 differs)")
+        self.cfg.init_sha256 = digest
+        if not self.ckpt.exists():
+            self.model.load_state_dict(model.state_dict())
+            log.info("initialised from %s (sha256 %s)", path, digest[:12])
+        t = meta.get("training", {})
+        return {"path": str(path), "sha256": digest, "samples_seen": t.get("samples_seen"),
+                "command": t.get("command"), "recipe": t.get("recipe"), "init": t.get("init")}
 
     # --- state ---
     def state_dict(self) -> dict:
@@ -198,6 +223,7 @@ class Trainer:
         info = {"training": {"recipe": asdict(self.cfg), "samples_seen": self.samples_seen,
                              "epochs_done": self.epoch, "train_clouds": [c.name for c in self.train_clouds],
                              "val_clouds": [c.name for c in self.val_clouds], "history": self.history,
+                             **({"init": self.init_meta} if self.init_meta else {}),
                              "selected": "best validation CND" if use_best and best.exists() else "last"},
                 **(meta or {})}
         return save_weights(path, self.model.cpu(), self.cfg.preset, info, half=half)
