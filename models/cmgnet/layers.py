@@ -81,9 +81,14 @@ def pairwise_sq_dist(p: torch.Tensor) -> torch.Tensor:
 def knn_from_dist(d: torch.Tensor, m: int, n: int, k: int, include_self: bool = False) -> torch.Tensor:
     """Nearest neighbours of the first ``m`` points among the first ``n`` → (B, m, k) int64.
 
-    Ranks 1…k (self excluded) or 0…k−1 (self included). Uses top-k, not a full sort.
+    ``include_self``: ranks 0…k−1, sorted nearest first (d's diagonal must be 0). Otherwise the k
+    nearest other points in no particular order, for consumers that pool over k; d's diagonal must
+    then be +inf (``exclude_self``) so one unsorted top-k suffices.
     """
-    sub = d[:, :m, :n]
-    kk = k if include_self else k + 1
-    idx = sub.topk(kk, dim=-1, largest=False, sorted=True).indices
-    return idx if include_self else idx[..., 1:]
+    return d[:, :m, :n].topk(k, dim=-1, largest=False, sorted=include_self).indices
+
+
+def exclude_self(d: torch.Tensor) -> torch.Tensor:
+    """Set the diagonal of (B, N, N) distances to +inf in place (a point is not its own neighbour)."""
+    d.diagonal(dim1=1, dim2=2).fill_(float("inf"))
+    return d

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.layers import ChannelBN, Dense, gather, knn_from_dist, pairwise_sq_dist
+from models.cmgnet.layers import ChannelBN, Dense, exclude_self, gather, knn_from_dist, pairwise_sq_dist
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -69,6 +69,8 @@ class EdgeBlock(nn.Module):
 
     def forward(self, x, pos, idx):
         if self.factorized:
+            if not self.training:
+                return self._forward_channels_first(x, pos, idx)
             return self._forward_factorized(x, pos, idx)
         h = self.transition(x)
         hj = gather(h, idx)
@@ -105,6 +107,47 @@ class EdgeBlock(nn.Module):
             pre = F.linear(e, w[:, :ne]) + F.linear(h, w[:, ne:], b).unsqueeze(2)
             acts.append(layer.finish(pre))
         return torch.cat([a.amax(dim=2) for a in acts[::-1]] + [h], dim=-1)
+
+
+    def _forward_channels_first(self, x, pos, idx):
+        """Eval-mode form of ``_forward_factorized`` with per-edge tensors laid out (C, k, B·N).
+
+        The LFE's edge layers are only 6–36 channels wide, so channels-last per-edge tensors make
+        every add and max over k a short strided loop; laid out (C, k, B·N), each layer is one wide
+        GEMM (C_out × C_in)·(C_in × k·B·N), adds and the max over k run over contiguous rows of B·N
+        points (8× faster than a max over an inner k), and the dense connections concatenate along
+        the outermost axis. The last layer (no BN, no ReLU) adds its per-point term after the max."""
+        h = self.transition(x)  # (B, N, T)
+        b_, n, t = h.shape
+        k = idx.shape[-1]
+        bn = b_ * n
+        flat = (idx + (torch.arange(b_, device=idx.device) * n).view(b_, 1, 1)).permute(2, 0, 1).reshape(-1)
+        h_cf = h.reshape(bn, t).t().contiguous()  # (T, B·N)
+
+        w, b = self.mlp[0].weight_bias()
+        if self.first:
+            g = w @ torch.cat([pos.reshape(bn, 3).t(), h_cf])  # (G, B·N)
+            pre = g.index_select(1, flat).view(-1, k, bn).sub_((g - b[:, None]).unsqueeze(1))
+        else:
+            w1, w2, w3 = w[:, :t], w[:, t:2 * t], w[:, 2 * t:]
+            pre = ((w2 + w3) @ h_cf).index_select(1, flat).view(-1, k, bn)
+            pre.add_(torch.addmm(b[:, None], w1 - w3, h_cf).unsqueeze(1))
+        acts = [F.relu_(pre)]
+        tops = []
+        for i, layer in enumerate(self.mlp[1:], start=1):
+            w, b = layer.weight_bias()
+            # W·[a_{i−1}, …, a_0, h_i]: one GEMM per dense input accumulated in place (no concatenation)
+            cols = torch.split(w, [a.shape[0] for a in acts[::-1]] + [t], dim=1)
+            pre = (cols[0] @ acts[-1].view(acts[-1].shape[0], -1)).view(-1, k, bn)
+            for wc, a in zip(cols[1:-1], acts[-2::-1]):
+                pre.view(pre.shape[0], -1).addmm_(wc, a.view(a.shape[0], -1))
+            centre = torch.addmm(b[:, None], cols[-1], h_cf)  # (G, B·N)
+            if i == len(self.mlp) - 1 and not layer.relu and layer.bn is None:
+                tops.append(pre.amax(dim=1) + centre)
+                break
+            acts.append(layer.finish(pre.add_(centre.unsqueeze(1))))
+        tops += [a.amax(dim=1) for a in acts[::-1]]
+        return torch.cat(tops + [h_cf], dim=0).t().reshape(b_, n, -1)
 
 
 class LFEBranch(nn.Module):
@@ -257,6 +300,7 @@ class Encoder(nn.Module):
         k_all = max(cfg.knn_small, cfg.knn_large, cfg.decoder_k - 1)
         full = knn_from_dist(d, counts[0], counts[0], k_all + 1, include_self=True)  # ranks 0…k_all, one top-k
         idx_s, idx_l = full[..., 1:cfg.knn_small + 1], full[..., 1:cfg.knn_large + 1]
+        exclude_self(d)  # the hierarchy's neighbourhoods are pooled, so unsorted top-k without self
         r = self.qstn(p)
         pr = p @ r
         f = self.phi3(self.aff(self.lfe_small(pr, idx_s), self.lfe_large(pr, idx_l)))
