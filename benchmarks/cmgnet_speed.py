@@ -3,7 +3,7 @@
 For both presets, fp32 and bf16, batch sizes 1/64/256: patches per second, nominal GFLOP per patch
 (FlopCounterMode on the literal concatenate-then-GEMM form, i.e. the spec's count), achieved GFLOPS
 (nominal GFLOP × patches/s), and efficiency = achieved ÷ fp32 GFLOPS of a 4096×4096 matmul measured
-in the same run. The network runs its factorised form, which computes the same function with fewer
+in the same run (the faster of one measurement before and one after the table). The network runs its factorised form, which computes the same function with fewer
 operations, so efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all
 points, and ``--seeds 0.1``), the CND cost of each seed fraction, and bf16's mean angle change.
 
@@ -60,9 +60,10 @@ def main():
     a = ap.parse_args()
 
     from models.cmgnet.config import get_preset
-    from models.cmgnet.estimator import choose_seeds, spread_from_seeds
+    from models.cmgnet.estimator import auto_batch_size, choose_seeds, spread_from_seeds
     from models.cmgnet.inference import predict_cloud
     from models.cmgnet.network import CMGNet
+    from models.cmgnet.runtime import tune_allocator
     from models.cmgnet.weights import load_weights, shipped_weights
     from pipeline.data import State
     from stages.corrupt import Corrupt
@@ -71,7 +72,9 @@ def main():
     from stages.score import rms, unoriented_angles_deg
 
     torch.manual_seed(0)
-    res = {"matmul_gflops": matmul_gflops(), "torch_threads": torch.get_num_threads(), "table": []}
+    tune_allocator()  # what the product's inference does (models/cmgnet/runtime.py)
+    mm_start = matmul_gflops()
+    res = {"matmul_gflops": mm_start, "torch_threads": torch.get_num_threads(), "table": []}
     for preset in ("paper", "fast"):
         model = CMGNet(get_preset(preset)).eval()
         g = nominal_gflop(model)
@@ -84,6 +87,10 @@ def main():
                 res["table"].append({"preset": preset, "precision": precision, "batch": batch,
                                      "patches_per_s": pps, "gflop_per_patch": g, "achieved_gflops": g * pps,
                                      "efficiency": g * pps / res["matmul_gflops"]})
+    # the machine's matmul speed drifts: use the faster of two measurements (the stricter efficiency)
+    res["matmul_gflops"] = max(mm_start, matmul_gflops())
+    for r in res["table"]:
+        r["efficiency"] = r["achieved_gflops"] / res["matmul_gflops"]
     best = lambda p, prec: max((r for r in res["table"] if r["preset"] == p and r["precision"] == prec),  # noqa
                                key=lambda r: r["patches_per_s"])
     res.update({"paper_fp32_patches_per_s": best("paper", "fp32")["patches_per_s"],
@@ -97,23 +104,24 @@ def main():
     n_pts = 20_000 if a.quick else 100_000
     s = Corrupt(noise=0.006).apply(LoadShape("fandisk", n_pts).apply(State(seed=0)))
     pts, ref = s.cloud.points, reference_normals(s)
+    bs = res["fast_cloud_batch_size"] = auto_batch_size(model.cfg)  # what `--normals cmgnet` uses
     t = time.perf_counter()
-    full = predict_cloud(model, pts, progress=False)
+    full = predict_cloud(model, pts, batch_size=bs, progress=False)
     res["fast_100k_seconds" if n_pts == 100_000 else "fast_20k_seconds"] = time.perf_counter() - t
     res["fast_all_points_cnd_deg"] = rms(unoriented_angles_deg(full, ref))
     res["seed_fractions"] = {}
     for frac in (0.05, 0.1, 0.25, 0.5):
         t = time.perf_counter()
         seeds = choose_seeds(pts, frac, "adaptive", np.random.default_rng(0))
-        n = spread_from_seeds(pts, seeds, predict_cloud(model, pts, seeds, progress=False), np.arange(len(pts)))
+        n = spread_from_seeds(pts, seeds, predict_cloud(model, pts, seeds, bs, progress=False), np.arange(len(pts)))
         dt = time.perf_counter() - t
         res["seed_fractions"][str(frac)] = {"seconds": dt, "cnd_deg": rms(unoriented_angles_deg(n, ref)),
                                             "cnd_cost_deg": rms(unoriented_angles_deg(n, ref)) - res["fast_all_points_cnd_deg"]}
         if frac == 0.1:
             res["fast_100k_seeds_seconds" if n_pts == 100_000 else "fast_20k_seeds_seconds"] = dt
     q = np.random.default_rng(1).choice(len(pts), 2000, replace=False)
-    n32 = predict_cloud(model, pts, q, progress=False)
-    n16 = predict_cloud(model, pts, q, precision="bf16", progress=False)
+    n32 = predict_cloud(model, pts, q, bs, progress=False)
+    n16 = predict_cloud(model, pts, q, bs, precision="bf16", progress=False)
     res["bf16_mean_angle_delta_deg"] = float(unoriented_angles_deg(n16, n32).mean())
     if a.json:
         print(json.dumps(res))

@@ -333,6 +333,8 @@ class PFF(nn.Module):
         """code (B, M, C_code), pr (B, N, 3), idx (B, M, k) → (B, M, H)."""
         delta = gather(pr, idx) - pr[:, : idx.shape[1]].unsqueeze(2)
         pf = torch.cat([delta, self.pos(delta)], dim=-1)
+        if not self.training and self.factorized:
+            return self._forward_eval(code, pf)
         if self.factorized:  # input and conditioning layers: code terms once per point, not per edge
             lins = [self.inp] + [b["cond"] for b in self.blocks]
             npf = pf.shape[-1]
@@ -344,23 +346,29 @@ class PFF(nn.Module):
         else:
             xi = torch.cat([pf, code.unsqueeze(2).expand(-1, -1, idx.shape[2], -1)], dim=-1)
             net, conds = self.inp(xi), [b["cond"](xi) for b in self.blocks]
-        if not self.training and self.factorized:
-            return self._blocks_eval(net.contiguous(), conds)
         for b, c in zip(self.blocks, conds):
             y = b["fc1"](F.relu(b["bn1"](net)))
             net = net + b["fc2"](F.relu(b["bn2"](y))) + c
         return self.out(F.relu(self.out_bn(net))).amax(dim=2)
 
-    def _blocks_eval(self, net, conds):
-        """The ResNet blocks in eval mode, in place: bn2 folded into fc1, fc2 accumulated into the
-        residual stream by one GEMM with beta = 1, and the output layer applied after the max
-        (its bias is constant over k; its weights are not, so only the bias moves)."""
-        for b, c in zip(self.blocks, conds):
+    def _forward_eval(self, code, pf):
+        """Eval mode, in place on one (B, M, k, H) residual stream: the input and conditioning
+        layers split into a per-edge GEMM on the position features, accumulated into the stream
+        (beta = 1), and a per-point code term (with fc2's bias) broadcast over k; bn2 folded into
+        fc1; the output layer's bias added after the max (it is constant over k)."""
+        npf = pf.shape[-1]
+        lins = [self.inp] + [b["cond"] for b in self.blocks]
+        biases = [self.inp.bias] + [b["cond"].bias + b["fc2"].bias for b in self.blocks]
+        per_point = F.linear(code, torch.cat([lin.weight[:, npf:] for lin in lins]), torch.cat(biases))
+        per_point = per_point.unsqueeze(2).split(self.inp.out_features, -1)  # (B, M, 1, H) each
+        net = F.linear(pf, self.inp.weight[:, :npf]).add_(per_point[0])
+        for b, lin, pp in zip(self.blocks, lins[1:], per_point[1:]):
             x = F.relu_(_bn_eval(b["bn1"], net))
             s2, t2 = _bn_affine(b["bn2"])
             y = F.relu_(F.linear(x, b["fc1"].weight * s2[:, None], b["fc1"].bias * s2 + t2))
-            net.add_(c).add_(b["fc2"].bias)
             _addmm_(net, y, b["fc2"].weight)
+            _addmm_(net, pf, lin.weight[:, :npf])
+            net.add_(pp)
         x = F.relu_(_bn_eval(self.out_bn, net))
         return F.linear(x, self.out.weight).amax(dim=2) + self.out.bias
 
