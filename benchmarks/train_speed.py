@@ -32,8 +32,10 @@ def main():
     from models.cmgnet.config import get_preset
     from models.cmgnet.loss import cmgnet_loss
     from models.cmgnet.network import CMGNet
+    from models.cmgnet.runtime import tune_allocator
 
     torch.manual_seed(0)
+    tune_allocator()  # as the Trainer does
     res = {"matmul_gflops": matmul_gflops(), "batch": a.batch}
     for preset in a.presets.split(","):
         cfg = get_preset(preset)

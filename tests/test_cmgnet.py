@@ -247,3 +247,16 @@ def test_shipped_fast_weights_load_and_predict_sensible_normals():
     n = CMGNetEstimator(device="cpu").estimate(s.cloud.points, q)
     err = unoriented_angles_deg(n, reference_normals(s)[q])
     assert np.sqrt(np.mean(err ** 2)) < 15
+
+
+def test_bf16_autocast_runs_and_stays_close_to_fp32():
+    from models.cmgnet.inference import predict_patches
+
+    m = randomise_batchnorm(tiny())
+    x = unit_patches(8, 64)
+    n32 = predict_patches(m, x, batch_size=4)
+    n16 = predict_patches(m, x, batch_size=4, precision="bf16")
+    assert n16.dtype == torch.float32 and torch.isfinite(n16).all()
+    assert torch.allclose(n16.norm(dim=-1), torch.ones(8), atol=1e-3)
+    cos = (n16 * n32).sum(-1).abs().clamp(max=1)
+    assert torch.rad2deg(torch.acos(cos)).mean() < 5.0  # bf16 rounding, not a different function

@@ -48,7 +48,7 @@ def predict_patches(model: CMGNet, patches: torch.Tensor, batch_size: int = 256,
         x = patches[s:s + batch_size].to(dev)
         with _autocast(dev, precision):
             n = model.predict_pca_frame(x)
-        out.append(n.float().cpu())
+        out.append(torch.nn.functional.normalize(n.float(), dim=-1).cpu())
     return torch.cat(out) if out else torch.zeros((0, 3))
 
 

@@ -71,8 +71,10 @@ def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 def pairwise_sq_dist(p: torch.Tensor) -> torch.Tensor:
     """p (B, N, 3) → (B, N, N) squared distances (‖a‖² + ‖b‖² − 2ab, clamped at 0; exact 0 on the diagonal)."""
+    p = p.float()
     sq = (p * p).sum(-1)
-    d = sq[:, :, None] + sq[:, None, :] - 2.0 * p @ p.transpose(1, 2)
+    with torch.autocast(p.device.type, enabled=False):  # bf16 distances would change the kNN graphs
+        d = sq[:, :, None] + sq[:, None, :] - 2.0 * p @ p.transpose(1, 2)
     d = d.clamp_min_(0.0)
     d.diagonal(dim1=1, dim2=2).zero_()
     return d

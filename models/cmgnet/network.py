@@ -139,8 +139,8 @@ class EdgeBlock(nn.Module):
             # W·[a_{i−1}, …, a_0, h_i]: one GEMM per dense input accumulated in place (no concatenation)
             cols = torch.split(w, [a.shape[0] for a in acts[::-1]] + [t], dim=1)
             pre = (cols[0] @ acts[-1].view(acts[-1].shape[0], -1)).view(-1, k, bn)
-            for wc, a in zip(cols[1:-1], acts[-2::-1]):
-                pre.view(pre.shape[0], -1).addmm_(wc, a.view(a.shape[0], -1))
+            for wc, a in zip(cols[1:-1], acts[-2::-1]):  # in place: outside autocast, so cast explicitly
+                pre.view(pre.shape[0], -1).addmm_(wc.to(pre.dtype), a.view(a.shape[0], -1).to(pre.dtype))
             centre = torch.addmm(b[:, None], cols[-1], h_cf)  # (G, B·N)
             if i == len(self.mlp) - 1 and not layer.relu and layer.bn is None:
                 tops.append(pre.amax(dim=1) + centre)
@@ -248,10 +248,7 @@ class HierarchicalStage(nn.Module):
             _addmm_(pre, d, w[:, 3:6])
         else:
             q = F.linear(f, w[:, 6:])
-            sq = (f * f).sum(-1)
-            gram = torch.gather(f[:, :m] @ f.transpose(1, 2), 2, idx)
-            dist2 = sq[:, :m, None] + torch.gather(sq.unsqueeze(1).expand(-1, m, -1), 2, idx) - 2 * gram
-            r = (dist2.clamp_min(0).amax(dim=2).sqrt() + self.eps)[..., None]  # (B, m, 1)
+            r = self._feature_radius(f, idx, m)[..., None]  # (B, m, 1)
             pre = gather(q, idx)  # (B, m, k, C); r_i·W·d_ij is added so that one division by r_i follows the max
             _addmm_(pre, d * r.unsqueeze(2), w[:, 3:6])
             if self.training:
@@ -267,6 +264,16 @@ class HierarchicalStage(nn.Module):
         if not self.geometric:
             top = top / r
         return F.relu(top + centre) + f[:, :m]
+
+    def _feature_radius(self, f, idx, m):
+        """r_i = max_j ‖f_j − f_i‖ + eps (B, m) from a Gram matrix, always in float32: in bf16 the
+        cancellation in ‖a‖² + ‖b‖² − 2ab would wreck small radii."""
+        with torch.autocast(f.device.type, enabled=False):
+            f = f.float()
+            sq = (f * f).sum(-1)
+            gram = torch.gather(f[:, :m] @ f.transpose(1, 2), 2, idx)
+            dist2 = sq[:, :m, None] + torch.gather(sq.unsqueeze(1).expand(-1, m, -1), 2, idx) - 2 * gram
+            return dist2.clamp_min(0).amax(dim=2).sqrt() + self.eps
 
 
 def _addmm_(out: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
