@@ -90,3 +90,34 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "n.normals"), "--method", "cmgnet",
                  "--weights", str(tmp_path / "w.pt"), "--seeds", "0.2"])
     assert r.exit_code == 0, r.output
+
+
+def test_procedural_cad_parts_are_closed_outward_and_seeded():
+    import numpy as np
+    import open3d as o3d
+
+    from stages.procedural import random_cad_parts
+    from stages.shapes import sample_mesh
+
+    parts = random_cad_parts(4, seed=5)
+    again = random_cad_parts(4, seed=5)
+    assert all(np.array_equal(a.vertices, b.vertices) for a, b in zip(parts, again))
+    for m in parts:
+        o3m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertices), o3d.utility.Vector3iVector(m.faces))
+        assert o3m.is_watertight() and not o3m.is_self_intersecting() and o3m.get_volume() > 0
+        p, n, _ = sample_mesh(m, 2000, np.random.default_rng(0))
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3m))
+        outside = scene.compute_signed_distance(o3d.core.Tensor((p + 1e-3 * n).astype(np.float32))).numpy()
+        assert (outside > 0).mean() > 0.99  # face normals point out
+
+
+def test_procedural_source_spec():
+    import pytest
+
+    from pipeline.errors import InputError
+
+    cl = load_sources(["procedural:cad:2:7"], points=2000, noise_levels=(0.0, 0.01))
+    assert [c.name for c in cl] == ["cad7_0@0", "cad7_0@0.01", "cad7_1@0", "cad7_1@0.01"]
+    with pytest.raises(InputError):
+        load_sources(["procedural:cad:x"], points=2000)

@@ -11,7 +11,8 @@ from pipeline.errors import CmgpipeError
 
 @click.command()
 @click.option("--data", "data", multiple=True,
-              help="Training source: builtin:NAME[,NAME], a mesh file or folder, a PCPNet list .txt or .xyz.")
+              help="Training source: builtin:NAME[,NAME], procedural:cad:COUNT[:SEED], a mesh file or folder, "
+                   "a PCPNet list .txt or .xyz.")
 @click.option("--val", "val", multiple=True, help="Validation source (held-out shapes), same forms as --data.")
 @click.option("--preset", type=click.Choice(["paper", "fast"]), default="fast", show_default=True)
 @click.option("--epochs", type=int, default=20, show_default=True)

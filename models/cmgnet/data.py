@@ -109,8 +109,9 @@ def load_sources(specs: List[str], points: int = 100_000, noise_levels=DEFAULT_N
                  seed: int = 0) -> List[TrainingCloud]:
     """Training clouds from source specs:
 
-    ``builtin:NAME[,NAME...]`` built-in shapes; a mesh file; a folder of meshes; ``LIST.txt`` in a
-    PCPNet folder (its shapes); a PCPNet ``.xyz`` file (that shape, clean).
+    ``builtin:NAME[,NAME...]`` built-in shapes; ``procedural:cad:COUNT[:SEED]`` random CAD-like
+    parts (``stages.procedural``); a mesh file; a folder of meshes; ``LIST.txt`` in a PCPNet folder
+    (its shapes); a PCPNet ``.xyz`` file (that shape, clean).
     """
     from stages.shapes import make_shape
 
@@ -119,6 +120,19 @@ def load_sources(specs: List[str], points: int = 100_000, noise_levels=DEFAULT_N
         if spec.startswith("builtin:"):
             for name in filter(None, spec[len("builtin:"):].split(",")):
                 clouds += clouds_from_mesh(make_shape(name), name, points, noise_levels, seed)
+            continue
+        if spec.startswith("procedural:"):
+            from stages.procedural import random_cad_parts
+
+            kind, *args = spec[len("procedural:"):].split(":")
+            try:
+                count, part_seed = int(args[0]), int(args[1]) if len(args) > 1 else 0
+            except (IndexError, ValueError):
+                raise InputError(f"{spec!r}: expected procedural:cad:COUNT[:SEED]") from None
+            if kind != "cad" or count < 1:
+                raise InputError(f"{spec!r}: expected procedural:cad:COUNT[:SEED] with COUNT ≥ 1")
+            for mesh in random_cad_parts(count, part_seed):
+                clouds += clouds_from_mesh(mesh, mesh.meta["shape"], points, noise_levels, seed)
             continue
         p = Path(spec)
         if not p.exists():
