@@ -51,10 +51,16 @@ class Dense(nn.Module):
         b = self.linear.bias if self.linear.bias is not None else torch.zeros_like(self.linear.weight[:, 0])
         return self.linear.weight, b
 
-    def finish(self, pre: torch.Tensor, relu: bool = True) -> torch.Tensor:
-        """BN (training only; folded otherwise) then ReLU on a pre-activation built from ``weight_bias``."""
+    def finish(self, pre: torch.Tensor, relu: bool = True, channels_first: bool = False) -> torch.Tensor:
+        """BN (training only; folded otherwise) then ReLU on a pre-activation built from ``weight_bias``.
+
+        ``channels_first``: ``pre`` is (C, ...) instead of (..., C); BN then runs on a (1, C, L)
+        view, which PyTorch's CPU kernels do about 3× faster than (L, C) (same statistics)."""
         if self.bn is not None and self.training:
-            pre = self.bn(pre)
+            if channels_first:
+                pre = nn.BatchNorm1d.forward(self.bn, pre.reshape(1, pre.shape[0], -1)).view_as(pre)
+            else:
+                pre = self.bn(pre)
         return F.relu(pre, inplace=True) if (relu and self.relu) else pre
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -69,9 +69,7 @@ class EdgeBlock(nn.Module):
 
     def forward(self, x, pos, idx):
         if self.factorized:
-            if not self.training:
-                return self._forward_channels_first(x, pos, idx)
-            return self._forward_factorized(x, pos, idx)
+            return self._forward_channels_first(x, pos, idx)
         h = self.transition(x)
         hj = gather(h, idx)
         hi = h.unsqueeze(2).expand_as(hj)
@@ -85,38 +83,17 @@ class EdgeBlock(nn.Module):
             u = torch.cat([a, u], dim=-1)
         return u.amax(dim=2)
 
-    def _forward_factorized(self, x, pos, idx):
-        """Same arithmetic without materialising edge concatenations: the first layer acts on
-        per-point projections (W[h_i, h_j, h_j − h_i] = (W₁ − W₃)h_i + (W₂ + W₃)h_j), and every
-        h_i term of the dense layers is computed once per point instead of once per edge."""
-        h = self.transition(x)
-        t = h.shape[-1]
-        first = self.mlp[0]
-        w, b = first.weight_bias()
-        if self.first:
-            g = F.linear(torch.cat([pos, h], dim=-1), w)
-            pre = gather(g, idx) - (g - b).unsqueeze(2)
-        else:
-            w1, w2, w3 = w[:, :t], w[:, t:2 * t], w[:, 2 * t:]
-            pre = gather(F.linear(h, w2 + w3), idx) + F.linear(h, w1 - w3, b).unsqueeze(2)
-        acts = [first.finish(pre)]
-        for layer in self.mlp[1:]:
-            w, b = layer.weight_bias()
-            e = acts[0] if len(acts) == 1 else torch.cat(acts[::-1], dim=-1)
-            ne = e.shape[-1]
-            pre = F.linear(e, w[:, :ne]) + F.linear(h, w[:, ne:], b).unsqueeze(2)
-            acts.append(layer.finish(pre))
-        return torch.cat([a.amax(dim=2) for a in acts[::-1]] + [h], dim=-1)
-
-
     def _forward_channels_first(self, x, pos, idx):
-        """Eval-mode form of ``_forward_factorized`` with per-edge tensors laid out (C, k, B·N).
+        """The literal form's arithmetic without materialising edge concatenations: the first
+        layer acts on per-point projections (W[h_i, h_j, h_j − h_i] = (W₁ − W₃)h_i + (W₂ + W₃)h_j),
+        and every h_i term of the dense layers is computed once per point instead of once per edge.
 
-        The LFE's edge layers are only 6–36 channels wide, so channels-last per-edge tensors make
-        every add and max over k a short strided loop; laid out (C, k, B·N), each layer is one wide
-        GEMM (C_out × C_in)·(C_in × k·B·N), adds and the max over k run over contiguous rows of B·N
-        points (8× faster than a max over an inner k), and the dense connections concatenate along
-        the outermost axis. The last layer (no BN, no ReLU) adds its per-point term after the max."""
+        Per-edge tensors are laid out (C, k, B·N): the edge layers are only 6–36 channels wide, so
+        channels-last they would make every add, BN and max over k a short strided loop. This way
+        each layer is one wide GEMM (C_out × C_in)·(C_in × k·B·N) accumulated in place over the
+        dense inputs, adds and the max over k run along contiguous rows of B·N points (8× faster
+        than a max over an inner k), and BN sees a (1, C, L) tensor. The last layer (no BN, no
+        ReLU) adds its per-point term after the max."""
         h = self.transition(x)  # (B, N, T)
         b_, n, t = h.shape
         k = idx.shape[-1]
@@ -132,20 +109,20 @@ class EdgeBlock(nn.Module):
             w1, w2, w3 = w[:, :t], w[:, t:2 * t], w[:, 2 * t:]
             pre = ((w2 + w3) @ h_cf).index_select(1, flat).view(-1, k, bn)
             pre.add_(torch.addmm(b[:, None], w1 - w3, h_cf).unsqueeze(1))
-        acts = [F.relu_(pre)]
+        acts = [self.mlp[0].finish(pre, channels_first=True)]
         tops = []
         for i, layer in enumerate(self.mlp[1:], start=1):
             w, b = layer.weight_bias()
             # W·[a_{i−1}, …, a_0, h_i]: one GEMM per dense input accumulated in place (no concatenation)
             cols = torch.split(w, [a.shape[0] for a in acts[::-1]] + [t], dim=1)
             pre = (cols[0] @ acts[-1].view(acts[-1].shape[0], -1)).view(-1, k, bn)
-            for wc, a in zip(cols[1:-1], acts[-2::-1]):  # in place: outside autocast, so cast explicitly
-                pre.view(pre.shape[0], -1).addmm_(wc.to(pre.dtype), a.view(a.shape[0], -1).to(pre.dtype))
+            for wc, a in zip(cols[1:-1], acts[-2::-1]):
+                pre = _wmm_acc(pre, wc, a)
             centre = torch.addmm(b[:, None], cols[-1], h_cf)  # (G, B·N)
             if i == len(self.mlp) - 1 and not layer.relu and layer.bn is None:
                 tops.append(pre.amax(dim=1) + centre)
                 break
-            acts.append(layer.finish(pre.add_(centre.unsqueeze(1))))
+            acts.append(layer.finish(pre.add_(centre.unsqueeze(1)), channels_first=True))
         tops += [a.amax(dim=1) for a in acts[::-1]]
         return torch.cat(tops + [h_cf], dim=0).t().reshape(b_, n, -1)
 
@@ -245,12 +222,12 @@ class HierarchicalStage(nn.Module):
             phi = self.phi_res(t)
             phi = phi + t if self.training else phi.add_(t)
             pre = F.linear(phi, w[:, 6:])
-            _addmm_(pre, d, w[:, 3:6])
+            pre = _addmm_(pre, d, w[:, 3:6])
         else:
             q = F.linear(f, w[:, 6:])
             r = self._feature_radius(f, idx, m)[..., None]  # (B, m, 1)
             pre = gather(q, idx)  # (B, m, k, C); r_i·W·d_ij is added so that one division by r_i follows the max
-            _addmm_(pre, d * r.unsqueeze(2), w[:, 3:6])
+            pre = _addmm_(pre, d * r.unsqueeze(2), w[:, 3:6])
             if self.training:
                 pre = (pre - q[:, :m].unsqueeze(2)) / r.unsqueeze(2)
             else:
@@ -276,11 +253,24 @@ class HierarchicalStage(nn.Module):
             return dist2.clamp_min(0).amax(dim=2).sqrt() + self.eps
 
 
+def _gemm_acc(out: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """out + a·b for 2-D ``out`` as one GEMM with beta = 1: in place when no gradient is recorded
+    (in place on a view would make autograd copy the whole tensor in backward); in out's dtype
+    (in-place ops are outside autocast's casting)."""
+    a, b = a.to(out.dtype), b.to(out.dtype)
+    if torch.is_grad_enabled() and (out.requires_grad or a.requires_grad or b.requires_grad):
+        return torch.addmm(out, a, b)
+    return out.addmm_(a, b)
+
+
 def _addmm_(out: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """out (..., C_out) += x (..., C_in) · wᵀ, in place (one GEMM with beta = 1), for contiguous ``out``
-    (in out's dtype: in-place ops are outside autocast's casting)."""
-    out.view(-1, out.shape[-1]).addmm_(x.reshape(-1, x.shape[-1]).to(out.dtype), w.t().to(out.dtype))
-    return out
+    """Channels-last: out (..., C_out) + x (..., C_in) · wᵀ → (..., C_out), ``out`` contiguous."""
+    return _gemm_acc(out.view(-1, out.shape[-1]), x.reshape(-1, x.shape[-1]), w.t()).view(out.shape)
+
+
+def _wmm_acc(out: torch.Tensor, w: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """Channels-first: out (C_out, ...) + w (C_out, C_in) · a (C_in, ...) → (C_out, ...)."""
+    return _gemm_acc(out.view(out.shape[0], -1), w, a.reshape(a.shape[0], -1)).view(out.shape)
 
 
 class Encoder(nn.Module):
@@ -373,8 +363,8 @@ class PFF(nn.Module):
             x = F.relu_(_bn_eval(b["bn1"], net))
             s2, t2 = _bn_affine(b["bn2"])
             y = F.relu_(F.linear(x, b["fc1"].weight * s2[:, None], b["fc1"].bias * s2 + t2))
-            _addmm_(net, y, b["fc2"].weight)
-            _addmm_(net, pf, lin.weight[:, :npf])
+            net = _addmm_(net, y, b["fc2"].weight)
+            net = _addmm_(net, pf, lin.weight[:, :npf])
             net.add_(pp)
         x = F.relu_(_bn_eval(self.out_bn, net))
         return F.linear(x, self.out.weight).amax(dim=2) + self.out.bias
