@@ -294,7 +294,7 @@ class Encoder(nn.Module):
         cfg = self.cfg
         counts = cfg.point_counts
         d = pairwise_sq_dist(p)  # rotation-invariant: reused after the QSTN
-        k_all = max(cfg.knn_small, cfg.knn_large, cfg.decoder_k - 1)
+        k_all = max(cfg.knn_small, cfg.knn_large, cfg.decoder_k - 1, cfg.hier_k[0])
         full = knn_from_dist(d, counts[0], counts[0], k_all + 1, include_self=True)  # ranks 0…k_all, one top-k
         idx_s, idx_l = full[..., 1:cfg.knn_small + 1], full[..., 1:cfg.knn_large + 1]
         exclude_self(d)  # the hierarchy's neighbourhoods are pooled, so unsorted top-k without self
@@ -303,7 +303,10 @@ class Encoder(nn.Module):
         f = self.phi3(self.aff(self.lfe_small(pr, idx_s), self.lfe_large(pr, idx_l)))
         g = None
         for h, stage in enumerate(self.stages):
-            idx = knn_from_dist(d, counts[h + 1], counts[h], cfg.hier_k[h])
+            if h == 0:  # candidates = the whole patch: the first stage's neighbours are ranks 1…k of ``full``
+                idx = full[:, :counts[1], 1:cfg.hier_k[0] + 1]
+            else:
+                idx = knn_from_dist(d, counts[h + 1], counts[h], cfg.hier_k[h])
             f, g = stage(f, pr, idx, counts[h + 1], g)
         f = self.head_res(f) + f
         return self.head_code(f), r, pr, full[:, :counts[3], :cfg.decoder_k]
