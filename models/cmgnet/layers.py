@@ -1,8 +1,9 @@
-"""Channels-last building blocks: every point-wise layer is one large GEMM over (..., C).
+"""Building blocks: every point-wise layer is one large GEMM, channels-last (..., C) by default.
 
 ``Dense`` = Linear → BatchNorm → ReLU (the repository's Conv1D / Conv2D / FC / FCL units, which
 are the same arithmetic on 1×1 kernels). In eval mode the BatchNorm is folded into the Linear
-weights, so inference runs GEMM + ReLU only.
+weights, so inference runs GEMM + ReLU only. Narrow per-edge layers may hold their tensors
+channels-first (C, ...) and apply the same weights from the left (``Dense.finish(channels_first=True)``).
 """
 from __future__ import annotations
 
