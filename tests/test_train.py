@@ -79,6 +79,8 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     r = run_cli(args)
     assert r.exit_code == 0, r.output
     assert (run / "checkpoint.pt").exists() and (tmp_path / "w.json").exists()
+    cmd = json.loads((tmp_path / "w.json").read_text())["training"]["command"]
+    assert cmd.startswith("cmgpipe train --data builtin:box --val builtin:sphere") and "--quiet" in cmd
     r = run_cli(["train", "--quiet", "--resume", str(run)])
     assert r.exit_code == 0 and "val_cnd" in r.stdout  # already finished: resumes at the end
     r = run_cli(args)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 import click
@@ -54,6 +55,7 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
             raise CmgpipeError(f"{folder}: not a training run (no train_config.json)")
         saved = json.loads(cfg_file.read_text())
         cfg = TrainConfig(**saved["train"])
+        command = saved.get("command")
         noise_levels, points = tuple(saved["noise"]), saved["points"]
     else:
         if cfg_file.exists():
@@ -73,7 +75,9 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
 
         from pipeline.io import write_text
 
-        write_text(cfg_file, json.dumps({"train": asdict(cfg), "noise": noise_levels, "points": points}, indent=2))
+        command = _command_line(click.get_current_context())
+        write_text(cfg_file, json.dumps({"train": asdict(cfg), "noise": noise_levels, "points": points,
+                                         "command": command}, indent=2))
     cache = folder / "data_cache"
     train_clouds = load_sources(cfg.data, points, noise_levels, cache, cfg.seed)
     val_clouds = load_sources(cfg.val_data, points, noise_levels, cache, cfg.seed + 1) if cfg.val_data else []
@@ -82,5 +86,24 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
     result = trainer.fit(progress=not quiet)
     click.echo(json.dumps(result))
     if export_path:
-        info = trainer.export(Path(export_path), half=half)
+        info = trainer.export(Path(export_path), half=half, command=command)
         click.echo(f"exported {export_path} ({info['num_params']} parameters, sha256 {info['sha256'][:12]})")
+
+
+def _command_line(ctx: click.Context) -> str:
+    """The canonical ``cmgpipe train …`` line for this run (every option not at its default)."""
+    parts = ["cmgpipe", "train"]
+    for p in ctx.command.params:
+        if not isinstance(p, click.Option):
+            continue
+        value = ctx.params.get(p.name)
+        if value is None or value == p.default or (p.multiple and not value):
+            continue
+        flag = max(p.opts, key=len)
+        if p.is_flag:
+            parts.append(flag)
+            continue
+        for v in (value if p.multiple else [value]):
+            parts += [flag, str(v)]
+    return shlex.join(parts)
+

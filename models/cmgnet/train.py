@@ -213,8 +213,10 @@ class Trainer:
         fh.close()
         return self.history[-1] if self.history else {}
 
-    def export(self, path: Path, meta: Optional[dict] = None, use_best: bool = True, half: bool = False) -> dict:
-        """Write a weights entry (best validation state by default) with its training record."""
+    def export(self, path: Path, meta: Optional[dict] = None, use_best: bool = True, half: bool = False,
+               command: Optional[str] = None) -> dict:
+        """Write a weights entry (best validation state by default) with its training record
+        (``command``: the command line that started the run, when known)."""
         from models.cmgnet.weights import save_weights
 
         best = self.run_dir / "best.pt"
@@ -224,6 +226,7 @@ class Trainer:
                              "epochs_done": self.epoch, "train_clouds": [c.name for c in self.train_clouds],
                              "val_clouds": [c.name for c in self.val_clouds], "history": self.history,
                              **({"init": self.init_meta} if self.init_meta else {}),
+                             **({"command": command} if command else {}),
                              "selected": "best validation CND" if use_best and best.exists() else "last"},
                 **(meta or {})}
         return save_weights(path, self.model.cpu(), self.cfg.preset, info, half=half)
