@@ -3,6 +3,7 @@ CSV log, checkpoints every few minutes, exact resume, export to a weights entry.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -86,7 +87,7 @@ class Trainer:
         from models.cmgnet.weights import load_weights, sha256
 
         model, meta = load_weights(path)
-        if model.cfg != self.model.cfg:
+        if dataclasses.replace(model.cfg, patch_support=self.model.cfg.patch_support) != self.model.cfg:
             raise ConfigError(f"{path}: its {meta.get('preset', '?')} config differs from this run's model")
         digest = sha256(Path(path))
         if self.cfg.init_sha256 and self.cfg.init_sha256 != digest:
