@@ -130,7 +130,9 @@ machine): paper 5.54 GFLOP/patch, 3.2 patches/s; patch 256 + halved k and widths
 (1/16, too much); patch 200: 0.268 (1/20.6); this preset: 0.205 GFLOP (1/27), 80 patches/s before
 the factorised edge layers. A patch of 224 nearest points on a 100k-point cloud still spans
 about three noise sigmas at PCPNet's high noise (0.012 of the diagonal); accuracy of the
-shipped weights against PCA and jet is in their metadata.
+shipped weights against PCA and jet is in their metadata. The shipped weights were trained with
+this preset but run with ``patch_support`` 400, chosen on the validation shapes
+(``benchmarks/select_patch_support.py``): a 700-neighbour support spans both sides of thin parts.
 """
 
 PRESETS = {"paper": PAPER, "fast": FAST}
