@@ -123,3 +123,20 @@ def test_procedural_source_spec():
     assert [c.name for c in cl] == ["cad7_0@0", "cad7_0@0.01", "cad7_1@0", "cad7_1@0.01"]
     with pytest.raises(InputError):
         load_sources(["procedural:cad:x"], points=2000)
+
+
+def test_init_starts_from_an_entry_and_resume_keeps_its_record(tmp_path):
+    train, val = clouds()
+    base = Trainer(config(epochs=1), train, val, tmp_path / "base")
+    base.fit(progress=False)
+    base.export(tmp_path / "base.pt")
+    ft = Trainer(config(init=str(tmp_path / "base.pt")), train, val, tmp_path / "ft")
+    for a, b in zip(base.model.state_dict().values(), ft.model.state_dict().values()):
+        assert torch.equal(a, b)  # starts exactly where the entry ended
+    ft.cfg.epochs = 1
+    ft.fit(progress=False)
+    (tmp_path / "base.pt").unlink()  # a resumed run no longer needs the init entry
+    again = Trainer(config(init=str(tmp_path / "base.pt")), train, val, tmp_path / "ft")
+    assert again.resume()
+    info = again.export(tmp_path / "ft_w.pt")
+    assert info["training"]["init"]["sha256"] == ft.init_meta["sha256"] and info["training"]["init"]["path"]

@@ -54,7 +54,6 @@ class TrainConfig:
     val_data: List[str] = field(default_factory=list)
     model_config: Optional[dict] = None  # overrides the preset's sizes (e.g. tiny models in tests)
     init: Optional[str] = None  # weights entry to start from (fine-tuning); recorded with its sha256
-    init_sha256: Optional[str] = None
 
 
 class Trainer:
@@ -73,7 +72,8 @@ class Trainer:
         mcfg = CMGNetConfig.from_dict(cfg.model_config) if cfg.model_config else get_preset(cfg.preset)
         self.model = CMGNet(mcfg).to(self.device)
         self.ckpt = self.run_dir / "checkpoint.pt"
-        self.init_meta = self._load_init(cfg.init) if cfg.init else None
+        # a resumed run takes its weights and its record of the init entry from the checkpoint
+        self.init_meta = self._load_init(cfg.init) if cfg.init and not self.ckpt.exists() else None
         self.ranks = self.model.cfg.patch_ranks()
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sampler = PatchSampler(train, cfg.batch_size, cfg.iters_per_epoch, cfg.seed)
@@ -82,20 +82,16 @@ class Trainer:
         self._val_sets = self._make_val_sets()
 
     def _load_init(self, path: str) -> dict:
-        """Start from a weights entry (same architecture; a resumed run takes its checkpoint instead).
-        Returns what the export records: path, sha256, and the entry's own training summary."""
+        """Start from a weights entry (same architecture; ``patch_support`` may differ, it changes no
+        weight). Returns what the export records: path, sha256, and the entry's own training summary."""
         from models.cmgnet.weights import load_weights, sha256
 
         model, meta = load_weights(path)
         if dataclasses.replace(model.cfg, patch_support=self.model.cfg.patch_support) != self.model.cfg:
             raise ConfigError(f"{path}: its {meta.get('preset', '?')} config differs from this run's model")
+        self.model.load_state_dict(model.state_dict())
         digest = sha256(Path(path))
-        if self.cfg.init_sha256 and self.cfg.init_sha256 != digest:
-            raise ConfigError(f"{path}: changed since this run started (sha256 differs)")
-        self.cfg.init_sha256 = digest
-        if not self.ckpt.exists():
-            self.model.load_state_dict(model.state_dict())
-            log.info("initialised from %s (sha256 %s)", path, digest[:12])
+        log.info("initialised from %s (sha256 %s)", path, digest[:12])
         t = meta.get("training", {})
         return {"path": str(path), "sha256": digest, "samples_seen": t.get("samples_seen"),
                 "command": t.get("command"), "recipe": t.get("recipe"), "init": t.get("init")}
@@ -105,7 +101,8 @@ class Trainer:
         return {"model": self.model.state_dict(), "opt": self.opt.state_dict(), "epoch": self.epoch,
                 "step_in_epoch": self.step_in_epoch, "samples_seen": self.samples_seen,
                 "best_val": self.best_val, "history": json.dumps(self.history),
-                "train_config": json.dumps(asdict(self.cfg)), "torch_rng": torch.get_rng_state()}
+                "train_config": json.dumps(asdict(self.cfg)), "torch_rng": torch.get_rng_state(),
+                "init_meta": json.dumps(self.init_meta)}
 
     def save(self):
         from pipeline.io import atomic_path
@@ -123,6 +120,7 @@ class Trainer:
         self.epoch, self.step_in_epoch = int(s["epoch"]), int(s["step_in_epoch"])
         self.samples_seen, self.best_val = int(s["samples_seen"]), float(s["best_val"])
         self.history = json.loads(s["history"])
+        self.init_meta = json.loads(s.get("init_meta", "null"))
         torch.set_rng_state(s["torch_rng"])
         log.info("resumed at epoch %d step %d", self.epoch, self.step_in_epoch)
         return True
