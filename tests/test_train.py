@@ -75,12 +75,17 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     run = tmp_path / "run"
     args = ["train", "--data", "builtin:box", "--val", "builtin:sphere", "--preset", "fast", "--epochs", "1",
             "--iters-per-epoch", "2", "--batch-size", "4", "--points", "2000", "--noise", "0,0.01",
-            "--val-queries", "10", "--quiet", "-o", str(run), "--export", str(tmp_path / "w.pt")]
+            "--val-queries", "10", "--patch-support", "300", "--quiet", "-o", str(run),
+            "--export", str(tmp_path / "w.pt")]
     r = run_cli(args)
     assert r.exit_code == 0, r.output
     assert (run / "checkpoint.pt").exists() and (tmp_path / "w.json").exists()
-    cmd = json.loads((tmp_path / "w.json").read_text())["training"]["command"]
+    meta = json.loads((tmp_path / "w.json").read_text())
+    cmd = meta["training"]["command"]
     assert cmd.startswith("cmgpipe train --data builtin:box --val builtin:sphere") and "--quiet" in cmd
+    assert "--patch-support 300" in cmd and meta["config"]["patch_support"] == 300
+    r = run_cli(["train", "--data", "builtin:box", "--patch-support", "-1", "-o", str(tmp_path / "bad")])
+    assert r.exit_code == 2 and "--patch-support -1" in r.stderr
     r = run_cli(["train", "--quiet", "--resume", str(run)])
     assert r.exit_code == 0 and "val_cnd" in r.stdout  # already finished: resumes at the end
     r = run_cli(args)

@@ -32,12 +32,14 @@ from pipeline.errors import CmgpipeError
 @click.option("--export", "export_path", type=click.Path(dir_okay=False), help="Weights file to write at the end.")
 @click.option("--init", "init", type=click.Path(dir_okay=False),
               help="Start from this weights entry (fine-tuning; same preset).")
+@click.option("--patch-support", type=int, default=None,
+              help="Neighbour ranks a patch spans (overrides the preset's; 0: dense N nearest).")
 @click.option("--half", is_flag=True, help="Store exported weights as float16.")
 @click.option("--seed", type=int, default=2022, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--quiet", is_flag=True)
 def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, points, noise, val_queries,
-          checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, half, seed, device, quiet):
+          checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, patch_support, half, seed, device, quiet):
     """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
     import logging
 
@@ -66,10 +68,19 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
             noise_levels = tuple(float(x) for x in noise.split(","))
         except ValueError:
             raise CmgpipeError(f"--noise {noise!r}: expected comma-separated numbers") from None
+        model_config = None
+        if patch_support is not None:
+            import dataclasses
+
+            from models.cmgnet.config import get_preset
+
+            if patch_support < 0:
+                raise CmgpipeError(f"--patch-support {patch_support}: must be >= 0")
+            model_config = dataclasses.replace(get_preset(preset), patch_support=patch_support).to_dict()
         cfg = TrainConfig(preset=preset, epochs=epochs, iters_per_epoch=iters_per_epoch, batch_size=batch_size,
                           lr=lr, target=target, seed=seed, device=device, checkpoint_minutes=checkpoint_minutes,
                           val_queries=val_queries, threads=threads, data=list(data), val_data=list(val),
-                          init=init)
+                          init=init, model_config=model_config)
         folder.mkdir(parents=True, exist_ok=True)
         from dataclasses import asdict
 
