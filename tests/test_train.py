@@ -86,8 +86,9 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     assert "--patch-support 300" in cmd and meta["config"]["patch_support"] == 300
     r = run_cli(["train", "--data", "builtin:box", "--patch-support", "-1", "-o", str(tmp_path / "bad")])
     assert r.exit_code == 2 and "--patch-support -1" in r.stderr
-    r = run_cli(["train", "--quiet", "--resume", str(run)])
-    assert r.exit_code == 0 and "val_cnd" in r.stdout  # already finished: resumes at the end
+    r = run_cli(["train", "--quiet", "--resume", str(run), "--export", str(tmp_path / "last.pt"), "--select", "last"])
+    assert r.exit_code == 0 and "val_cnd" in r.stdout  # already finished: resumes at the end, exports again
+    assert json.loads((tmp_path / "last.json").read_text())["training"]["selected"] == "last"
     r = run_cli(args)
     assert r.exit_code == 2 and "already holds a run" in r.stderr
     from pipeline.data import PointCloud

@@ -34,12 +34,15 @@ from pipeline.errors import CmgpipeError
               help="Start from this weights entry (fine-tuning; same preset).")
 @click.option("--patch-support", type=int, default=None,
               help="Neighbour ranks a patch spans (overrides the preset's; 0: dense N nearest).")
+@click.option("--select", "select", type=click.Choice(["best", "last"]), default="best", show_default=True,
+              help="Which state --export writes: best validation CND, or the last step.")
 @click.option("--half", is_flag=True, help="Store exported weights as float16.")
 @click.option("--seed", type=int, default=2022, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--quiet", is_flag=True)
 def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, points, noise, val_queries,
-          checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, patch_support, half, seed, device, quiet):
+          checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, patch_support, select, half, seed,
+          device, quiet):
     """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
     import logging
 
@@ -97,7 +100,7 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
     result = trainer.fit(progress=not quiet)
     click.echo(json.dumps(result))
     if export_path:
-        info = trainer.export(Path(export_path), half=half, command=command)
+        info = trainer.export(Path(export_path), half=half, command=command, use_best=select == "best")
         click.echo(f"exported {export_path} ({info['num_params']} parameters, sha256 {info['sha256'][:12]})")
 
 
