@@ -249,6 +249,16 @@ def test_shipped_fast_weights_load_and_predict_sensible_normals():
     assert np.sqrt(np.mean(err ** 2)) < 15
 
 
+def test_cloud_smaller_than_a_patch_warns_and_still_gives_unit_normals(caplog):
+    from models.cmgnet.estimator import CMGNetEstimator
+
+    pts = sphere_points(150)
+    with caplog.at_level("WARNING"):
+        n = CMGNetEstimator(device="cpu").estimate(pts)
+    assert "fewer than the" in caplog.text and n.shape == (150, 3)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-4)
+
+
 def test_bf16_autocast_runs_and_stays_close_to_fp32():
     from models.cmgnet.inference import predict_patches
 

@@ -106,6 +106,10 @@ class CMGNetEstimator:
         batch = self.batch_size or auto_batch_size(cfg)
         pts = check_points(points, 3)
         q = np.arange(len(pts)) if query is None else np.asarray(query, np.int64)
+        if len(pts) < cfg.neighbours_needed:
+            log.warning("cmgnet: the cloud has %d points, fewer than the %d neighbours a patch spans; patches "
+                        "repeat points and the normals are unreliable (pca suits clouds this small)",
+                        len(pts), cfg.neighbours_needed)
         progress = sys.stderr.isatty() and log.getEffectiveLevel() <= logging.WARNING
         if self.seeds is None or self.seeds >= 1:
             return predict_cloud(model, pts, q, batch, precision=self.precision, progress=progress)
