@@ -83,7 +83,7 @@ def main():
     b16, other32 = f32.bfloat16(), torch.randn(1 << 24)
     other16 = other32.bfloat16()
     kernels = {"relu_": lambda t, u: t.relu_(), "add_": lambda t, u: t.add_(u),
-               "max over 16": lambda t, u: t.view(-1, 16, 64).amax(1) if t.numel() % 1024 == 0 else None}
+               "max over 16": lambda t, u: t.view(-1, 16, 64).amax(1)}
     for name, fn in kernels.items():
         t32 = _seconds(lambda: fn(f32, other32), 10) * 1e3
         t16 = _seconds(lambda: fn(b16, other16), 10) * 1e3
