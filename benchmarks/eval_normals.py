@@ -10,7 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes"
+from heldout import test_specs, val_specs
 
 
 def main():
@@ -28,13 +28,8 @@ def main():
     from models.jet import JetEstimator
 
     weights = a.weights or str(shipped_weights("fast"))
-    test = ["builtin:sphere,cylinder,genus2"]
-    val = ["builtin:star"]
-    if SHARED.exists():
-        test += [str(SHARED / "rocker-arm.obj"), str(SHARED / "libigl_fandisk.off")]
-        val += [str(SHARED / "spot.obj")]
     est = {"jet (k=64)": JetEstimator(k=64), "cmgnet fast": CMGNetEstimator(weights=weights, device="cpu")}
-    res = evaluate(test, val, est, points=a.points, queries=a.queries)
+    res = evaluate(test_specs(), val_specs(), est, points=a.points, queries=a.queries)
     res["weights"] = weights
     if a.json:
         print(json.dumps(res))

@@ -6,9 +6,8 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes"
+from heldout import TEST_SEED, test_specs
 
 
 def main():
@@ -20,21 +19,16 @@ def main():
 
     from models.cmgnet.data import load_sources
     from models.cmgnet.estimator import CMGNetEstimator
-    from models.cmgnet.evaluate import query_indices
+    from models.cmgnet.evaluate import score_estimator
     from models.pca import PCAEstimator
-    from stages.score import rms, unoriented_angles_deg
 
-    specs = ["builtin:sphere,cylinder,genus2"]
-    if SHARED.exists():
-        specs += [str(SHARED / "rocker-arm.obj"), str(SHARED / "libigl_fandisk.off")]
     noise = tuple(float(x) for x in a.noise.split(","))
-    clouds = load_sources(specs, 100_000, noise, seed=100)  # the clouds eval_normals.py scores
+    clouds = load_sources(test_specs(), 100_000, noise, seed=TEST_SEED)  # the clouds eval_normals.py scores
     ests = {"pca k=256": PCAEstimator(k=256), "pca k=128": PCAEstimator(k=128),
             "cmgnet": CMGNetEstimator(weights=a.weights, device="cpu")}
     print("cloud".ljust(22) + "".join(n.rjust(12) for n in ests) + "   (CND, degrees)")
     for c in clouds:
-        q = query_indices(c, a.queries, 0)
-        vals = [rms(unoriented_angles_deg(e.estimate(c.points, q), c.cnd[q])) for e in ests.values()]
+        vals = [score_estimator(e, [c], a.queries)[c.noise]["cnd"] for e in ests.values()]
         print(c.name.ljust(22) + "".join(f"{v:12.2f}" for v in vals))
 
 

@@ -17,6 +17,8 @@ from stages.score import rms, unoriented_angles_deg
 
 log = logging.getLogger(__name__)
 
+TEST_SEED, VAL_SEED = 100, 200  # added to ``evaluate``'s seed: the noise draws of test and validation clouds
+
 
 def query_indices(cloud: TrainingCloud, n: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng([seed, len(cloud.points)])
@@ -68,8 +70,8 @@ def evaluate(test_specs: List[str], val_specs: List[str], estimators: Dict[str, 
     """Run the table. ``estimators``: name → estimator object (PCA with validated k is added)."""
     from models.pca import PCAEstimator
 
-    test = load_sources(test_specs, points, noise_levels, seed=seed + 100)
-    val = load_sources(val_specs, points, noise_levels, seed=seed + 200) if val_specs else test
+    test = load_sources(test_specs, points, noise_levels, seed=seed + TEST_SEED)
+    val = load_sources(val_specs, points, noise_levels, seed=seed + VAL_SEED) if val_specs else test
     val_scores = {k: score_estimator(PCAEstimator(k=k), val, queries // 2, seed) for k in pca_ks}
     best_k = {s: min(pca_ks, key=lambda k: val_scores[k][s]["cnd"]) for s in noise_levels}
     table, pca_angles, vs_pca = {"pca (val. k)": {}}, {}, {}
