@@ -24,6 +24,8 @@ from pipeline.errors import CmgpipeError
               help="cnd: normal of the nearest clean surface point (paper); annotated: the ablation.")
 @click.option("--points", type=int, default=100_000, show_default=True, help="Points sampled per mesh.")
 @click.option("--noise", default="0,0.00125,0.006,0.012", show_default=True, help="Noise levels for meshes.")
+@click.option("--val-noise", default="0,0.00125,0.006,0.012", show_default=True,
+              help="Noise levels of the validation clouds (PCPNet protocol by default, whatever --noise is).")
 @click.option("--val-queries", type=int, default=400, show_default=True)
 @click.option("--checkpoint-minutes", type=float, default=5.0, show_default=True)
 @click.option("--threads", type=int, default=0, help="torch threads (0: torch's default).")
@@ -40,7 +42,7 @@ from pipeline.errors import CmgpipeError
 @click.option("--seed", type=int, default=2022, show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--quiet", is_flag=True)
-def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, points, noise, val_queries,
+def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, points, noise, val_noise, val_queries,
           checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, patch_support, select, half, seed,
           device, quiet):
     """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
@@ -62,15 +64,13 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
         cfg = TrainConfig(**saved["train"])
         command = saved.get("command")
         noise_levels, points = tuple(saved["noise"]), saved["points"]
+        val_levels = tuple(saved.get("val_noise", saved["noise"]))
     else:
         if cfg_file.exists():
             raise CmgpipeError(f"{folder}: already holds a run; use --resume {folder}")
         if not data:
             raise CmgpipeError("give at least one --data source")
-        try:
-            noise_levels = tuple(float(x) for x in noise.split(","))
-        except ValueError:
-            raise CmgpipeError(f"--noise {noise!r}: expected comma-separated numbers") from None
+        noise_levels, val_levels = _levels("--noise", noise), _levels("--val-noise", val_noise)
         model_config = None
         if patch_support is not None:
             import dataclasses
@@ -90,11 +90,12 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
         from pipeline.io import write_text
 
         command = _command_line(click.get_current_context())
-        write_text(cfg_file, json.dumps({"train": asdict(cfg), "noise": noise_levels, "points": points,
-                                         "command": command}, indent=2))
+        saved = {"train": asdict(cfg), "noise": noise_levels, "val_noise": val_levels, "points": points,
+                 "command": command}
+        write_text(cfg_file, json.dumps(saved, indent=2))
     cache = folder / "data_cache"
     train_clouds = load_sources(cfg.data, points, noise_levels, cache, cfg.seed)
-    val_clouds = load_sources(cfg.val_data, points, noise_levels, cache, cfg.seed + 1) if cfg.val_data else []
+    val_clouds = load_sources(cfg.val_data, points, val_levels, cache, cfg.seed + 1) if cfg.val_data else []
     trainer = Trainer(cfg, train_clouds, val_clouds, folder)
     trainer.resume()
     result = trainer.fit(progress=not quiet)
@@ -102,6 +103,17 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
     if export_path:
         info = trainer.export(Path(export_path), half=half, command=command, use_best=select == "best")
         click.echo(f"exported {export_path} ({info['num_params']} parameters, sha256 {info['sha256'][:12]})")
+
+
+def _levels(option: str, text: str) -> tuple:
+    """``"0,0.006"`` → ``(0.0, 0.006)``; a one-line error for anything else (negative levels included)."""
+    try:
+        levels = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise CmgpipeError(f"{option} {text!r}: expected comma-separated numbers") from None
+    if any(s < 0 for s in levels):
+        raise CmgpipeError(f"{option} {text!r}: noise levels must be >= 0")
+    return levels
 
 
 def _command_line(ctx: click.Context) -> str:
