@@ -270,3 +270,15 @@ def test_bf16_autocast_runs_and_stays_close_to_fp32():
     assert torch.allclose(n16.norm(dim=-1), torch.ones(8), atol=1e-3)
     cos = (n16 * n32).sum(-1).abs().clamp(max=1)
     assert torch.rad2deg(torch.acos(cos)).mean() < 5.0  # bf16 rounding, not a different function
+
+
+def test_bf16_keeps_local_feature_extraction_in_float32_on_cpu():
+    """The LFE branches run in float32 under CPU bf16 autocast (faster there); the hierarchy does not."""
+    from models.cmgnet.inference import predict_patches
+
+    m = tiny()
+    seen = {}
+    for name in ("lfe_small", "lfe_large", "phi3"):
+        getattr(m.encoder, name).register_forward_hook(lambda mod, i, o, name=name: seen.__setitem__(name, o.dtype))
+    predict_patches(m, unit_patches(2, 64), batch_size=2, precision="bf16")
+    assert seen == {"lfe_small": torch.float32, "lfe_large": torch.float32, "phi3": torch.bfloat16}

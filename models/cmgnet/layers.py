@@ -7,9 +7,21 @@ channels-first (C, ...) and apply the same weights from the left (``Dense.finish
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+
+def float32_on_cpu(t: torch.Tensor):
+    """Context that turns CPU autocast off (a no-op elsewhere), for code whose inputs are cast with
+    ``.float()``. Used where bf16 autocast is slower than float32 on CPU: GEMMs with 6–36 output
+    channels gain little from AMX, while PyTorch's bf16 CPU kernels for adds, index_select and
+    in-place ops take 2–3× the float32 time (``benchmarks/bf16_breakdown.py``)."""
+    if t.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        return torch.autocast("cpu", enabled=False)
+    return contextlib.nullcontext()
 
 
 class ChannelBN(nn.BatchNorm1d):

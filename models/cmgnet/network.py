@@ -16,7 +16,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.layers import ChannelBN, Dense, exclude_self, gather, knn_from_dist, pairwise_sq_dist
+from models.cmgnet.layers import (ChannelBN, Dense, exclude_self, float32_on_cpu, gather, knn_from_dist,
+                                  pairwise_sq_dist)
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -299,8 +300,10 @@ class Encoder(nn.Module):
         idx_s, idx_l = full[..., 1:cfg.knn_small + 1], full[..., 1:cfg.knn_large + 1]
         exclude_self(d)  # the hierarchy's neighbourhoods are pooled, so unsorted top-k without self
         r = self.qstn(p)
-        pr = p @ r
-        f = self.phi3(self.aff(self.lfe_small(pr, idx_s), self.lfe_large(pr, idx_l)))
+        with float32_on_cpu(p):  # see float32_on_cpu: the LFE's 6–36-channel edge layers lose in bf16
+            pr = p.float() @ r.float()
+            f_s, f_l = self.lfe_small(pr, idx_s), self.lfe_large(pr, idx_l)
+        f = self.phi3(self.aff(f_s, f_l))
         g = None
         for h, stage in enumerate(self.stages):
             if h == 0:  # candidates = the whole patch: the first stage's neighbours are ranks 1…k of ``full``
