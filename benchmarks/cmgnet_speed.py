@@ -1,10 +1,11 @@
 """CMG-Net inference speed and arithmetic efficiency (prints figures; ``--json`` one object).
 
-For both presets, fp32 and bf16, batch sizes 1/64/256: patches per second, nominal GFLOP per patch
+For both presets, fp32 and bf16, batch sizes 1/64/256 and the one ``--normals cmgnet`` uses (16 for
+``paper``): patches per second, nominal GFLOP per patch
 (FlopCounterMode on the literal concatenate-then-GEMM form, i.e. the spec's count), achieved GFLOPS
 (nominal GFLOP × patches/s), and efficiency = achieved ÷ fp32 GFLOPS of a 4096×4096 matmul measured
-in the same run (the faster of one measurement before and one after the table). The network runs its factorised form, which computes the same function with fewer
-operations, so efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all
+in the same run (the faster of one measurement before and one after the table). The network runs
+its factorised form, which computes the same function with fewer operations, so efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all
 points, and ``--seeds 0.1``), the CND cost of each seed fraction, and bf16's mean angle change.
 
     python benchmarks/cmgnet_speed.py [--json] [--quick] [--weights-fast PATH]
@@ -79,7 +80,7 @@ def main():
         model = CMGNet(get_preset(preset)).eval()
         g = nominal_gflop(model)
         for precision in ("fp32", "bf16"):
-            for batch in (1, 64, 256):
+            for batch in sorted({1, 64, 256, auto_batch_size(model.cfg)}):  # + the batch the product uses
                 if a.quick and batch == 256 and preset == "paper":
                     continue
                 need = batch if preset == "paper" else 2 * batch
