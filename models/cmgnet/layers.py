@@ -76,9 +76,33 @@ class Dense(nn.Module):
                 pre = self.bn(pre)
         return F.relu(pre, inplace=True) if (relu and self.relu) else pre
 
+    factorized = True  # False (CMGNet.set_factorized): plain F.linear + ReLU, as FlopCounterMode counts
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.factorized and not self.training and fused_linear_applies(x):
+            w, b = self.weight_bias()
+            return fused_linear(x, w, b, relu=self.relu)
         y = self.pre_activation(x)
         return F.relu(y, inplace=True) if self.relu else y
+
+
+def fused_linear_applies(x: torch.Tensor) -> bool:
+    """Whether ``fused_linear`` should run on ``x`` (..., C_in): CPU, no autograd, oneDNN in this
+    PyTorch build, and either bf16 autocast or at least 2048 rows (below that, in float32, oneDNN's
+    ~25 µs call overhead loses to F.linear; measured on 2 cores)."""
+    if x.device.type != "cpu" or torch.is_grad_enabled() or not torch.backends.mkldnn.is_available():
+        return False
+    big = x.numel() >= 2048 * x.shape[-1]
+    return hasattr(torch.ops.mkldnn, "_linear_pointwise") and (big or torch.is_autocast_enabled("cpu"))
+
+
+def fused_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) -> torch.Tensor:
+    """(..., C_in) → (..., C_out): ReLU(x·wᵀ + b) (or without ReLU) as one oneDNN inner product with
+    bias and ReLU fused, in the CPU autocast dtype when autocast is on. ``F.linear`` + ReLU instead
+    makes two extra passes over the output (copying the bias into it, then the ReLU): on 10k–150k
+    rows the fused call measured 1.2–2.5× (fp32) and 2–3× (bf16) faster. Inference only (no autograd)."""
+    dt = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    return torch.ops.mkldnn._linear_pointwise(x.to(dt), w.to(dt), b.to(dt), "relu" if relu else "none", [], "")
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
