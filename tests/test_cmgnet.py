@@ -282,3 +282,24 @@ def test_bf16_keeps_local_feature_extraction_in_float32_on_cpu():
         getattr(m.encoder, name).register_forward_hook(lambda mod, i, o, name=name: seen.__setitem__(name, o.dtype))
     predict_patches(m, unit_patches(2, 64), batch_size=2, precision="bf16")
     assert seen == {"lfe_small": torch.float32, "lfe_large": torch.float32, "phi3": torch.bfloat16}
+
+
+def test_fused_linear_matches_linear_relu_and_only_runs_without_autograd():
+    import torch.nn.functional as F
+
+    from models.cmgnet.layers import fused_linear, fused_linear_applies
+
+    if not torch.backends.mkldnn.is_available():
+        pytest.skip("this PyTorch build has no oneDNN")
+    torch.manual_seed(0)
+    x, w, b = torch.randn(4096, 16), torch.randn(32, 16), torch.randn(32)
+    ref = F.relu(F.linear(x, w, b))
+    with torch.inference_mode():
+        assert fused_linear_applies(x) and not fused_linear_applies(x[:100])  # float32: large inputs only
+        assert torch.allclose(fused_linear(x, w, b, relu=True), ref, atol=1e-4)
+        assert torch.allclose(fused_linear(x, w, b, relu=False), F.linear(x, w, b), atol=1e-4)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert fused_linear_applies(x[:100])
+            y = fused_linear(x, w, b, relu=True)
+        assert y.dtype == torch.bfloat16 and torch.allclose(y.float(), ref, atol=0.1, rtol=0.02)
+    assert not fused_linear_applies(x)  # autograd on: the plain path, which has a backward
