@@ -11,7 +11,8 @@ from __future__ import annotations
 import argparse
 import time
 
-GEMMS = {"aten::mm", "aten::addmm", "aten::addmm_", "aten::bmm", "aten::baddbmm"}
+GEMMS = {"aten::mm", "aten::addmm", "aten::addmm_", "aten::bmm", "aten::baddbmm",
+         "mkldnn::_linear_pointwise"}  # the last: fused_linear (GEMM + bias + ReLU)
 
 
 def _seconds(fn, reps: int) -> float:

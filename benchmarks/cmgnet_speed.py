@@ -45,7 +45,8 @@ def patches_per_s(model, batch, precision, min_patches) -> float:
     x = torch.randn(batch, model.cfg.patch_size, 3)
     x = x / x.norm(dim=-1).amax(1)[:, None, None]
     with torch.inference_mode(), _autocast(torch.device("cpu"), precision):
-        model(x)
+        for _ in range(2):  # steady state from the third call on (allocator, oneDNN primitives)
+            model(x)
         n, t = 0, time.perf_counter()
         while n < min_patches:
             model(x)
