@@ -48,7 +48,7 @@ def patches_per_s(model, batch, precision, min_patches) -> float:
         for _ in range(2):  # steady state from the third call on (allocator, oneDNN primitives)
             model(x)
         n, t = 0, time.perf_counter()
-        while n < min_patches:
+        while n < min_patches or time.perf_counter() - t < 1.0:  # one call alone can catch a stall
             model(x)
             n += batch
     return n / (time.perf_counter() - t)
