@@ -79,9 +79,8 @@ class Dense(nn.Module):
     factorized = True  # False (CMGNet.set_factorized): plain F.linear + ReLU, as FlopCounterMode counts
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.factorized and not self.training and fused_linear_applies(x):
-            w, b = self.weight_bias()
-            return fused_linear(x, w, b, relu=self.relu)
+        if self.factorized and not self.training:
+            return linear_relu(x, *self.weight_bias(), relu=self.relu)
         y = self.pre_activation(x)
         return F.relu(y, inplace=True) if self.relu else y
 
@@ -94,6 +93,14 @@ def fused_linear_applies(x: torch.Tensor) -> bool:
         return False
     big = x.numel() >= 2048 * x.shape[-1]
     return hasattr(torch.ops.mkldnn, "_linear_pointwise") and (big or torch.is_autocast_enabled("cpu"))
+
+
+def linear_relu(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) -> torch.Tensor:
+    """ReLU(x·wᵀ + b) (or without ReLU): ``fused_linear`` where it applies, else F.linear (+ ReLU)."""
+    if fused_linear_applies(x):
+        return fused_linear(x, w, b, relu)
+    y = F.linear(x, w, b)
+    return F.relu_(y) if relu else y
 
 
 def fused_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) -> torch.Tensor:

@@ -16,8 +16,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.layers import (ChannelBN, Dense, exclude_self, float32_on_cpu, fused_linear, fused_linear_applies,
-                                  gather, knn_from_dist, pairwise_sq_dist)
+from models.cmgnet.layers import (ChannelBN, Dense, exclude_self, float32_on_cpu, gather, knn_from_dist,
+                                  linear_relu, pairwise_sq_dist)
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -368,8 +368,7 @@ class PFF(nn.Module):
         for b, lin, pp in zip(self.blocks, lins[1:], per_point[1:]):
             x = F.relu_(_bn_eval(b["bn1"], net))
             s2, t2 = _bn_affine(b["bn2"])
-            w1, b1 = b["fc1"].weight * s2[:, None], b["fc1"].bias * s2 + t2
-            y = fused_linear(x, w1, b1, relu=True) if fused_linear_applies(x) else F.relu_(F.linear(x, w1, b1))
+            y = linear_relu(x, b["fc1"].weight * s2[:, None], b["fc1"].bias * s2 + t2, relu=True)
             net = _addmm_(net, y, b["fc2"].weight)
             net = _addmm_(net, pf, lin.weight[:, :npf])
             net.add_(pp)
