@@ -1,12 +1,13 @@
 """CMG-Net inference speed and arithmetic efficiency (prints figures; ``--json`` one object).
 
 For both presets, fp32 and bf16, batch sizes 1/64/256 and the one ``--normals cmgnet`` uses (16 for
-``paper``): patches per second, nominal GFLOP per patch
-(FlopCounterMode on the literal concatenate-then-GEMM form, i.e. the spec's count), achieved GFLOPS
-(nominal GFLOP × patches/s), and efficiency = achieved ÷ fp32 GFLOPS of a 4096×4096 matmul measured
-in the same run (the faster of one measurement before and one after the table). The network runs
-its factorised form, which computes the same function with fewer operations, so efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all
-points, and ``--seeds 0.1``), the CND cost of each seed fraction, and bf16's mean angle change.
+``paper``): patches per second (after two warm-up batches, timed for at least a second), nominal
+GFLOP per patch (FlopCounterMode on the literal concatenate-then-GEMM form, i.e. the spec's count),
+achieved GFLOPS (nominal GFLOP × patches/s), and efficiency = achieved ÷ fp32 GFLOPS of a 4096×4096
+matmul measured in the same run (the faster of one measurement before and one after the table). The
+network runs its factorised form, which computes the same function with fewer operations, so
+efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all points, and
+``--seeds 0.1``), the CND cost of each seed fraction, and bf16's mean angle change.
 
     python benchmarks/cmgnet_speed.py [--json] [--quick] [--weights-fast PATH]
 """

@@ -18,7 +18,7 @@ def float32_on_cpu(t: torch.Tensor):
     """Context that turns CPU autocast off (a no-op elsewhere), for code whose inputs are cast with
     ``.float()``. Used where bf16 autocast is slower than float32 on CPU: GEMMs with 6–36 output
     channels gain little from AMX, while PyTorch's bf16 CPU kernels for adds, index_select and
-    in-place ops take 2–3× the float32 time (``benchmarks/bf16_breakdown.py``)."""
+    in-place ops take 1.5–3× the float32 time (``benchmarks/bf16_breakdown.py``)."""
     if t.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
         return torch.autocast("cpu", enabled=False)
     return contextlib.nullcontext()
