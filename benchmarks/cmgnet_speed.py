@@ -7,7 +7,8 @@ achieved GFLOPS (nominal GFLOP × patches/s), and efficiency = achieved ÷ fp32 
 matmul measured in the same run (the faster of one measurement before and one after the table). The
 network runs its factorised form, which computes the same function with fewer operations, so
 efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all points, and
-``--seeds 0.1``), the CND cost of each seed fraction, and bf16's mean angle change.
+``--seeds 0.1``; one view), the CND cost of each seed fraction, bf16's mean angle change, and the
+time and CND of 1, 2 and 4 test-time views on 10k of the cloud's points.
 
     python benchmarks/cmgnet_speed.py [--json] [--quick] [--weights-fast PATH]
 """
@@ -102,7 +103,7 @@ def main():
                 "fast_fp32_patches_per_s": best("fast", "fp32")["patches_per_s"]})
 
     wpath = a.weights_fast or shipped_weights("fast")
-    model = load_weights(wpath)[0] if wpath else CMGNet(get_preset("fast")).eval()
+    model, meta = load_weights(wpath) if wpath else (CMGNet(get_preset("fast")).eval(), {})
     res["fast_weights"] = str(wpath) if wpath else "random init (no shipped weights)"
     n_pts = 20_000 if a.quick else 100_000
     s = Corrupt(noise=0.006).apply(LoadShape("fandisk", n_pts).apply(State(seed=0)))
@@ -126,6 +127,15 @@ def main():
     n32 = predict_cloud(model, pts, q, bs, progress=False)
     n16 = predict_cloud(model, pts, q, bs, precision="bf16", progress=False)
     res["bf16_mean_angle_delta_deg"] = float(unoriented_angles_deg(n16, n32).mean())
+    # test-time views (the weights' default is in their metadata): time and CND on 10k query points
+    res["fast_default_views"] = int(meta.get("inference", {}).get("views", 1))
+    res["views"] = {}
+    qv = np.sort(np.random.default_rng(2).choice(len(pts), min(10_000, len(pts)), replace=False))
+    for v in (1, 2, 4) if model.cfg.has_views else (1,):
+        t = time.perf_counter()
+        n = predict_cloud(model, pts, qv, bs, progress=False, views=v)
+        res["views"][str(v)] = {"seconds": time.perf_counter() - t, "queries": len(qv),
+                                "cnd_deg": rms(unoriented_angles_deg(n, ref[qv]))}
     if a.json:
         print(json.dumps(res))
         return
@@ -135,10 +145,12 @@ def main():
         print(f"{r['preset']:<7}{r['precision']:<6}{r['batch']:>6}{r['patches_per_s']:>10.2f}"
               f"{r['gflop_per_patch']:>9.3f}{r['achieved_gflops']:>9.1f}{r['efficiency']:>8.3f}")
     for k, v in res.items():
-        if k not in ("table", "seed_fractions") and not isinstance(v, dict):
+        if k not in ("table", "seed_fractions", "views") and not isinstance(v, dict):
             print(f"{k}: {v if isinstance(v, str) else round(v, 4)}")
     for f, v in res["seed_fractions"].items():
         print(f"seeds {f}: {v['seconds']:.1f} s, CND {v['cnd_deg']:.2f} deg (cost {v['cnd_cost_deg']:+.2f})")
+    for v, r in res["views"].items():
+        print(f"views {v}: {r['seconds']:.1f} s for {r['queries']} query points, CND {r['cnd_deg']:.2f} deg")
 
 
 if __name__ == "__main__":

@@ -2,12 +2,15 @@
 shapes (prints markdown; ``--json`` for the raw result; ``--update-metadata`` writes it into the
 weights' JSON metadata).
 
-    python benchmarks/eval_normals.py [--weights PATH] [--queries 2000] [--points 100000]
+    python benchmarks/eval_normals.py [--weights PATH] [--queries 2000] [--points 100000] [--views 1,4]
+
+``--views``: one CMG-Net row per test-time view count (default: the weights' own setting only).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from heldout import test_specs, val_specs
@@ -18,6 +21,7 @@ def main():
     ap.add_argument("--weights", default=None)
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--queries", type=int, default=2000)
+    ap.add_argument("--views", default=None, help="comma-separated view counts, one cmgnet row each")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true")
     a = ap.parse_args()
@@ -28,7 +32,11 @@ def main():
     from models.jet import JetEstimator
 
     weights = a.weights or str(shipped_weights("fast"))
-    est = {"jet (k=64)": JetEstimator(k=64), "cmgnet fast": CMGNetEstimator(weights=weights, device="cpu")}
+    est = {"jet (k=64)": JetEstimator(k=64)}
+    if a.views is None:
+        est["cmgnet fast"] = CMGNetEstimator(weights=weights, device="cpu")
+    for v in [int(x) for x in a.views.split(",")] if a.views else []:
+        est[f"cmgnet fast, {v} view{'s' if v > 1 else ''}"] = CMGNetEstimator(weights=weights, device="cpu", views=v)
     res = evaluate(test_specs(), val_specs(), est, points=a.points, queries=a.queries)
     res["weights"] = weights
     if a.json:
@@ -40,7 +48,7 @@ def main():
         meta_path = Path(weights).with_suffix(".json")
         meta = json.loads(meta_path.read_text())
         meta["evaluation"] = {**res, "markdown": markdown_table(res),
-                              "command": "python benchmarks/eval_normals.py --update-metadata"}
+                              "command": "python benchmarks/eval_normals.py " + " ".join(sys.argv[1:])}
         meta_path.write_text(json.dumps(meta, indent=2))
 
 

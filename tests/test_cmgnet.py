@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import numpy as np
@@ -214,6 +215,9 @@ def test_cli_normals_with_user_checkpoint(tmp_path):
     r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "m.ply"), "--method",
                                  "cmgnet", "--weights", str(tmp_path / "nope.pt")])
     assert r.exit_code == 2 and "not found" in r.stderr
+    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "v.ply"), "--method",
+                 "cmgnet", "--weights", str(tmp_path / "user.pt"), "--views", "2"])
+    assert r.exit_code == 2 and "strided patch" in r.stderr and not (tmp_path / "v.ply").exists()
 
 
 def test_budget_mode_spreads_seed_normals():
@@ -303,3 +307,70 @@ def test_fused_linear_matches_linear_relu_and_only_runs_without_autograd():
             y = fused_linear(x, w, b, relu=True)
         assert y.dtype == torch.bfloat16 and torch.allclose(y.float(), ref, atol=0.1, rtol=0.02)
     assert not fused_linear_applies(x)  # autograd on: the plain path, which has a backward
+
+
+STRIDED = dataclasses.replace(TINY, patch_support=160)
+
+
+def _single_view(model, pts, q, phase):
+    p, u = make_patches(PatchIndex(pts), q, model.cfg.patch_ranks(phase))
+    from models.cmgnet.inference import predict_patches
+
+    return (predict_patches(model, p).unsqueeze(1) @ u.transpose(1, 2)).squeeze(1).numpy()
+
+
+def test_view_ranks_subsample_the_same_support_nearest_first():
+    assert not TINY.has_views and STRIDED.has_views
+    base = np.concatenate([np.arange(16), np.round(np.linspace(16, 159, 48))])
+    assert np.array_equal(STRIDED.patch_ranks(), base)  # phase 0: the trained patch
+    sets = STRIDED.view_ranks(3)
+    for r in sets:
+        assert len(r) == 64 and np.array_equal(r[:16], np.arange(16))
+        assert (np.diff(r) >= 0).all() and r.max() == 159
+    assert not np.array_equal(sets[0][16:], sets[1][16:]) and not np.array_equal(sets[1][16:], sets[2][16:])
+
+
+def test_two_views_give_the_bisector_of_the_two_single_views():
+    torch.manual_seed(0)
+    m = CMGNet(STRIDED).eval()
+    pts = sphere_points(3000) * np.array([1.0, 0.6, 0.3], np.float32)
+    q = np.arange(0, 3000, 61)
+    a, b = _single_view(m, pts, q, 0.0), _single_view(m, pts, q, 0.5)
+    assert np.allclose(predict_cloud(m, pts, q, progress=False), a / np.linalg.norm(a, axis=1, keepdims=True),
+                       atol=1e-5)
+    v = predict_cloud(m, pts, q, progress=False, views=2)
+    assert np.allclose(np.linalg.norm(v, axis=1), 1, atol=1e-5)
+    ab, av, bv = unoriented_angles_deg(a, b), unoriented_angles_deg(a, v), unoriented_angles_deg(b, v)
+    assert ab.max() > 1  # the views differ, so the test can fail
+    assert np.allclose(av, ab / 2, atol=0.05) and np.allclose(bv, ab / 2, atol=0.05)
+
+
+def test_views_keep_rotation_equivariance_and_refuse_dense_patches():
+    from scipy.spatial.transform import Rotation
+
+    torch.manual_seed(1)
+    m = CMGNet(STRIDED).eval()
+    pts = sphere_points(3000) * np.array([1.0, 0.6, 0.3], np.float32)
+    rot = Rotation.from_euler("xyz", [10, 40, -60], degrees=True).as_matrix().astype(np.float32)
+    q = np.arange(0, 3000, 97)
+    a = predict_cloud(m, pts, q, progress=False, views=3)
+    b = predict_cloud(m, pts @ rot.T, q, progress=False, views=3)
+    assert unoriented_angles_deg(b, a @ rot.T).max() < 0.5
+    with pytest.raises(ConfigError, match="strided patch"):
+        predict_cloud(tiny(), pts, q, progress=False, views=2)
+
+
+def test_estimator_views_default_to_the_weights_metadata(tmp_path):
+    from models.cmgnet.estimator import CMGNetEstimator
+
+    torch.manual_seed(2)
+    m = CMGNet(STRIDED).eval()
+    save_weights(tmp_path / "v.pt", m, "tiny", {"inference": {"views": 3}})
+    pts = sphere_points(2000)
+    q = np.arange(0, 2000, 50)
+    n = CMGNetEstimator(weights=str(tmp_path / "v.pt"), device="cpu").estimate(pts, q)
+    assert np.allclose(n, predict_cloud(m, pts, q, progress=False, views=3), atol=1e-5)
+    n1 = CMGNetEstimator(weights=str(tmp_path / "v.pt"), device="cpu", views=1).estimate(pts, q)
+    assert np.allclose(n1, predict_cloud(m, pts, q, progress=False), atol=1e-5)
+    with pytest.raises(ConfigError, match="views"):
+        CMGNetEstimator(views=0)

@@ -1,6 +1,8 @@
 import csv
 import json
 
+import numpy as np
+import pytest
 import torch
 
 from models.cmgnet.data import PatchSampler, load_sources
@@ -54,14 +56,16 @@ def test_training_reduces_loss_logs_and_exports(tmp_path):
     assert meta["num_params"] == sum(p.numel() for p in model.parameters())
 
 
-def test_resume_after_kill_is_exact(tmp_path):
+@pytest.mark.parametrize("jitter", [False, True])
+def test_resume_after_kill_is_exact(tmp_path, jitter):
     train, val = clouds()
-    straight = Trainer(config(), train, val, tmp_path / "a")
+    kw = dict(phase_jitter=True, model_config={**TINY.to_dict(), "patch_support": 160}) if jitter else {}
+    straight = Trainer(config(**kw), train, val, tmp_path / "a")
     straight.fit(progress=False)
-    first = Trainer(config(), train, val, tmp_path / "b")
+    first = Trainer(config(**kw), train, val, tmp_path / "b")
     first.cfg.epochs = 1  # "killed" after the first epoch (its checkpoint is the last thing written)
     first.fit(progress=False)
-    resumed = Trainer(config(), train, val, tmp_path / "b")
+    resumed = Trainer(config(**kw), train, val, tmp_path / "b")
     assert resumed.resume() and resumed.epoch == 1
     resumed.fit(progress=False)
     for (k, a), b in zip(straight.model.state_dict().items(), resumed.model.state_dict().values()):
@@ -150,3 +154,19 @@ def test_init_starts_from_an_entry_and_resume_keeps_its_record(tmp_path):
     assert again.resume()
     info = again.export(tmp_path / "ft_w.pt")
     assert info["training"]["init"]["sha256"] == ft.init_meta["sha256"] and info["training"]["init"]["path"]
+
+
+def test_phase_jitter_draws_seeded_phases_of_the_same_support(tmp_path):
+    train, val = clouds()
+    tr = Trainer(config(phase_jitter=True, model_config={**TINY.to_dict(), "patch_support": 160}), train, val,
+                 tmp_path / "j")
+    draws = []
+    for step in range(4):
+        tr.step_in_epoch = step
+        draws.append(tr._batch_ranks())
+    assert all(len(r) == TINY.patch_size and r.max() == 159 and (np.diff(r) >= 0).all() for r in draws)
+    assert len({tuple(r) for r in draws}) > 1  # phases vary over steps
+    tr.step_in_epoch = 2
+    assert np.array_equal(tr._batch_ranks(), draws[2])  # and are reproducible (exact resume)
+    plain = Trainer(config(model_config={**TINY.to_dict(), "patch_support": 160}), train, val, tmp_path / "p")
+    assert np.array_equal(plain._batch_ranks(), plain.model.cfg.patch_ranks())

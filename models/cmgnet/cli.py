@@ -36,6 +36,8 @@ from pipeline.errors import CmgpipeError
               help="Start from this weights entry (fine-tuning; same preset).")
 @click.option("--patch-support", type=int, default=None,
               help="Neighbour ranks a patch spans (overrides the preset's; 0: dense N nearest).")
+@click.option("--phase-jitter", is_flag=True,
+              help="Draw each batch's strided patch at a random phase (what test-time views average over).")
 @click.option("--select", "select", type=click.Choice(["best", "last"]), default="best", show_default=True,
               help="Which state --export writes: best validation CND, or the last step.")
 @click.option("--half", is_flag=True, help="Store exported weights as float16.")
@@ -43,8 +45,8 @@ from pipeline.errors import CmgpipeError
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--quiet", is_flag=True)
 def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, points, noise, val_noise, val_queries,
-          checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, patch_support, select, half, seed,
-          device, quiet):
+          checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, patch_support, phase_jitter, select,
+          half, seed, device, quiet):
     """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
     import logging
 
@@ -83,7 +85,7 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
         cfg = TrainConfig(preset=preset, epochs=epochs, iters_per_epoch=iters_per_epoch, batch_size=batch_size,
                           lr=lr, target=target, seed=seed, device=device, checkpoint_minutes=checkpoint_minutes,
                           val_queries=val_queries, threads=threads, data=list(data), val_data=list(val),
-                          init=init, model_config=model_config)
+                          init=init, model_config=model_config, phase_jitter=phase_jitter)
         folder.mkdir(parents=True, exist_ok=True)
         from dataclasses import asdict
 

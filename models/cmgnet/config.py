@@ -54,15 +54,30 @@ class CMGNetConfig:
     def lfe_out(self) -> int:
         return self.lfe_transition + self.lfe_layers * self.lfe_growth
 
-    def patch_ranks(self):
-        """(N,) int64 neighbour ranks that form a patch (0 = the query itself)."""
+    def patch_ranks(self, phase: float = 0.0):
+        """(N,) int64 neighbour ranks that form a patch (0 = the query itself).
+
+        ``phase`` in [0, 1) shifts the evenly spaced ranks by that fraction of their spacing (the
+        dense core stays): phase 0 is the patch the network was trained on; other phases give
+        other subsamples of the same support, the views of a test-time ensemble."""
         import numpy as np
 
         n, s = self.patch_size, self.patch_support
         if s <= n:
             return np.arange(n, dtype=np.int64)
         core = n // 4
-        return np.concatenate([np.arange(core), np.round(np.linspace(core, s - 1, n - core))]).astype(np.int64)
+        step = (s - 1 - core) / (n - core - 1)
+        spaced = np.minimum(np.round(core + (np.arange(n - core) + phase) * step), s - 1)
+        return np.concatenate([np.arange(core), spaced]).astype(np.int64)
+
+    @property
+    def has_views(self) -> bool:
+        """Whether patches can be subsampled in several ways (a strided patch, support > N)."""
+        return self.patch_support > self.patch_size
+
+    def view_ranks(self, views: int):
+        """``views`` rank sets (each (N,)) at evenly spread phases 0, 1/views, …"""
+        return [self.patch_ranks(v / views) for v in range(views)]
 
     @property
     def neighbours_needed(self) -> int:
@@ -133,6 +148,9 @@ about three noise sigmas at PCPNet's high noise (0.012 of the diagonal); accurac
 shipped weights against PCA and jet is in their metadata. The shipped weights were trained with
 this preset but run with ``patch_support`` 400, chosen on the validation shapes
 (``benchmarks/select_patch_support.py``): a 700-neighbour support spans both sides of thin parts.
+Because the patch is strided, each point can also be predicted from several subsamplings of the
+same support (``view_ranks``) and averaged; the weights' metadata names the view count chosen on
+validation (``inference.views``).
 """
 
 PRESETS = {"paper": PAPER, "fast": FAST}

@@ -69,6 +69,9 @@ class CMGNetEstimator:
         seeds: None, or the fraction of points the network runs on (budget mode).
         seed_strategy: uniform | adaptive. batch_size: patches per forward pass (0: sized so one
             batch's largest edge tensor stays near 64 MB, which bounds memory for any preset).
+        views: test-time ensemble size (each point's patch subsampled ``views`` ways from the same
+            support, predictions averaged; ``views``× the network time). None: the weights'
+            metadata ``inference.views`` (chosen on validation shapes), else 1.
     """
 
     weights: Optional[str] = None
@@ -79,6 +82,7 @@ class CMGNetEstimator:
     seed_strategy: str = "adaptive"
     batch_size: int = 0
     seed: int = 0
+    views: Optional[int] = None
     name = "cmgnet"
 
     def __post_init__(self):
@@ -86,6 +90,8 @@ class CMGNetEstimator:
             raise ConfigError("cmgnet: precision must be fp32 or bf16")
         if self.seeds is not None and not 0 < self.seeds <= 1:
             raise ConfigError("cmgnet: seeds must be a fraction in (0, 1]")
+        if self.views is not None and (not isinstance(self.views, int) or self.views < 1):
+            raise ConfigError(f"cmgnet: views must be a whole number >= 1, got {self.views!r}")
 
     def load(self):
         from models.cmgnet.inference import resolve_device
@@ -101,8 +107,9 @@ class CMGNetEstimator:
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
         from models.cmgnet.inference import predict_cloud
 
-        model, _ = self.load()
+        model, meta = self.load()
         cfg = model.cfg
+        views = self.views or int(meta.get("inference", {}).get("views", 1))
         batch = self.batch_size or auto_batch_size(cfg)
         pts = check_points(points, 3)
         q = np.arange(len(pts)) if query is None else np.asarray(query, np.int64)
@@ -112,7 +119,7 @@ class CMGNetEstimator:
                         len(pts), cfg.neighbours_needed)
         progress = sys.stderr.isatty() and log.getEffectiveLevel() <= logging.WARNING
         if self.seeds is None or self.seeds >= 1:
-            return predict_cloud(model, pts, q, batch, precision=self.precision, progress=progress)
+            return predict_cloud(model, pts, q, batch, precision=self.precision, progress=progress, views=views)
         seeds = choose_seeds(pts, self.seeds, self.seed_strategy, np.random.default_rng(self.seed))
-        sn = predict_cloud(model, pts, seeds, batch, precision=self.precision, progress=progress)
+        sn = predict_cloud(model, pts, seeds, batch, precision=self.precision, progress=progress, views=views)
         return spread_from_seeds(pts, seeds, sn, q).astype(np.float32)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from models.cmgnet.network import CMGNet
-from models.cmgnet.patches import PatchIndex, make_patches
+from models.cmgnet.patches import PatchIndex, normalize_patches, select_ranks
 from models.cmgnet.runtime import tune_allocator
 
 log = logging.getLogger(__name__)
@@ -54,20 +54,36 @@ def predict_patches(model: CMGNet, patches: torch.Tensor, batch_size: int = 256,
 
 def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray] = None, batch_size: int = 256,
                   chunk: int = 8192, precision: str = "fp32", progress: bool = True,
-                  index: Optional[PatchIndex] = None) -> np.ndarray:
-    """(N, 3) points → (Q, 3) float32 unoriented unit normals at ``query`` (all points when None)."""
+                  index: Optional[PatchIndex] = None, views: int = 1) -> np.ndarray:
+    """(N, 3) points → (Q, 3) float32 unoriented unit normals at ``query`` (all points when None).
+
+    ``views`` > 1 (strided patches only): a test-time ensemble. Each query's patch is subsampled
+    from the same support at ``views`` phases (``CMGNetConfig.view_ranks``), and the world-frame
+    predictions are averaged with signs aligned to the first. Costs ``views`` forward passes."""
     from tqdm.auto import tqdm
 
+    from pipeline.errors import ConfigError
+
+    cfg = model.cfg
+    if views < 1 or (views > 1 and not cfg.has_views):
+        raise ConfigError(f"cmgnet: views={views}: needs views >= 1, and views > 1 needs a strided patch "
+                          f"(patch_support {cfg.patch_support} > patch_size {cfg.patch_size})")
     model.eval()
     index = index or PatchIndex(points)
     q = np.arange(len(points)) if query is None else np.asarray(query, np.int64)
+    rank_sets = cfg.view_ranks(views)
     out = np.empty((len(q), 3), np.float32)
-    bar = tqdm(total=len(q), unit="pt", desc="cmgnet", disable=not progress, leave=False, mininterval=1.0)
+    bar = tqdm(total=len(q) * views, unit="patch", desc="cmgnet", disable=not progress, leave=False,
+               mininterval=1.0)
     for s in range(0, len(q), chunk):
         sel = q[s:s + chunk]
-        patches, u = make_patches(index, sel, model.cfg.patch_ranks())
-        n = predict_patches(model, patches, batch_size, precision)
-        out[s:s + len(sel)] = (n.unsqueeze(1) @ u.transpose(1, 2)).squeeze(1).numpy()
-        bar.update(len(sel))
+        nb = index.neighbors(sel, int(max(r.max() for r in rank_sets)) + 1)
+        acc = None
+        for ranks in rank_sets:
+            patches, u = normalize_patches(torch.from_numpy(select_ranks(index.points, nb, ranks)))
+            n = (predict_patches(model, patches, batch_size, precision).unsqueeze(1) @ u.transpose(1, 2)).squeeze(1)
+            acc = n if acc is None else acc + n * torch.where((n * acc).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+            bar.update(len(sel))
+        out[s:s + len(sel)] = acc.numpy()
     bar.close()
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)

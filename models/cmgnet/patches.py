@@ -56,9 +56,13 @@ def gather_patch_points(index: PatchIndex, query: np.ndarray, ranks: np.ndarray)
     """(Q,) queries → (Q, N, 3) raw neighbourhoods at the given neighbour ``ranks`` (N,), nearest first.
 
     A cloud with fewer points than the ranks need repeats its farthest neighbour."""
-    nb = index.neighbors(query, int(ranks[-1]) + 1)
-    cols = np.minimum(ranks, nb.shape[1] - 1)
-    return index.points[nb[:, cols]]
+    return select_ranks(index.points, index.neighbors(query, int(np.max(ranks)) + 1), ranks)
+
+
+def select_ranks(points: np.ndarray, nb: np.ndarray, ranks: np.ndarray) -> np.ndarray:
+    """(P, 3) points, (Q, K) nearest-first neighbour indices, (N,) ranks → (Q, N, 3) raw patches
+    (ranks past K repeat the farthest neighbour)."""
+    return points[nb[:, np.minimum(ranks, nb.shape[1] - 1)]]
 
 
 def make_patches(index: PatchIndex, query: np.ndarray, ranks) -> Tuple[torch.Tensor, torch.Tensor]:

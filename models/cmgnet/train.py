@@ -54,6 +54,7 @@ class TrainConfig:
     val_data: List[str] = field(default_factory=list)
     model_config: Optional[dict] = None  # overrides the preset's sizes (e.g. tiny models in tests)
     init: Optional[str] = None  # weights entry to start from (fine-tuning); recorded with its sha256
+    phase_jitter: bool = False  # each batch's strided patch ranks at a random phase (the test-time views)
 
 
 class Trainer:
@@ -150,6 +151,14 @@ class Trainer:
         res["val_cnd"] = float(np.mean(list(res.values())))
         return res
 
+    def _batch_ranks(self) -> np.ndarray:
+        """This step's patch ranks: the trained patch, or with ``phase_jitter`` a phase drawn from
+        (seed, epoch, step), so a resumed run draws the same phases."""
+        if not self.cfg.phase_jitter:
+            return self.ranks
+        rng = np.random.default_rng([self.cfg.seed, 11, self.epoch, self.step_in_epoch])
+        return self.model.cfg.patch_ranks(float(rng.random()))
+
     # --- loop ---
     def fit(self, progress: bool = True) -> dict:
         from tqdm.auto import tqdm
@@ -175,7 +184,7 @@ class Trainer:
             while self.step_in_epoch < n_steps:
                 t0 = time.perf_counter()
                 sl = draw[self.step_in_epoch * cfg.batch_size:(self.step_in_epoch + 1) * cfg.batch_size]
-                p, t, _ = self.sampler.patches(sl, self.ranks, cfg.target)
+                p, t, _ = self.sampler.patches(sl, self._batch_ranks(), cfg.target)
                 p, t = p.to(self.device), t.to(self.device)
                 n, w, r = self.model(p)
                 terms = cmgnet_loss(n, w, r, t, p)
