@@ -3,6 +3,7 @@ shapes (prints markdown; ``--json`` for the raw result; ``--update-metadata`` wr
 weights' JSON metadata).
 
     python benchmarks/eval_normals.py [--weights PATH] [--queries 2000] [--points 100000] [--views 1,4]
+    [--seed 0]
 
 ``--views``: one CMG-Net row per test-time view count (default: the weights' own setting only).
 """
@@ -22,6 +23,7 @@ def main():
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--queries", type=int, default=2000)
     ap.add_argument("--views", default=None, help="comma-separated view counts, one cmgnet row each")
+    ap.add_argument("--seed", type=int, default=0, help="another noise draw and query sample (0: the documented one)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true")
     a = ap.parse_args()
@@ -37,7 +39,7 @@ def main():
         est["cmgnet fast"] = CMGNetEstimator(weights=weights, device="cpu")
     for v in [int(x) for x in a.views.split(",")] if a.views else []:
         est[f"cmgnet fast, {v} view{'s' if v > 1 else ''}"] = CMGNetEstimator(weights=weights, device="cpu", views=v)
-    res = evaluate(test_specs(), val_specs(), est, points=a.points, queries=a.queries)
+    res = evaluate(test_specs(), val_specs(), est, points=a.points, queries=a.queries, seed=a.seed)
     res["weights"] = weights
     if a.json:
         print(json.dumps(res))
