@@ -59,7 +59,8 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
 
     ``views`` > 1 (strided patches only): a test-time ensemble. Each query's patch is subsampled
     from the same support at ``views`` phases (``CMGNetConfig.view_ranks``), and the world-frame
-    predictions are averaged with signs aligned to the first. Costs ``views`` forward passes."""
+    predictions are summed, each sign-flipped to agree with the running sum. Costs ``views`` forward
+    passes."""
     from tqdm.auto import tqdm
 
     from pipeline.errors import ConfigError
