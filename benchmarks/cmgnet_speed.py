@@ -68,7 +68,7 @@ def main():
     from models.cmgnet.inference import predict_cloud
     from models.cmgnet.network import CMGNet
     from models.cmgnet.runtime import tune_allocator
-    from models.cmgnet.weights import load_weights, shipped_weights
+    from models.cmgnet.weights import default_views, load_weights, shipped_weights
     from pipeline.data import State
     from stages.corrupt import Corrupt
     from stages.load import LoadShape
@@ -128,7 +128,7 @@ def main():
     n16 = predict_cloud(model, pts, q, bs, precision="bf16", progress=False)
     res["bf16_mean_angle_delta_deg"] = float(unoriented_angles_deg(n16, n32).mean())
     # test-time views (the weights' default is in their metadata): time and CND on 10k query points
-    res["fast_default_views"] = int(meta.get("inference", {}).get("views", 1))
+    res["fast_default_views"] = default_views(meta)
     res["views"] = {}
     qv = np.sort(np.random.default_rng(2).choice(len(pts), min(10_000, len(pts)), replace=False))
     for v in (1, 2, 4) if model.cfg.has_views else (1,):

@@ -106,10 +106,11 @@ class CMGNetEstimator:
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
         from models.cmgnet.inference import predict_cloud
+        from models.cmgnet.weights import default_views
 
         model, meta = self.load()
         cfg = model.cfg
-        views = self.views or int(meta.get("inference", {}).get("views", 1))
+        views = self.views or default_views(meta)
         batch = self.batch_size or auto_batch_size(cfg)
         pts = check_points(points, 3)
         q = np.arange(len(pts)) if query is None else np.asarray(query, np.int64)

@@ -78,7 +78,7 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
                mininterval=1.0)
     for s in range(0, len(q), chunk):
         sel = q[s:s + chunk]
-        nb = index.neighbors(sel, int(max(r.max() for r in rank_sets)) + 1)
+        nb = index.neighbors(sel, cfg.neighbours_needed)  # every view's ranks lie below this
         acc = None
         for ranks in rank_sets:
             patches, u = normalize_patches(torch.from_numpy(select_ranks(index.points, nb, ranks)))

@@ -34,6 +34,11 @@ def shipped_weights(preset: str) -> Optional[Path]:
     return p if p.exists() else None
 
 
+def default_views(meta: dict) -> int:
+    """Test-time views an entry's metadata asks for (``inference.views``; 1 when it names none)."""
+    return int(meta.get("inference", {}).get("views", 1))
+
+
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
     """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns the metadata."""
     from pipeline.io import atomic_path, write_text
