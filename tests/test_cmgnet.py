@@ -91,6 +91,21 @@ def test_factorised_and_direct_forms_agree():
         assert (a - b).abs().max() < 1e-4
 
 
+def test_eval_edge_slices_do_not_change_the_output():
+    # slices of 5 or 37 edges cut through centres' neighbourhoods' owners and across patches
+    m = randomise_batchnorm(tiny()).eval()
+    x = unit_patches(5, 64)
+    with torch.inference_mode():
+        whole = m.set_edge_chunk(10 ** 9)(x)
+        direct = m.set_factorized(False)(x)[0]
+        m.set_factorized(True)
+        for edges in (5, 37):
+            part = m.set_edge_chunk(edges)(x)
+            for a, b in zip(whole, part):
+                assert (a - b).abs().max() < 1e-5
+    assert (whole[0] - direct).abs().max() < 1e-4
+
+
 def test_factorised_training_step_matches_direct_gradients():
     x = unit_patches(6, 64)
     grads = []

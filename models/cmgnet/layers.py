@@ -112,6 +112,48 @@ def fused_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) 
     return torch.ops.mkldnn._linear_pointwise(x.to(dt), w.to(dt), b.to(dt), "relu" if relu else "none", [], "")
 
 
+EDGE_CHUNK = 32768
+"""Edges per slice of an eval-mode per-edge pipeline (see ``in_chunks``). Whole, the paper preset's
+first hierarchy stage writes a (238,592 × 256) GEMM product per batch of 16 patches to memory and
+reads it back for the max over k; a slice stays in cache. ``paper`` batch 16 on the 2-core dev
+machine (patches/s, best of 3, ad hoc) with slices of 2048 / 8192 / 16384 / 32768 / 65536 / 131072
+edges / whole: fp32 28.2 / 34.0 / 36.2 / 35.8 / 35.1 / 34.0 / 33.8, bf16 33.0 / 43.9 / 46.8 / 49.5 /
+49.1 / 48.9 / 44.1. Smaller slices lose to per-call overhead."""
+
+
+def in_chunks(fn, rows: int, step: int, dim: int = 0) -> torch.Tensor:
+    """``fn(slice)`` over consecutive slices of ``step`` rows covering 0…rows, concatenated along ``dim``.
+
+    Eval-mode per-edge pipelines (gather → GEMMs → max over k) run slice by slice so that their
+    per-edge tensors never leave the cache; only the pooled (rows, C) results are kept."""
+    if rows <= step:
+        return fn(slice(0, rows))
+    return torch.cat([fn(slice(s, min(s + step, rows))) for s in range(0, rows, step)], dim=dim)
+
+
+def max_over_points(fn, x: torch.Tensor, step: int) -> torch.Tensor:
+    """x (B, N, C) → (B, C') = fn(x).amax(dim=1), evaluated ``step`` points at a time (a running max),
+    so that fn's (B, N, C') output is never held whole. fn acts point-wise."""
+    n = x.shape[1]
+    if n <= step:
+        return fn(x).amax(dim=1)
+    out = fn(x[:, :step]).amax(dim=1)
+    for s in range(step, n, step):
+        out = torch.maximum(out, fn(x[:, s:s + step]).amax(dim=1))
+    return out
+
+
+def flat_neighbours(idx: torch.Tensor, n: int) -> torch.Tensor:
+    """idx (B, M, k) into N = ``n`` points per patch → (B·M, k) indices into the (B·N, ...) flattening."""
+    b = idx.shape[0]
+    return (idx + (torch.arange(b, device=idx.device) * n).view(b, 1, 1)).reshape(-1, idx.shape[-1])
+
+
+def rows_at(x: torch.Tensor, ii: torch.Tensor) -> torch.Tensor:
+    """x (L, C), ii (R, k) int64 → (R, k, C) = x[ii] (one index_select)."""
+    return x.index_select(0, ii.reshape(-1)).view(*ii.shape, x.shape[-1])
+
+
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x (B, N, C), idx (B, M, k) int64 → (B, M, k, C): x[b, idx[b, m, j]]."""
     b, n, c = x.shape

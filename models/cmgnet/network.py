@@ -16,8 +16,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.layers import (ChannelBN, Dense, exclude_self, float32_on_cpu, gather, knn_from_dist,
-                                  linear_relu, pairwise_sq_dist)
+from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, exclude_self, flat_neighbours, float32_on_cpu,
+                                  gather, in_chunks, knn_from_dist, linear_relu, max_over_points, pairwise_sq_dist,
+                                  rows_at)
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -42,8 +43,13 @@ class QSTN(nn.Module):
         self.out = nn.Linear(f2, 4)
         self.register_buffer("identity_q", torch.tensor([1.0, 0.0, 0.0, 0.0]), persistent=False)
 
+    edge_chunk = EDGE_CHUNK  # eval: the 1024-wide point features are max-pooled this many rows at a time
+
     def forward(self, p: torch.Tensor) -> torch.Tensor:
-        g = self.point_mlp(p).amax(dim=1)
+        if self.training:
+            g = self.point_mlp(p).amax(dim=1)
+        else:
+            g = max_over_points(self.point_mlp, p, max(1, self.edge_chunk // p.shape[0]))
         return quaternion_to_matrix(self.out(self.fc(g)) + self.identity_q)
 
 
@@ -84,48 +90,61 @@ class EdgeBlock(nn.Module):
             u = torch.cat([a, u], dim=-1)
         return u.amax(dim=2)
 
+    edge_chunk = EDGE_CHUNK
+
     def _forward_channels_first(self, x, pos, idx):
         """The literal form's arithmetic without materialising edge concatenations: the first
         layer acts on per-point projections (W[h_i, h_j, h_j − h_i] = (W₁ − W₃)h_i + (W₂ + W₃)h_j),
         and every h_i term of the dense layers is computed once per point instead of once per edge.
 
-        Per-edge tensors are laid out (C, k, B·N): the edge layers are only 6–36 channels wide, so
-        channels-last they would make every add, BN and max over k a short strided loop. This way
-        each layer is one wide GEMM (C_out × C_in)·(C_in × k·B·N) accumulated in place over the
-        dense inputs, adds and the max over k run along contiguous rows of B·N points (8× faster
-        than a max over an inner k), and BN sees a (1, C, L) tensor. The last layer (no BN, no
-        ReLU) adds its per-point term after the max."""
+        Per-edge tensors are laid out (C, k, R) for R centres: the edge layers are only 6–36
+        channels wide, so channels-last they would make every add, BN and max over k a short
+        strided loop. This way each layer is one wide GEMM (C_out × C_in)·(C_in × k·R) accumulated
+        in place over the dense inputs, adds and the max over k run along contiguous rows of R
+        points (8× faster than a max over an inner k), and BN sees a (1, C, L) tensor. The last
+        layer (no BN, no ReLU) adds its per-point term after the max. In eval mode the B·N
+        centres go ``edge_chunk`` edges at a time (``in_chunks``); in training all at once (BN
+        statistics over the whole batch)."""
         h = self.transition(x)  # (B, N, T)
         b_, n, t = h.shape
         k = idx.shape[-1]
         bn = b_ * n
-        flat = (idx + (torch.arange(b_, device=idx.device) * n).view(b_, 1, 1)).permute(2, 0, 1).reshape(-1)
+        nb_all = flat_neighbours(idx, n)  # (B·N, k)
         h_cf = h.reshape(bn, t).t().contiguous()  # (T, B·N)
 
         w, b = self.mlp[0].weight_bias()
-        if self.first:
-            g = w @ torch.cat([pos.reshape(bn, 3).t(), h_cf])  # (G, B·N)
-            pre = g.index_select(1, flat).view(-1, k, bn).sub_((g - b[:, None]).unsqueeze(1))
+        if self.first:  # W[p_j − p_i, h_j − h_i] + b = g_j + (b − g_i), g = W[p, h]
+            proj = w @ torch.cat([pos.reshape(bn, 3).t(), h_cf])  # (G, B·N)
+            centre0 = b[:, None] - proj
         else:
             w1, w2, w3 = w[:, :t], w[:, t:2 * t], w[:, 2 * t:]
-            pre = ((w2 + w3) @ h_cf).index_select(1, flat).view(-1, k, bn)
-            pre.add_(torch.addmm(b[:, None], w1 - w3, h_cf).unsqueeze(1))
-        acts = [self.mlp[0].finish(pre, channels_first=True)]
-        tops = []
+            proj, centre0 = (w2 + w3) @ h_cf, torch.addmm(b[:, None], w1 - w3, h_cf)
+        specs = []  # per dense layer: (layer, weight columns per input, per-point term, is last)
         for i, layer in enumerate(self.mlp[1:], start=1):
             w, b = layer.weight_bias()
             # W·[a_{i−1}, …, a_0, h_i]: one GEMM per dense input accumulated in place (no concatenation)
-            cols = torch.split(w, [a.shape[0] for a in acts[::-1]] + [t], dim=1)
-            pre = (cols[0] @ acts[-1].view(acts[-1].shape[0], -1)).view(-1, k, bn)
-            for wc, a in zip(cols[1:-1], acts[-2::-1]):
-                pre = _wmm_acc(pre, wc, a)
-            centre = torch.addmm(b[:, None], cols[-1], h_cf)  # (G, B·N)
-            if i == len(self.mlp) - 1 and not layer.relu and layer.bn is None:
-                tops.append(pre.amax(dim=1) + centre)
-                break
-            acts.append(layer.finish(pre.add_(centre.unsqueeze(1)), channels_first=True))
-        tops += [a.amax(dim=1) for a in acts[::-1]]
-        return torch.cat(tops + [h_cf], dim=0).t().reshape(b_, n, -1)
+            cols = torch.split(w, [self.mlp[j].linear.out_features for j in reversed(range(i))] + [t], dim=1)
+            last = i == len(self.mlp) - 1 and not layer.relu and layer.bn is None
+            specs.append((layer, cols, torch.addmm(b[:, None], cols[-1], h_cf), last))
+
+        def pooled(sl):
+            flat = nb_all[sl].t().reshape(-1)  # (k·R), k-major
+            r = flat.numel() // k
+            pre = proj.index_select(1, flat).view(-1, k, r).add_(centre0[:, sl].unsqueeze(1))
+            acts = [self.mlp[0].finish(pre, channels_first=True)]
+            tops = []
+            for layer, cols, centre, last in specs:
+                pre = (cols[0] @ acts[-1].view(acts[-1].shape[0], -1)).view(-1, k, r)
+                for wc, a in zip(cols[1:-1], acts[-2::-1]):
+                    pre = _wmm_acc(pre, wc, a)
+                if last:
+                    tops.append(pre.amax(dim=1) + centre[:, sl])
+                    break
+                acts.append(layer.finish(pre.add_(centre[:, sl].unsqueeze(1)), channels_first=True))
+            return torch.cat(tops + [a.amax(dim=1) for a in acts[::-1]], dim=0)  # (C_out − T, R)
+
+        step = bn if self.training else max(1, self.edge_chunk // k)
+        return torch.cat([in_chunks(pooled, bn, step, dim=1), h_cf], dim=0).t().reshape(b_, n, -1)
 
 
 class LFEBranch(nn.Module):
@@ -182,11 +201,19 @@ class HierarchicalStage(nn.Module):
         self.fuse = Dense(c_global * (2 if has_previous else 1) + c, c)
 
     factorized = True
+    edge_chunk = EDGE_CHUNK
 
     def forward(self, f, pos, idx, m: int, g_prev=None):
         """f (B, N_h, C), pos (B, N, 3), idx (B, m, k) into the first N_h points."""
-        g = self.global_fc(self.global_conv(f).amax(dim=1))  # (B, C_g)
-        local = (self._local_factorized if self.factorized else self._local_direct)(f, pos, idx, m)
+        if self.training:
+            g = self.global_conv(f).amax(dim=1)
+        else:
+            g = max_over_points(self.global_conv, f, max(1, self.edge_chunk // f.shape[0]))
+        g = self.global_fc(g)  # (B, C_g)
+        if not self.factorized:
+            local = self._local_direct(f, pos, idx, m)
+        else:
+            local = (self._local_factorized if self.training else self._local_chunked)(f, pos, idx, m)
         parts = [g.unsqueeze(1).expand(-1, m, -1)]
         if self.has_previous:
             parts.append(g_prev.unsqueeze(1).expand(-1, m, -1))
@@ -242,6 +269,36 @@ class HierarchicalStage(nn.Module):
         if not self.geometric:
             top = top / r
         return F.relu(top + centre) + f[:, :m]
+
+    def _local_chunked(self, f, pos, idx, m):
+        """Eval-mode ``_local_factorized`` over all B·m centres, ``edge_chunk`` edges at a time
+        (``in_chunks``): only the pooled (B·m, C) rows are kept, never the (B, m, k, C) edges."""
+        w, b = self.local.weight_bias()
+        bsz, n_h, c = f.shape
+        k = idx.shape[-1]
+        nb_all = flat_neighbours(idx, n_h)  # (B·m, k)
+        pos_h = pos[:, :n_h].reshape(-1, 3)
+        pi = pos[:, :m].reshape(-1, 3)
+        fi = f[:, :m].reshape(-1, c)
+        centre = F.linear(pi, w[:, :3], b)  # (B·m, C)
+        if not self.geometric:
+            q = F.linear(f, w[:, 6:])
+            r = self._feature_radius(f, idx, m).reshape(-1, 1)  # (B·m, 1)
+            centre = centre - q[:, :m].reshape(-1, c) / r
+            q = q.reshape(-1, c)
+
+        def pooled(sl):
+            nb = nb_all[sl]
+            d = rows_at(pos_h, nb) - pi[sl].unsqueeze(1)  # (R, k, 3)
+            d = d / (d.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True) + self.eps)
+            if self.geometric:
+                t = self.phi_in(d)
+                top = _addmm_(F.linear(self.phi_res(t).add_(t), w[:, 6:]), d, w[:, 3:6]).amax(dim=1)
+            else:
+                top = _addmm_(rows_at(q, nb), d * r[sl].unsqueeze(1), w[:, 3:6]).amax(dim=1) / r[sl]
+            return F.relu(top + centre[sl]) + fi[sl]
+
+        return in_chunks(pooled, bsz * m, max(1, self.edge_chunk // k)).view(bsz, m, c)
 
     def _feature_radius(self, f, idx, m):
         """r_i = max_j ‖f_j − f_i‖ + eps (B, m) from a Gram matrix, always in float32: in bf16 the
@@ -331,13 +388,14 @@ class PFF(nn.Module):
         self.out = nn.Linear(h, h)
 
     factorized = True
+    edge_chunk = EDGE_CHUNK
 
     def forward(self, code, pr, idx):
         """code (B, M, C_code), pr (B, N, 3), idx (B, M, k) → (B, M, H)."""
+        if not self.training and self.factorized:
+            return self._forward_eval(code, pr, idx)
         delta = gather(pr, idx) - pr[:, : idx.shape[1]].unsqueeze(2)
         pf = torch.cat([delta, self.pos(delta)], dim=-1)
-        if not self.training and self.factorized:
-            return self._forward_eval(code, pf)
         if self.factorized:  # input and conditioning layers: code terms once per point, not per edge
             lins = [self.inp] + [b["cond"] for b in self.blocks]
             npf = pf.shape[-1]
@@ -354,37 +412,43 @@ class PFF(nn.Module):
             net = net + b["fc2"](F.relu(b["bn2"](y))) + c
         return self.out(F.relu(self.out_bn(net))).amax(dim=2)
 
-    def _forward_eval(self, code, pf):
-        """Eval mode, in place on one (B, M, k, H) residual stream: the input and conditioning
-        layers split into a per-edge GEMM on the position features, accumulated into the stream
-        (beta = 1), and a per-point code term (with fc2's bias) broadcast over k; bn2 folded into
-        fc1; the output layer's bias added after the max (it is constant over k)."""
-        npf = pf.shape[-1]
+    def _forward_eval(self, code, pr, idx):
+        """Eval mode, in place on one (R, k, H) residual stream per slice of ``edge_chunk`` edges
+        (``in_chunks``): the input and conditioning layers split into a per-edge GEMM on the
+        position features, accumulated into the stream (beta = 1), and a per-point code term (with
+        fc2's bias) broadcast over k; bn2 folded into fc1; the output layer's bias added after the
+        max (it is constant over k)."""
+        bsz, m, k = idx.shape
+        npf = 3 + self.pos[0].out_features
         lins = [self.inp] + [b["cond"] for b in self.blocks]
         biases = [self.inp.bias] + [b["cond"].bias + b["fc2"].bias for b in self.blocks]
         per_point = F.linear(code, torch.cat([lin.weight[:, npf:] for lin in lins]), torch.cat(biases))
-        per_point = per_point.unsqueeze(2).split(self.inp.out_features, -1)  # (B, M, 1, H) each
-        net = F.linear(pf, self.inp.weight[:, :npf]).add_(per_point[0])
-        for b, lin, pp in zip(self.blocks, lins[1:], per_point[1:]):
-            x = F.relu_(_bn_eval(b["bn1"], net))
+        per_point = per_point.reshape(bsz * m, -1).split(self.inp.out_features, -1)  # (B·M, H) each
+        layers = []  # per block: bn1 (scale, shift), fc1 with bn2 folded, fc2, the block's position weights
+        for b, lin in zip(self.blocks, lins[1:]):
             s2, t2 = _bn_affine(b["bn2"])
-            y = linear_relu(x, b["fc1"].weight * s2[:, None], b["fc1"].bias * s2 + t2, relu=True)
-            net = _addmm_(net, y, b["fc2"].weight)
-            net = _addmm_(net, pf, lin.weight[:, :npf])
-            net.add_(pp)
-        x = F.relu_(_bn_eval(self.out_bn, net))
-        return F.linear(x, self.out.weight).amax(dim=2) + self.out.bias
+            layers.append((_bn_affine(b["bn1"]), b["fc1"].weight * s2[:, None], b["fc1"].bias * s2 + t2,
+                           b["fc2"].weight, lin.weight[:, :npf]))
+        s_out, t_out = _bn_affine(self.out_bn)
+        nb_all = flat_neighbours(idx, pr.shape[1])
+        pr_flat, centres = pr.reshape(-1, 3), pr[:, :m].reshape(-1, 3)
+
+        def pooled(sl):
+            delta = rows_at(pr_flat, nb_all[sl]) - centres[sl].unsqueeze(1)  # (R, k, 3)
+            pf = torch.cat([delta, self.pos(delta)], dim=-1)
+            net = F.linear(pf, self.inp.weight[:, :npf]).add_(per_point[0][sl].unsqueeze(1))
+            for ((s1, t1), w1, b1, w2, w_pf), pp in zip(layers, per_point[1:]):
+                y = linear_relu(F.relu_(torch.addcmul(t1, net, s1)), w1, b1, relu=True)
+                net = _addmm_(_addmm_(net, y, w2), pf, w_pf).add_(pp[sl].unsqueeze(1))
+            return F.linear(F.relu_(torch.addcmul(t_out, net, s_out)), self.out.weight).amax(dim=1)
+
+        return in_chunks(pooled, bsz * m, max(1, self.edge_chunk // k)).view(bsz, m, -1) + self.out.bias
 
 
 def _bn_affine(bn: nn.BatchNorm1d):
     """(scale, shift) of an eval-mode BatchNorm: bn(x) = x·scale + shift."""
     s = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
     return s, bn.bias - bn.running_mean * s
-
-
-def _bn_eval(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
-    s, t = _bn_affine(bn)
-    return torch.addcmul(t, x, s)
 
 
 class WNP(nn.Module):
@@ -431,6 +495,14 @@ class CMGNet(nn.Module):
         for mod in self.modules():
             if hasattr(type(mod), "factorized"):
                 mod.factorized = on
+        return self
+
+    def set_edge_chunk(self, edges: int = EDGE_CHUNK) -> "CMGNet":
+        """Edges per slice of the eval-mode per-edge pipelines (``layers.in_chunks``); the result
+        does not depend on it beyond float rounding."""
+        for mod in self.modules():
+            if hasattr(type(mod), "edge_chunk"):
+                mod.edge_chunk = int(edges)
         return self
 
     def predict_pca_frame(self, p: torch.Tensor) -> torch.Tensor:
