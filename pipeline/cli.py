@@ -68,14 +68,14 @@ def _parse_kv(items) -> dict:
 
 
 def _estimator_params(method: str, k, opts: tuple, weights, preset, device, precision=None, seeds=None,
-                      views=None) -> dict:
+                      views=None, refine_deg=None) -> dict:
     params = _parse_kv(opts)
     if k is not None:
         params["k"] = k
     if method == "cmgnet":
         params.setdefault("device", device)
         for key, val in (("weights", weights), ("preset", preset), ("precision", precision), ("seeds", seeds),
-                         ("views", views)):
+                         ("views", views), ("refine_deg", refine_deg)):
             if val is not None:
                 params[key] = val
     return params
@@ -122,6 +122,9 @@ def cli():
 @click.option("--seeds", type=float, help="CMG-Net budget mode: run the network on this fraction of points.")
 @click.option("--views", type=click.IntRange(min=1),
               help="CMG-Net test-time views per point (default: the weights' own; 1 is fastest).")
+@click.option("--refine-deg", type=click.FloatRange(min=0),
+              help="CMG-Net adaptive views: all views only where the first two disagree by at least this "
+                   "(default: the weights' own; 0: every view everywhere).")
 @click.option("--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising.")
 @click.option("--reconstructor", type=click.Choice(["open3d", "meshlab"]), default="open3d", show_default=True)
 @click.option("--depth", type=int, default=8, show_default=True, help="Poisson octree depth (1..12).")
@@ -130,7 +133,7 @@ def cli():
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @common_options
 def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, opts, weights, preset, orient,
-                precision, seeds, views, denoise, reconstructor, depth, trim_quantile, out_dir):
+                precision, seeds, views, refine_deg, denoise, reconstructor, depth, trim_quantile, out_dir):
     """Load → normals → orient → denoise → Poisson → score; writes OUT/mesh.ply, points.ply, report.json."""
     from pipeline.recipes import reconstruct_pipeline
 
@@ -139,7 +142,7 @@ def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, o
         raise CmgpipeError("give exactly one of INPUT or --shape NAME")
     pipe = reconstruct_pipeline(input_path=input, shape=shape, points=points, noise=noise, gt=gt, normals=method,
                                 normal_params=_estimator_params(method, k, opts, weights, preset, o["device"],
-                                                                precision, seeds, views),
+                                                                precision, seeds, views, refine_deg),
                                 orient=orient, denoise=denoise, reconstructor=reconstructor, depth=depth,
                                 trim_quantile=trim_quantile, seed=o["seed"], density=density, outliers=outliers)
     state, report = pipe.run(progress=not o["quiet"] and sys.stderr.isatty())
@@ -163,9 +166,13 @@ def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, o
 @click.option("--seeds", type=float, help="CMG-Net budget mode: run the network on this fraction of points.")
 @click.option("--views", type=click.IntRange(min=1),
               help="CMG-Net test-time views per point (default: the weights' own; 1 is fastest).")
+@click.option("--refine-deg", type=click.FloatRange(min=0),
+              help="CMG-Net adaptive views: all views only where the first two disagree by at least this "
+                   "(default: the weights' own; 0: every view everywhere).")
 @click.option("--orient", type=click.Choice(["auto", "mst", "viewpoint", "none"]), default="none", show_default=True)
 @common_options
-def normals(input, out_path, method, k, indices, opts, weights, preset, precision, seeds, views, orient):
+def normals(input, out_path, method, k, indices, opts, weights, preset, precision, seeds, views, refine_deg,
+            orient):
     """Estimate normals of a point cloud INPUT and write them to OUT."""
     from pipeline.composition import Pipeline
     from pipeline.io import read_indices, write_cloud, write_normals
@@ -180,7 +187,8 @@ def normals(input, out_path, method, k, indices, opts, weights, preset, precisio
     if indices:
         cloud = cloud.replace(indices=read_indices(indices, len(cloud)))
         state = state.replace(cloud=cloud)
-    params = _estimator_params(method, k, opts, weights, preset, o["device"], precision, seeds, views)
+    params = _estimator_params(method, k, opts, weights, preset, o["device"], precision, seeds, views,
+                               refine_deg)
     steps = [("normals", stage_from_config("normals", {"method": method, "params": params,
                                                        "queries_only": cloud.indices is not None}))]
     if orient != "none":

@@ -389,3 +389,45 @@ def test_estimator_views_default_to_the_weights_metadata(tmp_path):
     assert np.allclose(n1, predict_cloud(m, pts, q, progress=False), atol=1e-5)
     with pytest.raises(ConfigError, match="views"):
         CMGNetEstimator(views=0)
+
+
+def test_adaptive_views_run_the_extra_views_only_where_the_first_two_disagree():
+    from models.cmgnet.inference import combine_views, disagreement_deg, predict_views
+
+    torch.manual_seed(3)
+    m = CMGNet(STRIDED).eval()
+    pts = sphere_points(3000) * np.array([1.0, 0.6, 0.3], np.float32)
+    q = np.arange(0, 3000, 23)
+    preds = predict_views(m, pts, q, 4)  # view_order: phases 0, 0.5, 0.25, 0.75
+    gap = disagreement_deg(preds[0], preds[1]).numpy()
+    tau = float(np.median(gap))
+    assert gap.max() > 1 and 0.3 < (gap >= tau).mean() < 0.7  # a real mix of refined and kept points
+    adaptive = predict_cloud(m, pts, q, progress=False, views=4, refine_deg=tau)
+    acc, rows = combine_views(preds, tau)
+    assert np.array_equal(rows.numpy(), gap >= tau)
+    assert np.allclose(adaptive, torch.nn.functional.normalize(acc, dim=-1).numpy(), atol=1e-5)
+    two, every = (predict_cloud(m, pts, q, progress=False, views=v) for v in (2, 4))
+    kept, refined = gap < tau, gap >= tau
+    assert np.allclose(adaptive[kept], two[kept], atol=1e-5)  # kept points: the two-view average
+    assert np.allclose(adaptive[refined], every[refined], atol=1e-5)  # refined points: every view
+    assert unoriented_angles_deg(adaptive[refined], two[refined]).max() > 0.1  # so those checks can fail
+    assert np.allclose(predict_cloud(m, pts, q, progress=False, views=4, refine_deg=180.0), two, atol=1e-5)
+    with pytest.raises(ConfigError, match="refine_deg"):
+        predict_cloud(m, pts, q, progress=False, views=4, refine_deg=-1.0)
+
+
+def test_estimator_refine_deg_defaults_to_the_weights_metadata(tmp_path):
+    from models.cmgnet.estimator import CMGNetEstimator
+
+    torch.manual_seed(4)
+    m = CMGNet(STRIDED).eval()
+    save_weights(tmp_path / "r.pt", m, "tiny", {"inference": {"views": 4, "refine_deg": 2.5}})
+    pts = sphere_points(2000)
+    q = np.arange(0, 2000, 40)
+    est = CMGNetEstimator(weights=str(tmp_path / "r.pt"), device="cpu")
+    assert np.allclose(est.estimate(pts, q), predict_cloud(m, pts, q, progress=False, views=4, refine_deg=2.5),
+                       atol=1e-5)
+    every = CMGNetEstimator(weights=str(tmp_path / "r.pt"), device="cpu", refine_deg=0.0).estimate(pts, q)
+    assert np.allclose(every, predict_cloud(m, pts, q, progress=False, views=4), atol=1e-5)
+    with pytest.raises(ConfigError, match="refine_deg"):
+        CMGNetEstimator(refine_deg=-2)

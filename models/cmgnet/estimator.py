@@ -72,6 +72,10 @@ class CMGNetEstimator:
         views: test-time ensemble size (each point's patch subsampled ``views`` ways from the same
             support, predictions averaged; ``views``× the network time). None: the weights'
             metadata ``inference.views`` (chosen on validation shapes), else 1.
+        refine_deg: adaptive views (``views`` > 2): every point gets two views, the others only where
+            those two disagree by at least this many degrees. None: the weights' metadata
+            ``inference.refine_deg`` (chosen on validation shapes), else every view everywhere;
+            0 runs every view on every point.
     """
 
     weights: Optional[str] = None
@@ -83,6 +87,7 @@ class CMGNetEstimator:
     batch_size: int = 0
     seed: int = 0
     views: Optional[int] = None
+    refine_deg: Optional[float] = None
     name = "cmgnet"
 
     def __post_init__(self):
@@ -92,6 +97,8 @@ class CMGNetEstimator:
             raise ConfigError("cmgnet: seeds must be a fraction in (0, 1]")
         if self.views is not None and (not isinstance(self.views, int) or self.views < 1):
             raise ConfigError(f"cmgnet: views must be a whole number >= 1, got {self.views!r}")
+        if self.refine_deg is not None and (not isinstance(self.refine_deg, (int, float)) or not self.refine_deg >= 0):
+            raise ConfigError(f"cmgnet: refine_deg must be an angle >= 0 degrees, got {self.refine_deg!r}")
 
     def load(self):
         from models.cmgnet.inference import resolve_device
@@ -106,11 +113,12 @@ class CMGNetEstimator:
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
         from models.cmgnet.inference import predict_cloud
-        from models.cmgnet.weights import default_views
+        from models.cmgnet.weights import default_refine_deg, default_views
 
         model, meta = self.load()
         cfg = model.cfg
         views = self.views or default_views(meta)
+        refine = self.refine_deg if self.refine_deg is not None else default_refine_deg(meta)
         batch = self.batch_size or auto_batch_size(cfg)
         pts = check_points(points, 3)
         q = np.arange(len(pts)) if query is None else np.asarray(query, np.int64)
@@ -120,7 +128,9 @@ class CMGNetEstimator:
                         len(pts), cfg.neighbours_needed)
         progress = sys.stderr.isatty() and log.getEffectiveLevel() <= logging.WARNING
         if self.seeds is None or self.seeds >= 1:
-            return predict_cloud(model, pts, q, batch, precision=self.precision, progress=progress, views=views)
+            return predict_cloud(model, pts, q, batch, precision=self.precision, progress=progress, views=views,
+                                 refine_deg=refine)
         seeds = choose_seeds(pts, self.seeds, self.seed_strategy, np.random.default_rng(self.seed))
-        sn = predict_cloud(model, pts, seeds, batch, precision=self.precision, progress=progress, views=views)
+        sn = predict_cloud(model, pts, seeds, batch, precision=self.precision, progress=progress, views=views,
+                                 refine_deg=refine)
         return spread_from_seeds(pts, seeds, sn, q).astype(np.float32)

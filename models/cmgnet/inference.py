@@ -52,39 +52,127 @@ def predict_patches(model: CMGNet, patches: torch.Tensor, batch_size: int = 256,
     return torch.cat(out) if out else torch.zeros((0, 3))
 
 
-def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray] = None, batch_size: int = 256,
-                  chunk: int = 8192, precision: str = "fp32", progress: bool = True,
-                  index: Optional[PatchIndex] = None, views: int = 1) -> np.ndarray:
-    """(N, 3) points → (Q, 3) float32 unoriented unit normals at ``query`` (all points when None).
+def view_order(views: int) -> list:
+    """Indices into ``view_ranks(views)`` in the order they are run: phase 0, then the phase nearest
+    0.5 (the subsampling that shares least with phase 0), then the others in phase order."""
+    first = [0] + ([views // 2] if views > 1 else [])
+    return first + [v for v in range(views) if v not in first]
 
-    ``views`` > 1 (strided patches only): a test-time ensemble. Each query's patch is subsampled
-    from the same support at ``views`` phases (``CMGNetConfig.view_ranks``), and the world-frame
-    predictions are summed, each sign-flipped to agree with the running sum. Costs ``views`` forward
-    passes."""
-    from tqdm.auto import tqdm
 
+def add_aligned(acc: Optional[torch.Tensor], n: torch.Tensor) -> torch.Tensor:
+    """Running sum of unoriented normals (Q, 3): ``n`` is sign-flipped to agree with ``acc``."""
+    return n if acc is None else acc + n * torch.where((n * acc).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+
+
+def disagreement_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(Q,) unoriented angle in degrees between two (Q, 3) sets of unit normals."""
+    c = (a * b).sum(-1).abs().clamp(max=1.0)
+    return torch.rad2deg(torch.acos(c))
+
+
+def combine_views(preds: torch.Tensor, refine_deg: Optional[float] = None):
+    """(V, Q, 3) per-view world-frame normals, in ``view_order`` → ((Q, 3) summed normals, (Q,) bool
+    which points used all V views). What ``predict_cloud`` computes, given every view up front
+    (``predict_cloud`` runs the views past the second only where they are used)."""
+    acc = add_aligned(preds[0], preds[1]) if len(preds) > 1 else preds[0].clone()
+    rows = torch.ones(preds.shape[1], dtype=torch.bool)
+    if refine_deg is not None and len(preds) > 2:
+        rows = disagreement_deg(preds[0], preds[1]) >= refine_deg
+    sub = acc[rows]
+    for p in preds[2:]:
+        sub = add_aligned(sub, p[rows])
+    acc[rows] = sub
+    return acc, rows
+
+
+def _check_views(cfg, views: int, refine_deg: Optional[float] = None):
     from pipeline.errors import ConfigError
 
-    cfg = model.cfg
     if views < 1 or (views > 1 and not cfg.has_views):
         raise ConfigError(f"cmgnet: views={views}: needs views >= 1, and views > 1 needs a strided patch "
                           f"(patch_support {cfg.patch_support} > patch_size {cfg.patch_size})")
+    if refine_deg is not None and not refine_deg >= 0:
+        raise ConfigError(f"cmgnet: refine_deg must be an angle >= 0 degrees, got {refine_deg!r}")
+
+
+def _view_normals(model: CMGNet, index: PatchIndex, nb: np.ndarray, ranks: np.ndarray, batch_size: int,
+                  precision: str) -> torch.Tensor:
+    """(Q, K) neighbour lists, nearest first → (Q, 3) world-frame normals of the patches at ``ranks``."""
+    patches, u = normalize_patches(torch.from_numpy(select_ranks(index.points, nb, ranks)))
+    return (predict_patches(model, patches, batch_size, precision).unsqueeze(1) @ u.transpose(1, 2)).squeeze(1)
+
+
+def predict_views(model: CMGNet, points: np.ndarray, query: np.ndarray, views: int, batch_size: int = 256,
+                  chunk: int = 8192, precision: str = "fp32", index: Optional[PatchIndex] = None) -> torch.Tensor:
+    """(N, 3) points, (Q,) query indices → (V, Q, 3) float32 world-frame normals of every view, in
+    ``view_order`` (unnormalised signs; ``combine_views`` sums them as ``predict_cloud`` does)."""
+    cfg = model.cfg
+    _check_views(cfg, views)
+    model.eval()
+    index = index or PatchIndex(points)
+    rank_sets = [cfg.view_ranks(views)[v] for v in view_order(views)]
+    q = np.asarray(query, np.int64)
+    out = torch.empty((views, len(q), 3))
+    for s in range(0, len(q), chunk):
+        nb = index.neighbors(q[s:s + chunk], cfg.neighbours_needed)
+        for v, ranks in enumerate(rank_sets):
+            out[v, s:s + len(nb)] = _view_normals(model, index, nb, ranks, batch_size, precision)
+    return out
+
+
+def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray] = None, batch_size: int = 256,
+                  chunk: int = 8192, precision: str = "fp32", progress: bool = True,
+                  index: Optional[PatchIndex] = None, views: int = 1,
+                  refine_deg: Optional[float] = None) -> np.ndarray:
+    """(N, 3) points → (Q, 3) float32 unoriented unit normals at ``query`` (all points when None).
+
+    ``views`` > 1 (strided patches only): a test-time ensemble. Each query's patch is subsampled
+    from the same support at ``views`` phases (``CMGNetConfig.view_ranks``, run in ``view_order``),
+    and the world-frame predictions are summed, each sign-flipped to agree with the running sum.
+    Costs ``views`` forward passes per point.
+
+    ``refine_deg`` (with ``views`` > 2): adaptive views. Every point gets the first two views; only
+    points where those two disagree by at least ``refine_deg`` degrees get the remaining ones
+    (0: every view on every point, as with None; over 90: two views everywhere)."""
+    from tqdm.auto import tqdm
+
+    cfg = model.cfg
+    _check_views(cfg, views, refine_deg)
     model.eval()
     index = index or PatchIndex(points)
     q = np.arange(len(points)) if query is None else np.asarray(query, np.int64)
-    rank_sets = cfg.view_ranks(views)
+    rank_sets = [cfg.view_ranks(views)[v] for v in view_order(views)]
+    adaptive = refine_deg is not None and views > 2
     out = np.empty((len(q), 3), np.float32)
-    bar = tqdm(total=len(q) * views, unit="patch", desc="cmgnet", disable=not progress, leave=False,
-               mininterval=1.0)
+    bar = tqdm(total=len(q) * (2 if adaptive else views), unit="patch", desc="cmgnet", disable=not progress,
+               leave=False, mininterval=1.0)
+    refined = 0
+
+    def run(nb, ranks):
+        bar.update(len(nb))
+        return _view_normals(model, index, nb, ranks, batch_size, precision)
+
     for s in range(0, len(q), chunk):
         sel = q[s:s + chunk]
         nb = index.neighbors(sel, cfg.neighbours_needed)  # every view's ranks lie below this
-        acc = None
-        for ranks in rank_sets:
-            patches, u = normalize_patches(torch.from_numpy(select_ranks(index.points, nb, ranks)))
-            n = (predict_patches(model, patches, batch_size, precision).unsqueeze(1) @ u.transpose(1, 2)).squeeze(1)
-            acc = n if acc is None else acc + n * torch.where((n * acc).sum(-1, keepdim=True) < 0, -1.0, 1.0)
-            bar.update(len(sel))
+        if not adaptive:
+            acc = None
+            for ranks in rank_sets:
+                acc = add_aligned(acc, run(nb, ranks))
+        else:
+            first, second = run(nb, rank_sets[0]), run(nb, rank_sets[1])
+            acc = add_aligned(first, second)
+            rows = torch.nonzero(disagreement_deg(first, second) >= refine_deg).squeeze(1)
+            if len(rows):
+                bar.total += len(rows) * (views - 2)
+                sub, nb_sub = acc[rows], nb[rows.numpy()]
+                for ranks in rank_sets[2:]:
+                    sub = add_aligned(sub, run(nb_sub, ranks))
+                acc[rows] = sub
+                refined += len(rows)
         out[s:s + len(sel)] = acc.numpy()
     bar.close()
+    if adaptive:
+        log.info("cmgnet: %d of %d points (%.1f%%) got all %d views (first two views disagreed by >= %g°)",
+                 refined, len(q), 100.0 * refined / max(len(q), 1), views, refine_deg)
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)

@@ -39,6 +39,13 @@ def default_views(meta: dict) -> int:
     return int(meta.get("inference", {}).get("views", 1))
 
 
+def default_refine_deg(meta: dict) -> Optional[float]:
+    """Adaptive-views threshold an entry's metadata asks for (``inference.refine_deg``; None: all
+    views on every point)."""
+    v = meta.get("inference", {}).get("refine_deg")
+    return None if v is None else float(v)
+
+
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
     """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns the metadata."""
     from pipeline.io import atomic_path, write_text
