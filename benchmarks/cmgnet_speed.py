@@ -8,7 +8,8 @@ matmul measured in the same run (the faster of one measurement before and one af
 network runs its factorised form, which computes the same function with fewer operations, so
 efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all points, and
 ``--seeds 0.1``; one view), the CND cost of each seed fraction, bf16's mean angle change, and the
-time and CND of 1, 2 and 4 test-time views on 10k of the cloud's points.
+time and CND of 1, 2 and 4 test-time views on 10k of the cloud's points, and of the weights'
+default (adaptive views, ``inference.refine_deg``).
 
     python benchmarks/cmgnet_speed.py [--json] [--quick] [--weights-fast PATH]
 """
@@ -68,7 +69,7 @@ def main():
     from models.cmgnet.inference import predict_cloud
     from models.cmgnet.network import CMGNet
     from models.cmgnet.runtime import tune_allocator
-    from models.cmgnet.weights import default_views, load_weights, shipped_weights
+    from models.cmgnet.weights import default_refine_deg, default_views, load_weights, shipped_weights
     from pipeline.data import State
     from stages.corrupt import Corrupt
     from stages.load import LoadShape
@@ -129,13 +130,18 @@ def main():
     res["bf16_mean_angle_delta_deg"] = float(unoriented_angles_deg(n16, n32).mean())
     # test-time views (the weights' default is in their metadata): time and CND on 10k query points
     res["fast_default_views"] = default_views(meta)
+    res["fast_default_refine_deg"] = refine = default_refine_deg(meta)
     res["views"] = {}
     qv = np.sort(np.random.default_rng(2).choice(len(pts), min(10_000, len(pts)), replace=False))
-    for v in (1, 2, 4) if model.cfg.has_views else (1,):
-        t = time.perf_counter()
-        n = predict_cloud(model, pts, qv, bs, progress=False, views=v)
-        res["views"][str(v)] = {"seconds": time.perf_counter() - t, "queries": len(qv),
-                                "cnd_deg": rms(unoriented_angles_deg(n, ref[qv]))}
+    settings = [(v, None) for v in ((1, 2, 4) if model.cfg.has_views else (1,))]
+    if model.cfg.has_views and refine is not None and res["fast_default_views"] > 2:
+        settings.append((res["fast_default_views"], refine))  # the product's default: adaptive views
+    for v, r in settings:
+        t, st = time.perf_counter(), {}
+        n = predict_cloud(model, pts, qv, bs, progress=False, views=v, refine_deg=r, stats=st)
+        res["views"][str(v) if r is None else f"{v}, refine {r:g}"] = {
+            "seconds": time.perf_counter() - t, "queries": len(qv), "passes_per_point": st["passes"],
+            "cnd_deg": rms(unoriented_angles_deg(n, ref[qv]))}
     if a.json:
         print(json.dumps(res))
         return
@@ -150,7 +156,8 @@ def main():
     for f, v in res["seed_fractions"].items():
         print(f"seeds {f}: {v['seconds']:.1f} s, CND {v['cnd_deg']:.2f} deg (cost {v['cnd_cost_deg']:+.2f})")
     for v, r in res["views"].items():
-        print(f"views {v}: {r['seconds']:.1f} s for {r['queries']} query points, CND {r['cnd_deg']:.2f} deg")
+        print(f"views {v}: {r['seconds']:.1f} s for {r['queries']} query points "
+              f"({r['passes_per_point']:.2f} passes per point), CND {r['cnd_deg']:.2f} deg")
 
 
 if __name__ == "__main__":

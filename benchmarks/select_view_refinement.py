@@ -66,7 +66,7 @@ def main():
     rows = [(None, *score(None))] + [(float(t), *score(float(t))) for t in a.thresholds.split(",")]
     full = rows[0][3]
     for t, res, passes, cnd in rows:
-        name = "all views" if t is None else f"refine > {t:g}°"
+        name = "all views" if t is None else f"refine ≥ {t:g}°"
         print(f"{name:15s} passes/point {passes:.2f}: "
               + " ".join(f"σ={k:g} {v['rmse']:.2f}/{v['cnd']:.2f}" for k, v in res.items())
               + f"  mean RMSE {np.mean([v['rmse'] for v in res.values()]):.3f} CND {cnd:.3f}", flush=True)

@@ -402,7 +402,9 @@ def test_adaptive_views_run_the_extra_views_only_where_the_first_two_disagree():
     gap = disagreement_deg(preds[0], preds[1]).numpy()
     tau = float(np.median(gap))
     assert gap.max() > 1 and 0.3 < (gap >= tau).mean() < 0.7  # a real mix of refined and kept points
-    adaptive = predict_cloud(m, pts, q, progress=False, views=4, refine_deg=tau)
+    st = {}
+    adaptive = predict_cloud(m, pts, q, progress=False, views=4, refine_deg=tau, stats=st)
+    assert st["passes"] == pytest.approx(2 + 2 * (gap >= tau).mean())
     acc, rows = combine_views(preds, tau)
     assert np.array_equal(rows.numpy(), gap >= tau)
     assert np.allclose(adaptive, torch.nn.functional.normalize(acc, dim=-1).numpy(), atol=1e-5)

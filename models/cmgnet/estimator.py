@@ -50,9 +50,12 @@ def spread_from_seeds(points: np.ndarray, seeds: np.ndarray, seed_normals: np.nd
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
-    """Patches per batch so the largest per-edge tensor (stage 1: M1 × k × C floats per patch)
-    stays within ``budget_bytes``, at most 64 (the fastest fast-preset batch measured on CPU):
-    16 for ``paper``, 64 for ``fast``."""
+    """Patches per batch so that stage 1's per-edge tensor (M1 × k × C floats per patch) would stay
+    within ``budget_bytes`` even unsliced (training), at most 64: 16 for ``paper``, 64 for ``fast``.
+    In eval those tensors are sliced (``layers.EDGE_CHUNK``); larger batches then did not pay in
+    ``predict_cloud`` on the 2-core CPU (ad hoc, 10k points of a noisy fandisk, one view: fast
+    batch 64 22.3 / 24.5 s, 256 22.9 / 21.4 s; 512 points with paper: batch 16 14.0 / 13.7 s,
+    64 14.0 / 13.1 s), so the smaller batch and its smaller footprint are kept."""
     per_patch = cfg.point_counts[1] * cfg.hier_k[0] * cfg.phi3[1] * 4
     return int(max(8, min(64, budget_bytes // per_patch)))
 

@@ -123,7 +123,7 @@ def predict_views(model: CMGNet, points: np.ndarray, query: np.ndarray, views: i
 def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray] = None, batch_size: int = 256,
                   chunk: int = 8192, precision: str = "fp32", progress: bool = True,
                   index: Optional[PatchIndex] = None, views: int = 1,
-                  refine_deg: Optional[float] = None) -> np.ndarray:
+                  refine_deg: Optional[float] = None, stats: Optional[dict] = None) -> np.ndarray:
     """(N, 3) points → (Q, 3) float32 unoriented unit normals at ``query`` (all points when None).
 
     ``views`` > 1 (strided patches only): a test-time ensemble. Each query's patch is subsampled
@@ -133,7 +133,9 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
 
     ``refine_deg`` (with ``views`` > 2): adaptive views. Every point gets the first two views; only
     points where those two disagree by at least ``refine_deg`` degrees get the remaining ones
-    (0: every view on every point, as with None; over 90: two views everywhere)."""
+    (0: every view on every point, as with None; over 90: two views everywhere).
+
+    ``stats``: a dict that receives ``passes`` (network passes per query point, averaged)."""
     from tqdm.auto import tqdm
 
     cfg = model.cfg
@@ -172,6 +174,8 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
                 refined += len(rows)
         out[s:s + len(sel)] = acc.numpy()
     bar.close()
+    if stats is not None:
+        stats["passes"] = (2 + (views - 2) * refined / max(len(q), 1)) if adaptive else float(views)
     if adaptive:
         log.info("cmgnet: %d of %d points (%.1f%%) got all %d views (first two views disagreed by >= %g°)",
                  refined, len(q), 100.0 * refined / max(len(q), 1), views, refine_deg)
