@@ -5,7 +5,8 @@ weights' JSON metadata).
     python benchmarks/eval_normals.py [--weights PATH] [--queries 2000] [--points 100000] [--views 1,4]
     [--seed 0]
 
-``--views``: one CMG-Net row per test-time view count (default: the weights' own setting only).
+The CMG-Net row "default" uses the weights' own inference settings (test-time views, adaptive
+``refine_deg``). ``--views``: one more row per view count, every view on every point.
 """
 from __future__ import annotations
 
@@ -30,15 +31,20 @@ def main():
 
     from models.cmgnet.estimator import CMGNetEstimator
     from models.cmgnet.evaluate import evaluate, markdown_table
-    from models.cmgnet.weights import shipped_weights
+    from models.cmgnet.weights import default_refine_deg, default_views, load_weights, shipped_weights
     from models.jet import JetEstimator
 
     weights = a.weights or str(shipped_weights("fast"))
-    est = {"jet (k=64)": JetEstimator(k=64)}
-    if a.views is None:
-        est["cmgnet fast"] = CMGNetEstimator(weights=weights, device="cpu")
+    meta = load_weights(weights)[1]
+    views, refine = default_views(meta), default_refine_deg(meta)
+    label = f"{views} view{'s' if views > 1 else ''}"
+    if refine is not None and views > 2:
+        label += f", refine ≥ {refine:g}°"
+    est = {"jet (k=64)": JetEstimator(k=64),
+           f"cmgnet fast, default ({label})": CMGNetEstimator(weights=weights, device="cpu")}
     for v in [int(x) for x in a.views.split(",")] if a.views else []:
-        est[f"cmgnet fast, {v} view{'s' if v > 1 else ''}"] = CMGNetEstimator(weights=weights, device="cpu", views=v)
+        est[f"cmgnet fast, {v} view{'s' if v > 1 else ''}"] = CMGNetEstimator(weights=weights, device="cpu", views=v,
+                                                                                refine_deg=0.0)
     res = evaluate(test_specs(), val_specs(), est, points=a.points, queries=a.queries, seed=a.seed)
     res["weights"] = weights
     if a.json:
