@@ -233,6 +233,30 @@ def test_cli_normals_with_user_checkpoint(tmp_path):
     r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "v.ply"), "--method",
                  "cmgnet", "--weights", str(tmp_path / "user.pt"), "--views", "2"])
     assert r.exit_code == 2 and "strided patch" in r.stderr and not (tmp_path / "v.ply").exists()
+    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "r.ply"), "--method",
+                 "cmgnet", "--weights", str(tmp_path / "user.pt"), "--refine-deg", "-1"])
+    assert r.exit_code == 2 and "refine-deg" in r.stderr and not (tmp_path / "r.ply").exists()
+
+
+def test_cli_refine_deg_reaches_the_estimator(tmp_path):
+    from pipeline.data import PointCloud
+    from pipeline.io import read_cloud, write_cloud
+
+    torch.manual_seed(5)
+    m = CMGNet(STRIDED).eval()
+    save_weights(tmp_path / "s.pt", m, "tiny", {"inference": {"views": 4, "refine_deg": 90.0}})
+    pts = sphere_points(1200)
+    write_cloud(tmp_path / "s.ply", PointCloud(pts))
+    out = {}
+    for name, extra in (("default", []), ("every", ["--refine-deg", "0"])):
+        r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / f"{name}.ply"), "--method", "cmgnet",
+                     "--weights", str(tmp_path / "s.pt"), "--device", "cpu"] + extra)
+        assert r.exit_code == 0, r.output
+        out[name] = read_cloud(tmp_path / f"{name}.ply").normals
+    # metadata's 90°: two views everywhere; --refine-deg 0: all four
+    assert unoriented_angles_deg(out["default"], predict_cloud(m, pts, progress=False, views=2)).max() < 1e-3
+    assert unoriented_angles_deg(out["every"], predict_cloud(m, pts, progress=False, views=4)).max() < 1e-3
+    assert unoriented_angles_deg(out["default"], out["every"]).max() > 0.1
 
 
 def test_budget_mode_spreads_seed_normals():
