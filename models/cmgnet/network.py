@@ -235,11 +235,11 @@ class HierarchicalStage(nn.Module):
         return self.local(edge).amax(dim=2) + f[:, :m]
 
     def _local_factorized(self, f, pos, idx, m):
-        """Same arithmetic as ``_local_direct``: the p_i term is computed once per centre, and for
-        semantic stages W·(f_j − f_i)/r_i = (Q_j − Q_i)/r_i with Q = W·f computed once per point;
-        the per-centre normaliser r_i comes from a Gram matrix instead of gathered differences.
-        In eval mode (BN folded) every per-centre term moves past the max over k, which commutes
-        with adding a constant and with dividing by r_i > 0."""
+        """Training form, same arithmetic as ``_local_direct``: the p_i term is computed once per
+        centre, and for semantic stages W·(f_j − f_i)/r_i = (Q_j − Q_i)/r_i with Q = W·f computed
+        once per point; the per-centre normaliser r_i comes from a Gram matrix instead of gathered
+        differences. BN needs the per-edge values, so nothing moves past the max here (eval:
+        ``_local_chunked``)."""
         w, b = self.local.weight_bias()
         pi = pos[:, :m]
         d = gather(pos, idx) - pi.unsqueeze(2)
@@ -247,32 +247,22 @@ class HierarchicalStage(nn.Module):
         centre = F.linear(pi, w[:, :3], b)  # (B, m, C)
         if self.geometric:
             t = self.phi_in(d)
-            phi = self.phi_res(t)
-            phi = phi + t if self.training else phi.add_(t)
-            pre = F.linear(phi, w[:, 6:])
-            pre = _addmm_(pre, d, w[:, 3:6])
+            pre = _addmm_(F.linear(self.phi_res(t) + t, w[:, 6:]), d, w[:, 3:6])
         else:
             q = F.linear(f, w[:, 6:])
             r = self._feature_radius(f, idx, m)[..., None]  # (B, m, 1)
-            pre = gather(q, idx)  # (B, m, k, C); r_i·W·d_ij is added so that one division by r_i follows the max
-            pre = _addmm_(pre, d * r.unsqueeze(2), w[:, 3:6])
-            if self.training:
-                pre = (pre - q[:, :m].unsqueeze(2)) / r.unsqueeze(2)
-            else:
-                centre = centre - q[:, :m] / r
-        if self.training:
-            pre = pre + centre.unsqueeze(2)
-            if self.local.bn is not None:
-                pre = self.local.bn(pre)
-            return F.relu(pre.amax(dim=2)) + f[:, :m]
-        top = pre.amax(dim=2)
-        if not self.geometric:
-            top = top / r
-        return F.relu(top + centre) + f[:, :m]
+            pre = _addmm_(gather(q, idx), d * r.unsqueeze(2), w[:, 3:6])  # (B, m, k, C)
+            pre = (pre - q[:, :m].unsqueeze(2)) / r.unsqueeze(2)
+        pre = pre + centre.unsqueeze(2)
+        if self.local.bn is not None:
+            pre = self.local.bn(pre)
+        return F.relu(pre.amax(dim=2)) + f[:, :m]
 
     def _local_chunked(self, f, pos, idx, m):
-        """Eval-mode ``_local_factorized`` over all B·m centres, ``edge_chunk`` edges at a time
-        (``in_chunks``): only the pooled (B·m, C) rows are kept, never the (B, m, k, C) edges."""
+        """Eval form of ``_local_factorized`` (BN folded): every per-centre term moves past the max
+        over k, which commutes with adding a constant and with dividing by r_i > 0. All B·m centres
+        go ``edge_chunk`` edges at a time (``in_chunks``): only the pooled (B·m, C) rows are kept,
+        never the (B, m, k, C) edges."""
         w, b = self.local.weight_bias()
         bsz, n_h, c = f.shape
         k = idx.shape[-1]
