@@ -130,10 +130,9 @@ class CMGNetEstimator:
                         "repeat points and the normals are unreliable (pca suits clouds this small)",
                         len(pts), cfg.neighbours_needed)
         progress = sys.stderr.isatty() and log.getEffectiveLevel() <= logging.WARNING
+        kw = dict(precision=self.precision, progress=progress, views=views, refine_deg=refine)
         if self.seeds is None or self.seeds >= 1:
-            return predict_cloud(model, pts, q, batch, precision=self.precision, progress=progress, views=views,
-                                 refine_deg=refine)
+            return predict_cloud(model, pts, q, batch, **kw)
         seeds = choose_seeds(pts, self.seeds, self.seed_strategy, np.random.default_rng(self.seed))
-        sn = predict_cloud(model, pts, seeds, batch, precision=self.precision, progress=progress, views=views,
-                                 refine_deg=refine)
+        sn = predict_cloud(model, pts, seeds, batch, **kw)
         return spread_from_seeds(pts, seeds, sn, q).astype(np.float32)

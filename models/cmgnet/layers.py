@@ -157,8 +157,7 @@ def rows_at(x: torch.Tensor, ii: torch.Tensor) -> torch.Tensor:
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x (B, N, C), idx (B, M, k) int64 → (B, M, k, C): x[b, idx[b, m, j]]."""
     b, n, c = x.shape
-    offset = (torch.arange(b, device=x.device) * n).view(b, 1, 1)
-    return x.reshape(b * n, c)[(idx + offset).reshape(-1)].reshape(*idx.shape, c)
+    return rows_at(x.reshape(b * n, c), flat_neighbours(idx, n)).view(*idx.shape, c)
 
 
 def pairwise_sq_dist(p: torch.Tensor) -> torch.Tensor:
