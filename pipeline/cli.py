@@ -43,6 +43,27 @@ def common_options(f):
     return wrapper
 
 
+CMGNET_KEYS = ("weights", "preset", "precision", "seeds", "views", "refine_deg")
+
+
+def cmgnet_options(f):
+    """CMG-Net's options (used only with ``cmgnet``), passed on as one dict ``cmgnet`` of those given."""
+    @click.option("--weights", type=click.Path(dir_okay=False), help="CMG-Net weights file (default: shipped).")
+    @click.option("--preset", help="CMG-Net preset of the shipped weights (paper | fast).")
+    @click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="CMG-Net arithmetic on CPU.")
+    @click.option("--seeds", type=float, help="CMG-Net budget mode: run the network on this fraction of points.")
+    @click.option("--views", type=click.IntRange(min=1),
+                  help="CMG-Net test-time views per point (default: the weights' own; 1 is fastest).")
+    @click.option("--refine-deg", type=click.FloatRange(min=0),
+                  help="CMG-Net adaptive views: all views only where the first two disagree by at least this "
+                       "(default: the weights' own; 0: every view everywhere).")
+    @functools.wraps(f)
+    def wrapper(*args, **kw):
+        given = {key: kw.pop(key) for key in CMGNET_KEYS}
+        return f(*args, cmgnet={key: v for key, v in given.items() if v is not None}, **kw)
+    return wrapper
+
+
 def _opts(ctx_obj):
     return ctx_obj or {"seed": 0, "device": "auto", "quiet": False}
 
@@ -67,17 +88,14 @@ def _parse_kv(items) -> dict:
     return out
 
 
-def _estimator_params(method: str, k, opts: tuple, weights, preset, device, precision=None, seeds=None,
-                      views=None, refine_deg=None) -> dict:
+def _estimator_params(method: str, k, opts: tuple, device, cmgnet: dict) -> dict:
+    """--opt KEY=VALUE pairs, plus --k, plus (for ``cmgnet``) the device and ``cmgnet_options``."""
     params = _parse_kv(opts)
     if k is not None:
         params["k"] = k
     if method == "cmgnet":
         params.setdefault("device", device)
-        for key, val in (("weights", weights), ("preset", preset), ("precision", precision), ("seeds", seeds),
-                         ("views", views), ("refine_deg", refine_deg)):
-            if val is not None:
-                params[key] = val
+        params.update(cmgnet)
     return params
 
 
@@ -114,17 +132,9 @@ def cli():
 @click.option("--normals", "method", default="pca", show_default=True, help="pca | jet | cmgnet | gt")
 @click.option("--k", type=int, help="Neighbourhood size for pca / jet.")
 @click.option("--opt", "opts", multiple=True, metavar="KEY=VALUE", help="Extra estimator parameter.")
-@click.option("--weights", type=click.Path(dir_okay=False), help="CMG-Net weights file (default: shipped).")
-@click.option("--preset", help="CMG-Net preset of the shipped weights (paper | fast).")
+@cmgnet_options
 @click.option("--orient", type=click.Choice(["auto", "mst", "viewpoint", "oracle", "none"]), default="auto",
               show_default=True, help="auto: viewpoint if the scan has a sensor origin (PCD VIEWPOINT), else mst.")
-@click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="CMG-Net arithmetic on CPU.")
-@click.option("--seeds", type=float, help="CMG-Net budget mode: run the network on this fraction of points.")
-@click.option("--views", type=click.IntRange(min=1),
-              help="CMG-Net test-time views per point (default: the weights' own; 1 is fastest).")
-@click.option("--refine-deg", type=click.FloatRange(min=0),
-              help="CMG-Net adaptive views: all views only where the first two disagree by at least this "
-                   "(default: the weights' own; 0: every view everywhere).")
 @click.option("--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising.")
 @click.option("--reconstructor", type=click.Choice(["open3d", "meshlab"]), default="open3d", show_default=True)
 @click.option("--depth", type=int, default=8, show_default=True, help="Poisson octree depth (1..12).")
@@ -132,8 +142,8 @@ def cli():
               help="Remove Poisson vertices below this density quantile (open3d).")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @common_options
-def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, opts, weights, preset, orient,
-                precision, seeds, views, refine_deg, denoise, reconstructor, depth, trim_quantile, out_dir):
+def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, opts, cmgnet, orient, denoise,
+                reconstructor, depth, trim_quantile, out_dir):
     """Load → normals → orient → denoise → Poisson → score; writes OUT/mesh.ply, points.ply, report.json."""
     from pipeline.recipes import reconstruct_pipeline
 
@@ -141,8 +151,7 @@ def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, o
     if (input is None) == (shape is None):
         raise CmgpipeError("give exactly one of INPUT or --shape NAME")
     pipe = reconstruct_pipeline(input_path=input, shape=shape, points=points, noise=noise, gt=gt, normals=method,
-                                normal_params=_estimator_params(method, k, opts, weights, preset, o["device"],
-                                                                precision, seeds, views, refine_deg),
+                                normal_params=_estimator_params(method, k, opts, o["device"], cmgnet),
                                 orient=orient, denoise=denoise, reconstructor=reconstructor, depth=depth,
                                 trim_quantile=trim_quantile, seed=o["seed"], density=density, outliers=outliers)
     state, report = pipe.run(progress=not o["quiet"] and sys.stderr.isatty())
@@ -160,19 +169,10 @@ def reconstruct(input, shape, points, noise, density, outliers, gt, method, k, o
 @click.option("--k", type=int, help="Neighbourhood size for pca / jet.")
 @click.option("--indices", type=click.Path(dir_okay=False), help="PCPNet .pidx: estimate only these points.")
 @click.option("--opt", "opts", multiple=True, metavar="KEY=VALUE", help="Extra estimator parameter.")
-@click.option("--weights", type=click.Path(dir_okay=False), help="CMG-Net weights file.")
-@click.option("--preset", help="CMG-Net preset of the shipped weights.")
-@click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="CMG-Net arithmetic on CPU.")
-@click.option("--seeds", type=float, help="CMG-Net budget mode: run the network on this fraction of points.")
-@click.option("--views", type=click.IntRange(min=1),
-              help="CMG-Net test-time views per point (default: the weights' own; 1 is fastest).")
-@click.option("--refine-deg", type=click.FloatRange(min=0),
-              help="CMG-Net adaptive views: all views only where the first two disagree by at least this "
-                   "(default: the weights' own; 0: every view everywhere).")
+@cmgnet_options
 @click.option("--orient", type=click.Choice(["auto", "mst", "viewpoint", "none"]), default="none", show_default=True)
 @common_options
-def normals(input, out_path, method, k, indices, opts, weights, preset, precision, seeds, views, refine_deg,
-            orient):
+def normals(input, out_path, method, k, indices, opts, cmgnet, orient):
     """Estimate normals of a point cloud INPUT and write them to OUT."""
     from pipeline.composition import Pipeline
     from pipeline.io import read_indices, write_cloud, write_normals
@@ -187,8 +187,7 @@ def normals(input, out_path, method, k, indices, opts, weights, preset, precisio
     if indices:
         cloud = cloud.replace(indices=read_indices(indices, len(cloud)))
         state = state.replace(cloud=cloud)
-    params = _estimator_params(method, k, opts, weights, preset, o["device"], precision, seeds, views,
-                               refine_deg)
+    params = _estimator_params(method, k, opts, o["device"], cmgnet)
     steps = [("normals", stage_from_config("normals", {"method": method, "params": params,
                                                        "queries_only": cloud.indices is not None}))]
     if orient != "none":

@@ -70,19 +70,31 @@ def disagreement_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.rad2deg(torch.acos(c))
 
 
+def refined_rows(first: torch.Tensor, second: torch.Tensor, views: int, refine_deg: Optional[float]) -> torch.Tensor:
+    """(Q,) bool: the points that get the views past the first two (all of them unless adaptive)."""
+    if refine_deg is None or views <= 2:
+        return torch.ones(first.shape[0], dtype=torch.bool)
+    return disagreement_deg(first, second) >= refine_deg
+
+
 def combine_views(preds: torch.Tensor, refine_deg: Optional[float] = None):
     """(V, Q, 3) per-view world-frame normals, in ``view_order`` → ((Q, 3) summed normals, (Q,) bool
     which points used all V views). What ``predict_cloud`` computes, given every view up front
     (``predict_cloud`` runs the views past the second only where they are used)."""
-    acc = add_aligned(preds[0], preds[1]) if len(preds) > 1 else preds[0].clone()
-    rows = torch.ones(preds.shape[1], dtype=torch.bool)
-    if refine_deg is not None and len(preds) > 2:
-        rows = disagreement_deg(preds[0], preds[1]) >= refine_deg
+    first, second = preds[0], preds[min(1, len(preds) - 1)]
+    acc = add_aligned(first, second) if len(preds) > 1 else first.clone()
+    rows = refined_rows(first, second, len(preds), refine_deg)
     sub = acc[rows]
     for p in preds[2:]:
         sub = add_aligned(sub, p[rows])
     acc[rows] = sub
     return acc, rows
+
+
+def _ordered_ranks(cfg, views: int) -> list:
+    """The ``views`` patch rank sets in ``view_order``."""
+    sets = cfg.view_ranks(views)
+    return [sets[v] for v in view_order(views)]
 
 
 def _check_views(cfg, views: int, refine_deg: Optional[float] = None):
@@ -110,7 +122,7 @@ def predict_views(model: CMGNet, points: np.ndarray, query: np.ndarray, views: i
     _check_views(cfg, views)
     model.eval()
     index = index or PatchIndex(points)
-    rank_sets = [cfg.view_ranks(views)[v] for v in view_order(views)]
+    rank_sets = _ordered_ranks(cfg, views)
     q = np.asarray(query, np.int64)
     out = torch.empty((views, len(q), 3))
     for s in range(0, len(q), chunk):
@@ -143,11 +155,11 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
     model.eval()
     index = index or PatchIndex(points)
     q = np.arange(len(points)) if query is None else np.asarray(query, np.int64)
-    rank_sets = [cfg.view_ranks(views)[v] for v in view_order(views)]
+    rank_sets = _ordered_ranks(cfg, views)
     adaptive = refine_deg is not None and views > 2
     out = np.empty((len(q), 3), np.float32)
-    bar = tqdm(total=len(q) * (2 if adaptive else views), unit="patch", desc="cmgnet", disable=not progress,
-               leave=False, mininterval=1.0)
+    bar = tqdm(total=len(q) * min(views, 2), unit="patch", desc="cmgnet", disable=not progress, leave=False,
+               mininterval=1.0)
     refined = 0
 
     def run(nb, ranks):
@@ -157,25 +169,21 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
     for s in range(0, len(q), chunk):
         sel = q[s:s + chunk]
         nb = index.neighbors(sel, cfg.neighbours_needed)  # every view's ranks lie below this
-        if not adaptive:
-            acc = None
-            for ranks in rank_sets:
-                acc = add_aligned(acc, run(nb, ranks))
-        else:
-            first, second = run(nb, rank_sets[0]), run(nb, rank_sets[1])
-            acc = add_aligned(first, second)
-            rows = torch.nonzero(disagreement_deg(first, second) >= refine_deg).squeeze(1)
-            if len(rows):
-                bar.total += len(rows) * (views - 2)
-                sub, nb_sub = acc[rows], nb[rows.numpy()]
-                for ranks in rank_sets[2:]:
-                    sub = add_aligned(sub, run(nb_sub, ranks))
-                acc[rows] = sub
-                refined += len(rows)
+        first = run(nb, rank_sets[0])
+        second = run(nb, rank_sets[1]) if views > 1 else first
+        acc = add_aligned(first, second) if views > 1 else first
+        if views > 2:  # the rest, on every point or (adaptive) where the first two disagree
+            rows = torch.nonzero(refined_rows(first, second, views, refine_deg)).squeeze(1)
+            bar.total += len(rows) * (views - 2)
+            sub, nb_sub = acc[rows], nb[rows.numpy()]
+            for ranks in rank_sets[2:]:
+                sub = add_aligned(sub, run(nb_sub, ranks))
+            acc[rows] = sub
+            refined += len(rows)
         out[s:s + len(sel)] = acc.numpy()
     bar.close()
     if stats is not None:
-        stats["passes"] = (2 + (views - 2) * refined / max(len(q), 1)) if adaptive else float(views)
+        stats["passes"] = 2 + (views - 2) * refined / max(len(q), 1) if views > 2 else float(views)
     if adaptive:
         log.info("cmgnet: %d of %d points (%.1f%%) got all %d views (first two views disagreed by >= %g°)",
                  refined, len(q), 100.0 * refined / max(len(q), 1), views, refine_deg)
