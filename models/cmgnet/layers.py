@@ -158,30 +158,3 @@ def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x (B, N, C), idx (B, M, k) int64 → (B, M, k, C): x[b, idx[b, m, j]]."""
     b, n, c = x.shape
     return rows_at(x.reshape(b * n, c), flat_neighbours(idx, n)).view(*idx.shape, c)
-
-
-def pairwise_sq_dist(p: torch.Tensor) -> torch.Tensor:
-    """p (B, N, 3) → (B, N, N) squared distances (‖a‖² + ‖b‖² − 2ab, clamped at 0; exact 0 on the diagonal)."""
-    p = p.float()
-    sq = (p * p).sum(-1)
-    with torch.autocast(p.device.type, enabled=False):  # bf16 distances would change the kNN graphs
-        d = sq[:, :, None] + sq[:, None, :] - 2.0 * p @ p.transpose(1, 2)
-    d = d.clamp_min_(0.0)
-    d.diagonal(dim1=1, dim2=2).zero_()
-    return d
-
-
-def knn_from_dist(d: torch.Tensor, m: int, n: int, k: int, include_self: bool = False) -> torch.Tensor:
-    """Nearest neighbours of the first ``m`` points among the first ``n`` → (B, m, k) int64.
-
-    ``include_self``: ranks 0…k−1, sorted nearest first (d's diagonal must be 0). Otherwise the k
-    nearest other points in no particular order, for consumers that pool over k; d's diagonal must
-    then be +inf (``exclude_self``) so one unsorted top-k suffices.
-    """
-    return d[:, :m, :n].topk(k, dim=-1, largest=False, sorted=include_self).indices
-
-
-def exclude_self(d: torch.Tensor) -> torch.Tensor:
-    """Set the diagonal of (B, N, N) distances to +inf in place (a point is not its own neighbour)."""
-    d.diagonal(dim1=1, dim2=2).fill_(float("inf"))
-    return d

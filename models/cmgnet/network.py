@@ -16,9 +16,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, exclude_self, flat_neighbours, float32_on_cpu,
-                                  gather, in_chunks, knn_from_dist, linear_relu, max_over_points, pairwise_sq_dist,
+from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, flat_neighbours, float32_on_cpu,
+                                  gather, in_chunks, linear_relu, max_over_points,
                                   rows_at)
+from models.cmgnet.neighbours import PatchNeighbours
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -338,14 +339,15 @@ class Encoder(nn.Module):
         self.head_res = Dense(c, c)
         self.head_code = Dense(c, cfg.code)
 
+    native_knn = True  # False (CMGNet.set_native_knn): PyTorch distances + top-k even on CPU
+
     def forward(self, p):
         cfg = self.cfg
         counts = cfg.point_counts
-        d = pairwise_sq_dist(p)  # rotation-invariant: reused after the QSTN
+        knn = PatchNeighbours(p, native=self.native_knn)  # on the input: kNN is rotation-invariant
         k_all = max(cfg.knn_small, cfg.knn_large, cfg.decoder_k - 1, cfg.hier_k[0])
-        full = knn_from_dist(d, counts[0], counts[0], k_all + 1, include_self=True)  # ranks 0…k_all, one top-k
+        full = knn(counts[0], counts[0], k_all + 1, include_self=True)  # ranks 0…k_all, one query
         idx_s, idx_l = full[..., 1:cfg.knn_small + 1], full[..., 1:cfg.knn_large + 1]
-        exclude_self(d)  # the hierarchy's neighbourhoods are pooled, so unsorted top-k without self
         r = self.qstn(p)
         with float32_on_cpu(p):  # see float32_on_cpu: the LFE's 6–36-channel edge layers lose in bf16
             pr = p.float() @ r.float()
@@ -356,7 +358,7 @@ class Encoder(nn.Module):
             if h == 0:  # candidates = the whole patch: the first stage's neighbours are ranks 1…k of ``full``
                 idx = full[:, :counts[1], 1:cfg.hier_k[0] + 1]
             else:
-                idx = knn_from_dist(d, counts[h + 1], counts[h], cfg.hier_k[h])
+                idx = knn(counts[h + 1], counts[h], cfg.hier_k[h])
             f, g = stage(f, pr, idx, counts[h + 1], g)
         f = self.head_res(f) + f
         return self.head_code(f), r, pr, full[:, :counts[3], :cfg.decoder_k]
@@ -493,6 +495,13 @@ class CMGNet(nn.Module):
         for mod in self.modules():
             if hasattr(type(mod), "edge_chunk"):
                 mod.edge_chunk = int(edges)
+        return self
+
+    def set_native_knn(self, on: bool = True) -> "CMGNet":
+        """Use the native CPU kNN kernel where it loads (``neighbours.PatchNeighbours``); off: PyTorch."""
+        for mod in self.modules():
+            if hasattr(type(mod), "native_knn"):
+                mod.native_knn = bool(on)
         return self
 
     def predict_pca_frame(self, p: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,119 @@
+/* Exact k nearest neighbours inside each patch of a batch (CMG-Net's graph layers), on the CPU.
+ *
+ * pt: (B, 3, N) float32 contiguous (coordinates of each patch as three rows). For query row
+ * r = b*m + i (patch b, point i < m), the k nearest of the candidates j < n by squared Euclidean
+ * distance are written to out[r*k ... r*k + k) as int64 indices into the patch, nearest first,
+ * ties by smaller index. include_self != 0: i is rank 0 (even among duplicates of i); otherwise
+ * i is not a candidate. NaN distances count as +inf. Rows [row0, row1) only, so callers can split
+ * the rows across threads. Caller guarantees 1 <= k <= KMAX, n <= NMAX, m <= n, and k <= n
+ * (k <= n - 1 without self).
+ *
+ * Per row: one vectorised pass of distances; a threshold tau with k <= #{d <= tau} <= k + slack,
+ * found by counting passes from the previous row's k-th distance (neighbouring rows of a patch
+ * have similar spacing), by interpolation between a low and a high bracket; the indices with
+ * d <= tau compacted; each of those few ranked by counting the others (distance, then index),
+ * and written to its rank if below k.
+ */
+#include <math.h>
+#include <stdint.h>
+
+#define KMAX 256
+#define NMAX 16384
+
+int cmg_knn_max_k(void) { return KMAX; }
+int cmg_knn_max_n(void) { return NMAX; }
+
+static int64_t count_le(const float *d, int64_t n, float tau) {
+    int32_t c = 0;
+    for (int64_t j = 0; j < n; ++j) c += d[j] <= tau;
+    return c;
+}
+
+/* Smallest tau found (up to 48 steps) with count_le(tau) >= k, ideally <= k + slack. */
+static float threshold(const float *d, int64_t n, int64_t k, int64_t slack, float guess) {
+    float lo = 0.0f, hi = INFINITY;      /* invariant: count(lo) < k (or lo = 0 unchecked), count(hi) >= k */
+    int64_t c_lo = 0, c_hi = n;
+    float tau = guess;
+    if (!(tau > 0.0f && isfinite(tau))) {  /* no usable guess: the largest of the first k + slack + 1 */
+        tau = 0.0f;
+        for (int64_t j = 0; j < n && j <= k + slack; ++j) tau = d[j] > tau ? d[j] : tau;
+        if (!(tau > 0.0f)) tau = INFINITY;
+    }
+    for (int it = 0; it < 48 && tau < INFINITY; ++it) {
+        const int64_t c = count_le(d, n, tau);
+        if (c < k) {
+            lo = tau; c_lo = c;
+        } else {
+            hi = tau; c_hi = c;
+            if (c <= k + slack) break;
+        }
+        float next;
+        if (hi == INFINITY) {
+            next = lo > 0.0f ? 4.0f * lo : 1e-30f;
+        } else {  /* secant on count(tau), clamped inside the bracket; bisection if it stalls */
+            const float target = (float)k + 0.5f * (float)slack;
+            next = lo + (hi - lo) * (target - (float)c_lo) / (float)(c_hi - c_lo);
+            if (!(next > lo && next < hi) || it % 3 == 2) next = 0.5f * (lo + hi);
+        }
+        if (!(next > lo && next != hi)) break;  /* bracket exhausted (ties at hi) */
+        tau = next;
+    }
+    return hi;
+}
+
+void cmg_knn(const float *pt, int64_t N, int64_t m, int64_t n, int64_t k, int include_self,
+             int64_t row0, int64_t row1, int64_t *out) {
+    float dist[NMAX] __attribute__((aligned(64)));
+    float cd[NMAX];
+    int64_t ci[NMAX];
+    const int64_t slack = k / 8 + 2;
+    float guess = -1.0f;
+    for (int64_t row = row0; row < row1; ++row) {
+        const int64_t b = row / m, i = row % m;
+        const float *x = pt + b * N * 3, *y = x + N, *z = y + N;
+        const float qx = x[i], qy = y[i], qz = z[i];
+        for (int64_t j = 0; j < n; ++j) {
+            const float dx = x[j] - qx, dy = y[j] - qy, dz = z[j] - qz;
+            const float dd = dx * dx + dy * dy + dz * dz;
+            dist[j] = dd == dd ? dd : INFINITY;
+        }
+        dist[i] = include_self ? -1.0f : NAN;  /* NaN: never <= tau, so never a candidate */
+        const float tau = threshold(dist, n, k, slack, guess);
+        int64_t c = 0;
+        for (int64_t j = 0; j < n; ++j) {
+            cd[c] = dist[j];
+            ci[c] = j;
+            c += dist[j] <= tau;
+        }
+        int64_t *o = out + row * k;
+        float kth;
+        if (c <= 2 * k + slack) {  /* rank by counting (c is about k): branch-free, vectorised */
+            kth = 0.0f;
+            for (int64_t a = 0; a < c; ++a) {
+                const float da = cd[a];
+                int32_t rank = 0;
+                for (int64_t bb = 0; bb < c; ++bb) rank += (cd[bb] < da) | ((cd[bb] == da) & (bb < a));
+                if (rank < k) o[rank] = ci[a];
+                if (rank == k - 1) kth = da;
+            }
+        } else {  /* many ties at tau (duplicates, grids): insertion into the best k, O(c) when tied */
+            int64_t filled = 0;
+            for (int64_t a = 0; a < c; ++a) {
+                const float da = cd[a];
+                const int64_t ia = ci[a];
+                if (filled == k && !(da < cd[k - 1])) continue;
+                int64_t pos = filled < k ? filled++ : k - 1;
+                while (pos > 0 && cd[pos - 1] > da) {  /* cd/ci[0..k) reused as the best list */
+                    cd[pos] = cd[pos - 1];
+                    ci[pos] = ci[pos - 1];
+                    --pos;
+                }
+                cd[pos] = da;
+                ci[pos] = ia;
+            }
+            for (int64_t r = 0; r < k; ++r) o[r] = ci[r];
+            kth = cd[k - 1];
+        }
+        guess = kth > 0.0f ? 1.1f * kth : -1.0f;
+    }
+}

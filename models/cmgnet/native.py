@@ -1,0 +1,79 @@
+"""The optional native kNN kernel (``knn_native.c``): compiled on first use, loaded with ctypes.
+
+The C file is built once per machine with the system C compiler (``$CC``, else ``cc``) into
+``$CMGPIPE_CACHE`` (default ``~/.cache/cmgpipe``), named by a hash of source, flags and compiler,
+written to a temporary name and renamed, so concurrent first runs never load a half-written library.
+When no compiler is found, compilation fails, or ``CMGPIPE_NATIVE=0`` is set, ``knn_library()``
+returns None and callers use the PyTorch path (same neighbours up to ties in rounding).
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("knn_native.c")
+FLAG_SETS = (["-O3", "-march=native"], ["-O3"])  # the second where -march=native is refused
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("CMGPIPE_CACHE") or Path.home() / ".cache" / "cmgpipe")
+
+
+def _compile(cc: str, flags: list, target: Path) -> bool:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        res = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", tmp, str(SOURCE)],
+                             capture_output=True, text=True, timeout=120)
+        if res.returncode != 0:
+            log.debug("native kNN: %s %s failed: %s", cc, " ".join(flags), res.stderr.strip()[:300])
+            return False
+        os.replace(tmp, target)
+        return True
+    except (OSError, subprocess.SubprocessError) as e:
+        log.debug("native kNN: cannot run %s: %s", cc, e)
+        return False
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _load(path: Path):
+    lib = ctypes.CDLL(str(path))
+    i64 = ctypes.c_int64
+    lib.cmg_knn.argtypes = [ctypes.c_void_p, i64, i64, i64, i64, ctypes.c_int, i64, i64, ctypes.c_void_p]
+    lib.cmg_knn.restype = None
+    lib.cmg_knn_max_k.restype = lib.cmg_knn_max_n.restype = ctypes.c_int
+    return lib
+
+
+@functools.lru_cache(maxsize=None)
+def knn_library():
+    """The loaded kernel (ctypes CDLL with ``cmg_knn``, ``cmg_knn_max_k``, ``cmg_knn_max_n``) or None."""
+    if os.environ.get("CMGPIPE_NATIVE", "1") == "0":
+        return None
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if cc is None or not SOURCE.exists():
+        log.debug("native kNN: no C compiler or source; using PyTorch kNN")
+        return None
+    src = SOURCE.read_bytes()
+    for flags in FLAG_SETS:
+        key = hashlib.sha256(src + " ".join([cc, *flags, os.uname().machine]).encode()).hexdigest()[:16]
+        target = cache_dir() / f"knn-{key}.so"
+        try:
+            if target.exists() or _compile(cc, flags, target):
+                return _load(target)
+        except OSError as e:
+            log.debug("native kNN: cannot load %s: %s", target, e)
+    log.info("native kNN kernel unavailable (see debug log); using PyTorch kNN")
+    return None

@@ -1,0 +1,81 @@
+"""k nearest neighbours inside each patch of a batch: the native kernel on CPU, PyTorch otherwise.
+
+``PatchNeighbours(p)`` answers every kNN query of one forward pass over patches p (B, N, 3).
+On CPU it runs ``knn_native.c`` (see ``native.py``) on ``torch.get_num_threads()`` threads: one
+distance pass and a threshold select per query row, no (B, N, N) matrix. Elsewhere, or without a
+C compiler, it builds the (B, N, N) squared distances once and uses ``topk``. Both are exact; they
+may order exactly tied neighbours differently. Paper preset, batch 16, 2 cores (the four queries
+of one forward): PyTorch about 80 ms, native about 12 ms (``benchmarks/knn_speed.py``).
+"""
+from __future__ import annotations
+
+import ctypes
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+
+from models.cmgnet.native import knn_library
+
+MIN_ROWS_PER_THREAD = 512
+
+
+def pairwise_sq_dist(p: torch.Tensor) -> torch.Tensor:
+    """p (B, N, 3) → (B, N, N) squared distances (‖a‖² + ‖b‖² − 2ab, clamped at 0; exact 0 on the diagonal)."""
+    p = p.float()
+    sq = (p * p).sum(-1)
+    with torch.autocast(p.device.type, enabled=False):  # bf16 distances would change the kNN graphs
+        d = sq[:, :, None] + sq[:, None, :] - 2.0 * p @ p.transpose(1, 2)
+    d = d.clamp_min_(0.0)
+    d.diagonal(dim1=1, dim2=2).zero_()
+    return d
+
+
+def native_knn(lib, p: torch.Tensor, m: int, n: int, k: int, include_self: bool) -> torch.Tensor:
+    """p (B, N, 3) on CPU → (B, m, k) int64 via the native kernel, rows split over torch's thread count."""
+    b, big_n, _ = p.shape
+    pt = p.detach().float().transpose(1, 2).contiguous()  # (B, 3, N)
+    out = torch.empty(b, m, k, dtype=torch.int64)
+    rows = b * m
+    threads = max(1, min(torch.get_num_threads(), rows // MIN_ROWS_PER_THREAD))
+    args = (ctypes.c_void_p(pt.data_ptr()), big_n, m, n, k, int(include_self))
+    if threads == 1:
+        lib.cmg_knn(*args, 0, rows, ctypes.c_void_p(out.data_ptr()))
+        return out
+    step = -(-rows // threads)
+    with ThreadPoolExecutor(threads) as pool:  # ctypes releases the GIL during the call
+        jobs = [pool.submit(lib.cmg_knn, *args, s, min(s + step, rows), ctypes.c_void_p(out.data_ptr()))
+                for s in range(0, rows, step)]
+        for j in jobs:
+            j.result()
+    return out
+
+
+class PatchNeighbours:
+    """kNN queries within patches p (B, N, 3): ``self(m, n, k, include_self)`` → (B, m, k) int64,
+    the k nearest of each patch's first n points to each of its first m points.
+
+    ``include_self``: ranks 0…k−1 nearest first, the point itself at rank 0. Otherwise the k nearest
+    other points, in an order consumers must not rely on (they pool over k)."""
+
+    def __init__(self, p: torch.Tensor, native: bool = True):
+        self.p = p
+        lib = knn_library() if native and p.device.type == "cpu" else None
+        self.lib = lib if lib is not None and p.shape[1] <= lib.cmg_knn_max_n() else None
+        self._d = None  # PyTorch path: (B, N, N) distances, diagonal 0 until a query excludes self
+        self._self_excluded = False
+
+    @property
+    def uses_native(self) -> bool:
+        return self.lib is not None
+
+    def __call__(self, m: int, n: int, k: int, include_self: bool = False) -> torch.Tensor:
+        if not (0 < m <= n <= self.p.shape[1] and 0 < k <= n - (0 if include_self else 1)):
+            raise ValueError(f"kNN query m={m}, n={n}, k={k} does not fit patches of {self.p.shape[1]} points")
+        if self.lib is not None and k <= self.lib.cmg_knn_max_k():
+            return native_knn(self.lib, self.p, m, n, k, include_self)
+        if self._d is None:
+            self._d = pairwise_sq_dist(self.p)
+        if include_self == self._self_excluded:  # flip the diagonal in place: 0 (self first) or +inf
+            self._d.diagonal(dim1=1, dim2=2).fill_(float("inf") if not include_self else 0.0)
+            self._self_excluded = not include_self
+        return self._d[:, :m, :n].topk(k, dim=-1, largest=False, sorted=include_self).indices

@@ -1,0 +1,110 @@
+"""Patch kNN: the native kernel and the PyTorch path against a NumPy brute force."""
+import numpy as np
+import pytest
+import torch
+
+from models.cmgnet import native
+from models.cmgnet.neighbours import PatchNeighbours
+
+
+def brute_knn(p: np.ndarray, m: int, n: int, k: int, include_self: bool) -> np.ndarray:
+    """(B, N, 3) → (B, m, k): stable argsort of float64 distances (ties by index), self first/excluded."""
+    d = ((p[:, :m, None, :].astype(np.float64) - p[:, None, :n, :]) ** 2).sum(-1)
+    i = np.arange(m)
+    d[:, i, i] = -1.0 if include_self else np.inf
+    return np.argsort(d, axis=-1, kind="stable")[..., :k]
+
+
+def _patches(b=6, n=300, seed=0):
+    g = np.random.default_rng(seed)
+    uv = g.uniform(-1, 1, (b, n, 2))
+    z = 0.3 * np.sin(3 * uv[..., :1]) * uv[..., 1:]  # a curved surface patch, like CMG-Net's inputs
+    return np.concatenate([uv, z], -1).astype(np.float32)
+
+
+@pytest.fixture
+def lib():
+    lib = native.knn_library()
+    if lib is None:
+        pytest.skip("no C compiler: the native kNN kernel is not built here")
+    return lib
+
+
+@pytest.mark.parametrize("m,n,k,include_self", [(300, 300, 33, True), (200, 300, 32, False),
+                                                (120, 200, 16, False), (300, 300, 1, True), (50, 60, 59, False)])
+def test_native_matches_brute_force(lib, m, n, k, include_self):
+    p = _patches()
+    got = PatchNeighbours(torch.from_numpy(p))(m, n, k, include_self).numpy()
+    ref = brute_knn(p, m, n, k, include_self)
+    if include_self:  # sorted: equal rank by rank (random floats have no ties)
+        np.testing.assert_array_equal(got, ref)
+    else:
+        np.testing.assert_array_equal(np.sort(got, -1), np.sort(ref, -1))
+
+
+@pytest.mark.parametrize("native_on", [True, False])
+def test_duplicates_self_first_or_absent(lib, native_on):
+    p = _patches(b=2, n=80)
+    p[:, 40:60] = p[:, :1]  # 21 copies of point 0 (0 and 40…59)
+    knn = PatchNeighbours(torch.from_numpy(p), native=native_on)
+    assert knn.uses_native == native_on
+    full = knn(80, 80, 25, include_self=True).numpy()
+    if native_on:  # the kernel puts self first even among exact duplicates
+        np.testing.assert_array_equal(full[..., 0], np.broadcast_to(np.arange(80), (2, 80)))
+    assert set(full[0, 0, :21]) == {0, *range(40, 60)}  # the duplicates are the nearest
+    other = knn(80, 80, 25).numpy()
+    assert not (other == np.arange(80)[None, :, None]).any()  # self excluded
+    assert set(other[0, 0]) >= set(range(40, 60))
+
+
+def test_torch_path_agrees_with_native(lib):
+    p = torch.from_numpy(_patches(seed=3))
+    a, b = PatchNeighbours(p, native=True), PatchNeighbours(p, native=False)
+    assert a.uses_native and not b.uses_native
+    torch.testing.assert_close(a(300, 300, 17, True), b(300, 300, 17, True))
+    sa, sb = a(150, 250, 16).sort(-1).values, b(150, 250, 16).sort(-1).values
+    torch.testing.assert_close(sa, sb)
+    torch.testing.assert_close(a(300, 300, 9, True), b(300, 300, 9, True))  # diagonal restored after exclusion
+
+
+def test_nan_points_give_valid_indices(lib):
+    p = _patches(b=1, n=64)
+    p[0, 5] = np.nan
+    idx = PatchNeighbours(torch.from_numpy(p))(64, 64, 8, True).numpy()
+    assert ((idx >= 0) & (idx < 64)).all()
+    assert 5 not in idx[0, :5]  # a NaN point is farther than every finite one
+    assert (idx[0, :, 0] == np.arange(64)).all()
+
+
+def test_bad_query_is_a_clear_error():
+    knn = PatchNeighbours(torch.zeros(1, 10, 3))
+    with pytest.raises(ValueError, match="does not fit"):
+        knn(10, 10, 10)  # 10 others needed, only 9 exist
+
+
+def test_falls_back_without_compiler(monkeypatch, tmp_path):
+    monkeypatch.setenv("CMGPIPE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "/bin/false")
+    native.knn_library.cache_clear()
+    try:
+        assert native.knn_library() is None
+        assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
+        knn = PatchNeighbours(torch.from_numpy(_patches(b=1, n=50)))
+        assert not knn.uses_native and knn(50, 50, 5, True).shape == (1, 50, 5)
+        monkeypatch.setenv("CMGPIPE_NATIVE", "0")
+        monkeypatch.delenv("CC")
+        native.knn_library.cache_clear()
+        assert native.knn_library() is None
+    finally:
+        native.knn_library.cache_clear()
+
+
+def test_many_ties_and_all_equal(lib):
+    g = np.stack(np.meshgrid(np.arange(12), np.arange(12), indexing="ij"), -1).reshape(-1, 2)
+    grid = np.concatenate([g, np.zeros((144, 1))], -1)[None].astype(np.float32)  # exact distance ties
+    got = PatchNeighbours(torch.from_numpy(grid))(144, 144, 13, True).numpy()
+    np.testing.assert_array_equal(got, brute_knn(grid, 144, 144, 13, True))  # ties by index, as documented
+    same = np.zeros((1, 200, 3), np.float32)  # every point equal: no quadratic blow-up, self first
+    got = PatchNeighbours(torch.from_numpy(same))(200, 200, 16, True).numpy()
+    np.testing.assert_array_equal(got[0, :, 0], np.arange(200))
+    np.testing.assert_array_equal(got[0, 150, 1:], np.arange(15))
