@@ -1,7 +1,7 @@
 """The optional native kNN kernel (``knn_native.c``): compiled on first use, loaded with ctypes.
 
 The C file is built once per machine with the system C compiler (``$CC``, else ``cc``) into
-``$CMGPIPE_CACHE`` (default ``~/.cache/cmgpipe``), named by a hash of source, flags and compiler,
+``$CMGPIPE_CACHE`` (default ``~/.cache/cmgpipe``, else a per-user temp folder), named by a hash of source, flags and compiler,
 written to a temporary name and renamed, so concurrent first runs never load a half-written library.
 When no compiler is found, compilation fails, or ``CMGPIPE_NATIVE=0`` is set, ``knn_library()``
 returns None and callers use the PyTorch path (same neighbours up to ties in rounding).
@@ -24,8 +24,11 @@ SOURCE = Path(__file__).with_name("knn_native.c")
 FLAG_SETS = (["-O3", "-march=native"], ["-O3"])  # the second where -march=native is refused
 
 
-def cache_dir() -> Path:
-    return Path(os.environ.get("CMGPIPE_CACHE") or Path.home() / ".cache" / "cmgpipe")
+def cache_dirs() -> list:
+    """Where the built library may live: ``$CMGPIPE_CACHE``, else ``~/.cache/cmgpipe``, then a per-user temp folder."""
+    if os.environ.get("CMGPIPE_CACHE"):
+        return [Path(os.environ["CMGPIPE_CACHE"])]
+    return [Path.home() / ".cache" / "cmgpipe", Path(tempfile.gettempdir()) / f"cmgpipe-{os.getuid()}"]
 
 
 def _compile(cc: str, flags: list, target: Path) -> bool:
@@ -67,13 +70,14 @@ def knn_library():
         log.debug("native kNN: no C compiler or source; using PyTorch kNN")
         return None
     src = SOURCE.read_bytes()
-    for flags in FLAG_SETS:
-        key = hashlib.sha256(src + " ".join([cc, *flags, os.uname().machine]).encode()).hexdigest()[:16]
-        target = cache_dir() / f"knn-{key}.so"
-        try:
-            if target.exists() or _compile(cc, flags, target):
-                return _load(target)
-        except OSError as e:
-            log.debug("native kNN: cannot load %s: %s", target, e)
+    for folder in cache_dirs():
+        for flags in FLAG_SETS:
+            key = hashlib.sha256(src + " ".join([cc, *flags, os.uname().machine]).encode()).hexdigest()[:16]
+            target = folder / f"knn-{key}.so"
+            try:
+                if target.exists() or _compile(cc, flags, target):
+                    return _load(target)
+            except OSError as e:
+                log.debug("native kNN: cannot build or load %s: %s", target, e)
     log.info("native kNN kernel unavailable (see debug log); using PyTorch kNN")
     return None
