@@ -91,6 +91,24 @@ def test_factorised_and_direct_forms_agree():
         assert (a - b).abs().max() < 1e-4
 
 
+def test_cached_bn_folding_follows_changed_statistics_and_loaded_weights():
+    m = tiny().eval()
+    x = unit_patches(4, 64)
+    with torch.inference_mode():
+        before = m(x)[0]
+        assert (m(x)[0] - before).abs().max() == 0  # the cached fold is the same fold
+    randomise_batchnorm(m, seed=1)  # in place: versions change
+    with torch.inference_mode():
+        after = m(x)[0]
+    assert (after - before).abs().max() > 1e-3
+    fresh = randomise_batchnorm(tiny(), seed=1).eval()
+    with torch.inference_mode():
+        assert (fresh(x)[0] - after).abs().max() < 1e-6
+    m.load_state_dict(tiny().state_dict())  # back to the untouched statistics
+    with torch.inference_mode():
+        assert (m(x)[0] - before).abs().max() < 1e-6
+
+
 def test_eval_edge_slices_do_not_change_the_output():
     # slices of 5 or 37 edges cut through centres' neighbourhoods' owners and across patches
     m = randomise_batchnorm(tiny()).eval()

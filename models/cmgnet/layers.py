@@ -50,12 +50,25 @@ class Dense(nn.Module):
         w, b = self.folded()
         return F.linear(x, w, b)
 
+    _fold_cache = None
+
     def folded(self):
-        """(weight, bias) of Linear∘BN with BN's running statistics (eval mode)."""
-        bn = self.bn
+        """(weight, bias) of Linear∘BN with BN's running statistics (eval mode). Without autograd the
+        pair is cached until a parameter or statistic changes (in place: its version; replaced: its
+        storage), so inference does not refold every layer on every batch."""
+        bn, lin = self.bn, self.linear
+        key = None
+        if not torch.is_grad_enabled():
+            srcs = (lin.weight, lin.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+            key = tuple((t.data_ptr(), t._version) for t in srcs if t is not None) + (torch.is_inference_mode_enabled(),)
+            if self._fold_cache is not None and self._fold_cache[0] == key:
+                return self._fold_cache[1]
         s = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-        b = self.linear.bias if self.linear.bias is not None else torch.zeros_like(bn.running_mean)
-        return self.linear.weight * s[:, None], (b - bn.running_mean) * s + bn.bias
+        b = lin.bias if lin.bias is not None else torch.zeros_like(bn.running_mean)
+        out = lin.weight * s[:, None], (b - bn.running_mean) * s + bn.bias
+        if key is not None:
+            self._fold_cache = (key, out)
+        return out
 
     def weight_bias(self):
         """Effective (weight, bias) to apply before ``finish``: raw in training, BN-folded in eval."""
