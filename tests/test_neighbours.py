@@ -108,3 +108,16 @@ def test_many_ties_and_all_equal(lib):
     got = PatchNeighbours(torch.from_numpy(same))(200, 200, 16, True).numpy()
     np.testing.assert_array_equal(got[0, :, 0], np.arange(200))
     np.testing.assert_array_equal(got[0, 150, 1:], np.arange(15))
+
+
+def test_thread_count_does_not_change_neighbours(lib):
+    p = torch.from_numpy(_patches(b=8, n=300, seed=5))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = PatchNeighbours(p)(300, 300, 20, True)
+        torch.set_num_threads(max(2, before))
+        many = PatchNeighbours(p)(300, 300, 20, True)
+    finally:
+        torch.set_num_threads(before)
+    torch.testing.assert_close(one, many)

@@ -4,8 +4,7 @@
  * r = b*m + i (patch b, point i < m), the k nearest of the candidates j < n by squared Euclidean
  * distance are written to out[r*k ... r*k + k) as int64 indices into the patch, nearest first,
  * ties by smaller index. include_self != 0: i is rank 0 (even among duplicates of i); otherwise
- * i is not a candidate. NaN distances count as +inf. Rows [row0, row1) only, so callers can split
- * the rows across threads. Caller guarantees 1 <= k <= KMAX, n <= NMAX, m <= n, and k <= n
+ * i is not a candidate. NaN distances count as +inf. Caller guarantees 1 <= k <= KMAX, n <= NMAX, m <= n, and k <= n
  * (k <= n - 1 without self).
  *
  * Per row: one vectorised pass of distances; a threshold tau with k <= #{d <= tau} <= k + slack,
@@ -61,8 +60,8 @@ static float threshold(const float *d, int64_t n, int64_t k, int64_t slack, floa
     return hi;
 }
 
-void cmg_knn(const float *pt, int64_t N, int64_t m, int64_t n, int64_t k, int include_self,
-             int64_t row0, int64_t row1, int64_t *out) {
+static void knn_rows(const float *pt, int64_t N, int64_t m, int64_t n, int64_t k, int include_self,
+                     int64_t row0, int64_t row1, int64_t *out) {
     float dist[NMAX] __attribute__((aligned(64)));
     float cd[NMAX];
     int64_t ci[NMAX];
@@ -116,4 +115,15 @@ void cmg_knn(const float *pt, int64_t N, int64_t m, int64_t n, int64_t k, int in
         }
         guess = kth > 0.0f ? 1.1f * kth : -1.0f;
     }
+}
+
+/* All B*m rows on `threads` OpenMP threads (built with -fopenmp; loaded after PyTorch, the library
+ * binds to PyTorch's own libgomp, so these are PyTorch's worker threads, not a second pool). */
+void cmg_knn(const float *pt, int64_t B, int64_t N, int64_t m, int64_t n, int64_t k, int include_self,
+             int threads, int64_t *out) {
+    const int64_t rows = B * m;
+    const int64_t parts = threads > 1 ? threads : 1;
+#pragma omp parallel for num_threads(parts) schedule(static, 1) if (parts > 1)
+    for (int64_t t = 0; t < parts; ++t)
+        knn_rows(pt, N, m, n, k, include_self, rows * t / parts, rows * (t + 1) / parts, out);
 }

@@ -5,6 +5,12 @@ The C file is built once per machine with the system C compiler (``$CC``, else `
 written to a temporary name and renamed, so concurrent first runs never load a half-written library.
 When no compiler is found, compilation fails, or ``CMGPIPE_NATIVE=0`` is set, ``knn_library()``
 returns None and callers use the PyTorch path (same neighbours up to ties in rounding).
+
+Threads: the kernel parallelises with OpenMP. Loaded after ``import torch``, its ``libgomp.so.1``
+resolves to the copy PyTorch already loaded, so the rows run on PyTorch's own worker threads. (With
+Python threads instead, PyTorch's OpenMP workers, still spinning after the previous op, took the
+second core: on the 2-core dev machine two Python threads ran the fast preset's kNN in 17.5 ms,
+one thread in 9.1 ms.)
 """
 from __future__ import annotations
 
@@ -21,7 +27,8 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("knn_native.c")
-FLAG_SETS = (["-O3", "-march=native"], ["-O3"])  # the second where -march=native is refused
+# in order of preference; without -fopenmp the rows run on one thread, without -march=native unvectorised
+FLAG_SETS = (["-O3", "-march=native", "-fopenmp"], ["-O3", "-fopenmp"], ["-O3", "-march=native"], ["-O3"])
 
 
 def cache_dirs() -> list:
@@ -52,9 +59,11 @@ def _compile(cc: str, flags: list, target: Path) -> bool:
 
 
 def _load(path: Path):
+    import torch  # noqa: F401  (PyTorch's libgomp first, so the kernel binds to it; see above)
+
     lib = ctypes.CDLL(str(path))
     i64 = ctypes.c_int64
-    lib.cmg_knn.argtypes = [ctypes.c_void_p, i64, i64, i64, i64, ctypes.c_int, i64, i64, ctypes.c_void_p]
+    lib.cmg_knn.argtypes = [ctypes.c_void_p, i64, i64, i64, i64, i64, ctypes.c_int, ctypes.c_int, ctypes.c_void_p]
     lib.cmg_knn.restype = None
     lib.cmg_knn_max_k.restype = lib.cmg_knn_max_n.restype = ctypes.c_int
     return lib

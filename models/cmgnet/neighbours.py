@@ -1,7 +1,7 @@
 """k nearest neighbours inside each patch of a batch: the native kernel on CPU, PyTorch otherwise.
 
 ``PatchNeighbours(p)`` answers every kNN query of one forward pass over patches p (B, N, 3).
-On CPU it runs ``knn_native.c`` (see ``native.py``) on ``torch.get_num_threads()`` threads: one
+On CPU it runs ``knn_native.c`` (see ``native.py``) on PyTorch's OpenMP threads: one
 distance pass and a threshold select per query row, no (B, N, N) matrix. Elsewhere, or without a
 C compiler, it builds the (B, N, N) squared distances once and uses ``topk``. Both are exact; they
 may order exactly tied neighbours differently. Paper preset, batch 16, 2 cores (the four queries
@@ -10,8 +10,6 @@ of one forward): PyTorch about 80 ms, native about 12 ms (``benchmarks/knn_speed
 from __future__ import annotations
 
 import ctypes
-from concurrent.futures import ThreadPoolExecutor
-
 import torch
 
 from models.cmgnet.native import knn_library
@@ -31,22 +29,13 @@ def pairwise_sq_dist(p: torch.Tensor) -> torch.Tensor:
 
 
 def native_knn(lib, p: torch.Tensor, m: int, n: int, k: int, include_self: bool) -> torch.Tensor:
-    """p (B, N, 3) on CPU → (B, m, k) int64 via the native kernel, rows split over torch's thread count."""
+    """p (B, N, 3) on CPU → (B, m, k) int64 via the native kernel, on ``torch.get_num_threads()`` threads."""
     b, big_n, _ = p.shape
     pt = p.detach().float().transpose(1, 2).contiguous()  # (B, 3, N)
     out = torch.empty(b, m, k, dtype=torch.int64)
-    rows = b * m
-    threads = max(1, min(torch.get_num_threads(), rows // MIN_ROWS_PER_THREAD))
-    args = (ctypes.c_void_p(pt.data_ptr()), big_n, m, n, k, int(include_self))
-    if threads == 1:
-        lib.cmg_knn(*args, 0, rows, ctypes.c_void_p(out.data_ptr()))
-        return out
-    step = -(-rows // threads)
-    with ThreadPoolExecutor(threads) as pool:  # ctypes releases the GIL during the call
-        jobs = [pool.submit(lib.cmg_knn, *args, s, min(s + step, rows), ctypes.c_void_p(out.data_ptr()))
-                for s in range(0, rows, step)]
-        for j in jobs:
-            j.result()
+    threads = max(1, min(torch.get_num_threads(), b * m // MIN_ROWS_PER_THREAD))
+    lib.cmg_knn(ctypes.c_void_p(pt.data_ptr()), b, big_n, m, n, k, int(include_self), threads,
+                ctypes.c_void_p(out.data_ptr()))
     return out
 
 
