@@ -47,13 +47,13 @@ def main():
 
     from models.cmgnet.config import get_preset
     from models.cmgnet.inference import _autocast
-    from models.cmgnet.native import knn_library
+    from models.cmgnet.native import native_library
     from models.cmgnet.network import CMGNet
     from models.cmgnet.neighbours import PatchNeighbours
     from models.cmgnet.runtime import tune_allocator
 
     tune_allocator()
-    if knn_library() is None:
+    if native_library() is None:
         raise SystemExit("native kNN kernel unavailable (no C compiler?)")
     res = {"threads": torch.get_num_threads()}
     for preset, batch in (("paper", 16), ("fast", 256)):
@@ -72,7 +72,7 @@ def main():
             rates = {}
             with torch.inference_mode(), _autocast(torch.device("cpu"), prec):
                 for native in (False, True, False, True):
-                    model.set_native_knn(native)
+                    model.set_native(native)
                     rates[native] = max(rates.get(native, 0.0), batch / best(lambda: model(p), 3))
             res[f"{preset}_{prec}_patches_per_s_torch_knn"] = rates[False]
             res[f"{preset}_{prec}_patches_per_s_native_knn"] = rates[True]

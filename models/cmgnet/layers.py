@@ -167,6 +167,38 @@ def rows_at(x: torch.Tensor, ii: torch.Tensor) -> torch.Tensor:
     return x.index_select(0, ii.reshape(-1)).view(*ii.shape, x.shape[-1])
 
 
+def gather_add_max(q: torch.Tensor, nb, d: torch.Tensor, w: torch.Tensor, native: bool = True) -> torch.Tensor:
+    """(R, C) in q's dtype: max over j of q[row(r, j)] + d[r, j]·wᵀ, with q (L, C), d (R, k, 3),
+    w (C, 3); row(r, j) = nb[r, j] for nb (R, k) int64, or r·k + j when nb is None (q holds R·k
+    per-edge rows; overwritten on the PyTorch path).
+
+    On CPU without autograd, the native kernel (``native_kernels.c: cmg_gather_add_max``) does it
+    in one pass that never writes the (R, k, C) edge tensor; otherwise gather, addmm and amax."""
+    r, k = d.shape[:2]
+    lib = None
+    if native and q.device.type == "cpu" and not torch.is_grad_enabled() and q.dtype in (torch.float32, torch.bfloat16):
+        from models.cmgnet.native import native_library
+
+        lib = native_library()
+    if lib is None:
+        edges = rows_at(q, nb) if nb is not None else q.view(r, k, q.shape[-1])
+        return _edge_addmm_(edges, d, w).amax(dim=1)
+    q, d = q.contiguous(), d.float().contiguous()
+    wt = w.float().t().contiguous()  # (3, C)
+    nb = nb.contiguous() if nb is not None else None
+    top = torch.empty(r, q.shape[-1], dtype=torch.float32)
+    lib.cmg_gather_add_max(q.data_ptr(), int(q.dtype == torch.bfloat16), q.shape[-1],
+                           nb.data_ptr() if nb is not None else None, d.data_ptr(), wt.data_ptr(), r, k,
+                           torch.get_num_threads(), top.data_ptr())
+    return top.to(q.dtype)
+
+
+def _edge_addmm_(edges: torch.Tensor, d: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """edges (R, k, C) += d (R, k, 3) · wᵀ, in place and in edges' dtype."""
+    flat = edges.view(-1, edges.shape[-1])
+    return flat.addmm_(d.reshape(-1, 3).to(flat.dtype), w.t().to(flat.dtype)).view(edges.shape)
+
+
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x (B, N, C), idx (B, M, k) int64 → (B, M, k, C): x[b, idx[b, m, j]]."""
     b, n, c = x.shape

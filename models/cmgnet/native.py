@@ -1,12 +1,13 @@
-"""The optional native kNN kernel (``knn_native.c``): compiled on first use, loaded with ctypes.
+"""The optional native CPU kernels (``native_kernels.c``: patch kNN, fused gather-add-max): compiled
+on first use, loaded with ctypes.
 
 The C file is built once per machine with the system C compiler (``$CC``, else ``cc``) into
 ``$CMGPIPE_CACHE`` (default ``~/.cache/cmgpipe``, else a per-user temp folder), named by a hash of source, flags and compiler,
 written to a temporary name and renamed, so concurrent first runs never load a half-written library.
-When no compiler is found, compilation fails, or ``CMGPIPE_NATIVE=0`` is set, ``knn_library()``
-returns None and callers use the PyTorch path (same neighbours up to ties in rounding).
+When no compiler is found, compilation fails, or ``CMGPIPE_NATIVE=0`` is set, ``native_library()``
+returns None and callers use the PyTorch paths (same results up to float rounding and ties in kNN).
 
-Threads: the kernel parallelises with OpenMP. Loaded after ``import torch``, its ``libgomp.so.1``
+Threads: the kernels parallelise with OpenMP. Loaded after ``import torch``, its ``libgomp.so.1``
 resolves to the copy PyTorch already loaded, so the rows run on PyTorch's own worker threads. (With
 Python threads instead, PyTorch's OpenMP workers, still spinning after the previous op, took the
 second core: on the 2-core dev machine two Python threads ran the fast preset's kNN in 17.5 ms,
@@ -26,7 +27,7 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("knn_native.c")
+SOURCE = Path(__file__).with_name("native_kernels.c")
 # in order of preference; without -fopenmp the rows run on one thread, without -march=native unvectorised
 FLAG_SETS = (["-O3", "-march=native", "-fopenmp"], ["-O3", "-fopenmp"], ["-O3", "-march=native"], ["-O3"])
 
@@ -46,12 +47,12 @@ def _compile(cc: str, flags: list, target: Path) -> bool:
         res = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", tmp, str(SOURCE)],
                              capture_output=True, text=True, timeout=120)
         if res.returncode != 0:
-            log.debug("native kNN: %s %s failed: %s", cc, " ".join(flags), res.stderr.strip()[:300])
+            log.debug("native kernels: %s %s failed: %s", cc, " ".join(flags), res.stderr.strip()[:300])
             return False
         os.replace(tmp, target)
         return True
     except (OSError, subprocess.SubprocessError) as e:
-        log.debug("native kNN: cannot run %s: %s", cc, e)
+        log.debug("native kernels: cannot run %s: %s", cc, e)
         return False
     finally:
         if os.path.exists(tmp):
@@ -65,28 +66,32 @@ def _load(path: Path):
     i64 = ctypes.c_int64
     lib.cmg_knn.argtypes = [ctypes.c_void_p, i64, i64, i64, i64, i64, ctypes.c_int, ctypes.c_int, ctypes.c_void_p]
     lib.cmg_knn.restype = None
+    lib.cmg_gather_add_max.argtypes = [ctypes.c_void_p, ctypes.c_int, i64, ctypes.c_void_p, ctypes.c_void_p,
+                                       ctypes.c_void_p, i64, i64, ctypes.c_int, ctypes.c_void_p]
+    lib.cmg_gather_add_max.restype = None
     lib.cmg_knn_max_k.restype = lib.cmg_knn_max_n.restype = ctypes.c_int
     return lib
 
 
 @functools.lru_cache(maxsize=None)
-def knn_library():
-    """The loaded kernel (ctypes CDLL with ``cmg_knn``, ``cmg_knn_max_k``, ``cmg_knn_max_n``) or None."""
+def native_library():
+    """The loaded kernels (ctypes CDLL: ``cmg_knn``, ``cmg_knn_max_k``, ``cmg_knn_max_n``,
+    ``cmg_gather_add_max``) or None."""
     if os.environ.get("CMGPIPE_NATIVE", "1") == "0":
         return None
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if cc is None or not SOURCE.exists():
-        log.debug("native kNN: no C compiler or source; using PyTorch kNN")
+        log.debug("native kernels: no C compiler or source; using PyTorch")
         return None
     src = SOURCE.read_bytes()
     for folder in cache_dirs():
         for flags in FLAG_SETS:
             key = hashlib.sha256(src + " ".join([cc, *flags, os.uname().machine]).encode()).hexdigest()[:16]
-            target = folder / f"knn-{key}.so"
+            target = folder / f"kernels-{key}.so"
             try:
                 if target.exists() or _compile(cc, flags, target):
                     return _load(target)
             except OSError as e:
-                log.debug("native kNN: cannot build or load %s: %s", target, e)
-    log.info("native kNN kernel unavailable (see debug log); using PyTorch kNN")
+                log.debug("native kernels: cannot build or load %s: %s", target, e)
+    log.info("native kernels unavailable (see debug log); using PyTorch")
     return None

@@ -1,7 +1,7 @@
 """k nearest neighbours inside each patch of a batch: the native kernel on CPU, PyTorch otherwise.
 
 ``PatchNeighbours(p)`` answers every kNN query of one forward pass over patches p (B, N, 3).
-On CPU it runs ``knn_native.c`` (see ``native.py``) on PyTorch's OpenMP threads: one
+On CPU it runs ``native_kernels.c`` (see ``native.py``) on PyTorch's OpenMP threads: one
 distance pass and a threshold select per query row, no (B, N, N) matrix. Elsewhere, or without a
 C compiler, it builds the (B, N, N) squared distances once and uses ``topk``. Both are exact; they
 may order exactly tied neighbours differently. Paper preset, batch 16, 2 cores (the four queries
@@ -12,7 +12,7 @@ from __future__ import annotations
 import ctypes
 import torch
 
-from models.cmgnet.native import knn_library
+from models.cmgnet.native import native_library
 
 MIN_ROWS_PER_THREAD = 512
 
@@ -48,7 +48,7 @@ class PatchNeighbours:
 
     def __init__(self, p: torch.Tensor, native: bool = True):
         self.p = p
-        lib = knn_library() if native and p.device.type == "cpu" else None
+        lib = native_library() if native and p.device.type == "cpu" else None
         self.lib = lib if lib is not None and p.shape[1] <= lib.cmg_knn_max_n() else None
         self._d = None  # PyTorch path: (B, N, N) distances, diagonal 0 until a query excludes self
         self._self_excluded = False

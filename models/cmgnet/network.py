@@ -17,7 +17,7 @@ from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
 from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, flat_neighbours, float32_on_cpu,
-                                  gather, in_chunks, linear_relu, max_over_points,
+                                  gather, gather_add_max, in_chunks, linear_relu, max_over_points,
                                   rows_at)
 from models.cmgnet.neighbours import PatchNeighbours
 
@@ -203,6 +203,7 @@ class HierarchicalStage(nn.Module):
 
     factorized = True
     edge_chunk = EDGE_CHUNK
+    native = True  # the native gather-add-max kernel where it loads (CMGNet.set_native)
 
     def forward(self, f, pos, idx, m: int, g_prev=None):
         """f (B, N_h, C), pos (B, N, 3), idx (B, m, k) into the first N_h points."""
@@ -284,9 +285,10 @@ class HierarchicalStage(nn.Module):
             d = d / (d.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True) + self.eps)
             if self.geometric:
                 t = self.phi_in(d)
-                top = _addmm_(F.linear(self.phi_res(t).add_(t), w[:, 6:]), d, w[:, 3:6]).amax(dim=1)
+                edges = F.linear(self.phi_res(t).add_(t), w[:, 6:])  # (R, k, C)
+                top = gather_add_max(edges.view(-1, c), None, d, w[:, 3:6], self.native)
             else:
-                top = _addmm_(rows_at(q, nb), d * r[sl].unsqueeze(1), w[:, 3:6]).amax(dim=1) / r[sl]
+                top = gather_add_max(q, nb, d * r[sl].unsqueeze(1), w[:, 3:6], self.native) / r[sl]
             return F.relu(top + centre[sl]) + fi[sl]
 
         return in_chunks(pooled, bsz * m, max(1, self.edge_chunk // k)).view(bsz, m, c)
@@ -339,12 +341,12 @@ class Encoder(nn.Module):
         self.head_res = Dense(c, c)
         self.head_code = Dense(c, cfg.code)
 
-    native_knn = True  # False (CMGNet.set_native_knn): PyTorch distances + top-k even on CPU
+    native = True  # False (CMGNet.set_native): PyTorch distances + top-k even on CPU
 
     def forward(self, p):
         cfg = self.cfg
         counts = cfg.point_counts
-        knn = PatchNeighbours(p, native=self.native_knn)  # on the input: kNN is rotation-invariant
+        knn = PatchNeighbours(p, native=self.native)  # on the input: kNN is rotation-invariant
         k_all = max(cfg.knn_small, cfg.knn_large, cfg.decoder_k - 1, cfg.hier_k[0])
         full = knn(counts[0], counts[0], k_all + 1, include_self=True)  # ranks 0…k_all, one query
         idx_s, idx_l = full[..., 1:cfg.knn_small + 1], full[..., 1:cfg.knn_large + 1]
@@ -497,11 +499,12 @@ class CMGNet(nn.Module):
                 mod.edge_chunk = int(edges)
         return self
 
-    def set_native_knn(self, on: bool = True) -> "CMGNet":
-        """Use the native CPU kNN kernel where it loads (``neighbours.PatchNeighbours``); off: PyTorch."""
+    def set_native(self, on: bool = True) -> "CMGNet":
+        """Use the native CPU kernels where they load (``native.py``: patch kNN, the hierarchy's
+        gather-add-max); off: PyTorch only. Same results up to float rounding and kNN ties."""
         for mod in self.modules():
-            if hasattr(type(mod), "native_knn"):
-                mod.native_knn = bool(on)
+            if hasattr(type(mod), "native"):
+                mod.native = bool(on)
         return self
 
     def predict_pca_frame(self, p: torch.Tensor) -> torch.Tensor:

@@ -1,5 +1,7 @@
-/* Exact k nearest neighbours inside each patch of a batch (CMG-Net's graph layers), on the CPU.
+/* CMG-Net's native CPU kernels (built and loaded by native.py): patch kNN and a fused
+ * gather + add + max over k.
  *
+ * cmg_knn: exact k nearest neighbours inside each patch of a batch (the graph layers).
  * pt: (B, 3, N) float32 contiguous (coordinates of each patch as three rows). For query row
  * r = b*m + i (patch b, point i < m), the k nearest of the candidates j < n by squared Euclidean
  * distance are written to out[r*k ... r*k + k) as int64 indices into the patch, nearest first,
@@ -126,4 +128,52 @@ void cmg_knn(const float *pt, int64_t B, int64_t N, int64_t m, int64_t n, int64_
 #pragma omp parallel for num_threads(parts) schedule(static, 1) if (parts > 1)
     for (int64_t t = 0; t < parts; ++t)
         knn_rows(pt, N, m, n, k, include_self, rows * t / parts, rows * (t + 1) / parts, out);
+}
+
+/* top (R, C) = max over j < k of ( q[row(r, j), :] + sum_t d[r, j, t] * w[t, :] ), in float32.
+ *
+ * The local term of a hierarchy stage with every per-centre part moved past the max
+ * (network.HierarchicalStage._local_chunked). q (L, C): float32, or bfloat16 when q_bf16 (the
+ * autocast output, widened exactly in registers). row(r, j) = nb[r*k + j] (semantic stages: q
+ * holds per-point projections, nb (R, k) int64 neighbour rows) or, with nb NULL, r*k + j
+ * (geometric stages: q is the (R*k, C) per-edge GEMM output). d (R, k, 3) offsets, w (3, C).
+ * Fused, no (R, k, C) edge tensor is written or re-read: the PyTorch form gathers (or takes the
+ * GEMM output), accumulates the offsets' term in place and reduces over k, three passes. Rows on
+ * `threads` OpenMP threads. */
+static inline float bf16_to_f32(uint16_t h) {
+    union { uint32_t u; float f; } v;
+    v.u = (uint32_t)h << 16;
+    return v.f;
+}
+
+#define GATHER_ADD_MAX(LOAD)                                                                       \
+    for (int64_t j = 0; j < k; ++j) {                                                              \
+        const int64_t e = r * k + j, src = (nb ? nb[e] : e) * C;                                   \
+        const float a0 = d[3 * e], a1 = d[3 * e + 1], a2 = d[3 * e + 2];                           \
+        if (j == 0) {                                                                              \
+            for (int64_t c = 0; c < C; ++c) acc[c] = LOAD(src + c) + a0 * w0[c] + a1 * w1[c] + a2 * w2[c]; \
+        } else {                                                                                   \
+            for (int64_t c = 0; c < C; ++c) {                                                      \
+                const float v = LOAD(src + c) + a0 * w0[c] + a1 * w1[c] + a2 * w2[c];              \
+                acc[c] = v > acc[c] ? v : acc[c];                                                  \
+            }                                                                                      \
+        }                                                                                          \
+    }
+
+void cmg_gather_add_max(const void *q, int q_bf16, int64_t C, const int64_t *nb, const float *d,
+                        const float *w, int64_t R, int64_t k, int threads, float *top) {
+    const float *w0 = w, *w1 = w + C, *w2 = w + 2 * C;
+    const float *qf = (const float *)q;
+    const uint16_t *qh = (const uint16_t *)q;
+#define LOAD_F32(i) qf[i]
+#define LOAD_BF16(i) bf16_to_f32(qh[i])
+#pragma omp parallel for num_threads(threads > 1 ? threads : 1) schedule(static) if (threads > 1)
+    for (int64_t r = 0; r < R; ++r) {
+        float *acc = top + r * C;
+        if (q_bf16) {
+            GATHER_ADD_MAX(LOAD_BF16)
+        } else {
+            GATHER_ADD_MAX(LOAD_F32)
+        }
+    }
 }

@@ -1,9 +1,11 @@
-"""Patch kNN: the native kernel and the PyTorch path against a NumPy brute force."""
+"""Native CPU kernels: patch kNN against a NumPy brute force, gather-add-max against PyTorch, and the
+model with and without them."""
 import numpy as np
 import pytest
 import torch
 
 from models.cmgnet import native
+from models.cmgnet.layers import gather_add_max
 from models.cmgnet.neighbours import PatchNeighbours
 
 
@@ -24,7 +26,7 @@ def _patches(b=6, n=300, seed=0):
 
 @pytest.fixture
 def lib():
-    lib = native.knn_library()
+    lib = native.native_library()
     if lib is None:
         pytest.skip("no C compiler: the native kNN kernel is not built here")
     return lib
@@ -85,18 +87,18 @@ def test_bad_query_is_a_clear_error():
 def test_falls_back_without_compiler(monkeypatch, tmp_path):
     monkeypatch.setenv("CMGPIPE_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", "/bin/false")
-    native.knn_library.cache_clear()
+    native.native_library.cache_clear()
     try:
-        assert native.knn_library() is None
+        assert native.native_library() is None
         assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
         knn = PatchNeighbours(torch.from_numpy(_patches(b=1, n=50)))
         assert not knn.uses_native and knn(50, 50, 5, True).shape == (1, 50, 5)
         monkeypatch.setenv("CMGPIPE_NATIVE", "0")
         monkeypatch.delenv("CC")
-        native.knn_library.cache_clear()
-        assert native.knn_library() is None
+        native.native_library.cache_clear()
+        assert native.native_library() is None
     finally:
-        native.knn_library.cache_clear()
+        native.native_library.cache_clear()
 
 
 def test_many_ties_and_all_equal(lib):
@@ -121,3 +123,38 @@ def test_thread_count_does_not_change_neighbours(lib):
     finally:
         torch.set_num_threads(before)
     torch.testing.assert_close(one, many)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("indexed", [True, False])
+def test_gather_add_max_matches_pytorch(lib, dtype, indexed):
+    g = torch.Generator().manual_seed(0)
+    r, k, c, rows = 37, 9, 70, 50
+    q = torch.randn(rows if indexed else r * k, c, generator=g).to(dtype)
+    nb = torch.randint(0, rows, (r, k), generator=g) if indexed else None
+    d, w = torch.randn(r, k, 3, generator=g), torch.randn(c, 3, generator=g)
+    edges = q[nb].float() if indexed else q.float().view(r, k, c)
+    ref = (edges + d @ w.t()).amax(dim=1)  # float32 reference
+    with torch.inference_mode():
+        got = gather_add_max(q.clone(), nb, d, w)
+        slow = gather_add_max(q.clone(), nb, d, w, native=False)
+    assert got.dtype == slow.dtype == dtype and got.shape == (r, c)
+    tol = 1e-5 if dtype == torch.float32 else 0.05
+    torch.testing.assert_close(got.float(), ref, atol=tol, rtol=tol)
+    torch.testing.assert_close(slow.float(), ref, atol=tol * 4, rtol=tol * 4)
+
+
+def test_model_with_and_without_native_kernels(lib):
+    from models.cmgnet.config import CMGNetConfig
+    from models.cmgnet.network import CMGNet
+
+    cfg = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
+                       qstn=(16, 32, 64, 32, 16), lfe_transition=6, lfe_growth=4, lfe_layers=2, lfe_blocks=2,
+                       phi3=(16, 24), hier_global=(32, 16), code=16, pos_dim=8, decoder_hidden=16, decoder_blocks=2)
+    torch.manual_seed(0)
+    m = CMGNet(cfg).eval()
+    x = torch.from_numpy(_patches(b=5, n=64, seed=2))
+    with torch.inference_mode():
+        a = m.set_native(True)(x)[0]
+        b = m.set_native(False)(x)[0]
+    assert (a - b).abs().max() < 1e-4
