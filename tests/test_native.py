@@ -158,3 +158,22 @@ def test_model_with_and_without_native_kernels(lib):
         a = m.set_native(True)(x)[0]
         b = m.set_native(False)(x)[0]
     assert (a - b).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("x_dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("autocast", [False, True])
+def test_affine_relu_matches_pytorch(lib, x_dtype, autocast):
+    from models.cmgnet.layers import affine_relu
+
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(300, 7, 33, generator=g).to(x_dtype)  # 2,100 rows of 33 channels
+    s, t = torch.randn(33, generator=g), torch.randn(33, generator=g)
+    ref = torch.relu(x.float() * s + t)
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        got, slow = affine_relu(x, s, t), affine_relu(x, s, t, native=False)
+    want = torch.bfloat16 if autocast else x_dtype
+    assert got.dtype == slow.dtype == want and got.shape == x.shape
+    assert (got >= 0).all() and ((got == 0) == (ref.to(want) == 0)).float().mean() > 0.99
+    tol = 1e-6 if want == torch.float32 else 1e-2
+    torch.testing.assert_close(got.float(), ref, atol=tol, rtol=tol)
+    torch.testing.assert_close(got.float(), slow.float(), atol=tol, rtol=tol)

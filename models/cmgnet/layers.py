@@ -167,6 +167,34 @@ def rows_at(x: torch.Tensor, ii: torch.Tensor) -> torch.Tensor:
     return x.index_select(0, ii.reshape(-1)).view(*ii.shape, x.shape[-1])
 
 
+def _native_for(x: torch.Tensor, native: bool):
+    """The native kernels if they apply to x: asked for, CPU, no autograd, float32 or bf16; else None."""
+    if not native or x.device.type != "cpu" or torch.is_grad_enabled() or x.dtype not in (torch.float32, torch.bfloat16):
+        return None
+    from models.cmgnet.native import native_library
+
+    return native_library()
+
+
+def affine_relu(x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, native: bool = True) -> torch.Tensor:
+    """(..., C) → ReLU(x·scale + shift) (an eval BatchNorm, then ReLU), in the dtype the next GEMM
+    wants: the CPU autocast dtype when autocast is on, else x's dtype.
+
+    Native on CPU without autograd: one pass (``cmg_affine_relu``) instead of addcmul, relu_ and a
+    cast (the first two at float32 width, since addcmul promotes bf16 x with float32 scale)."""
+    lib = _native_for(x, native)
+    out_dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    if lib is None or out_dtype not in (torch.float32, torch.bfloat16):
+        return F.relu_(torch.addcmul(shift, x, scale)).to(out_dtype)
+    x = x.contiguous()
+    s, t = scale.float().contiguous(), shift.float().contiguous()
+    out = torch.empty(x.shape, dtype=out_dtype)
+    lib.cmg_affine_relu(x.data_ptr(), int(x.dtype == torch.bfloat16), s.data_ptr(), t.data_ptr(),
+                        x.numel() // x.shape[-1], x.shape[-1], out.data_ptr(), int(out_dtype == torch.bfloat16),
+                        torch.get_num_threads())
+    return out
+
+
 def gather_add_max(q: torch.Tensor, nb, d: torch.Tensor, w: torch.Tensor, native: bool = True) -> torch.Tensor:
     """(R, C) in q's dtype: max over j of q[row(r, j)] + d[r, j]·wᵀ, with q (L, C), d (R, k, 3),
     w (C, 3); row(r, j) = nb[r, j] for nb (R, k) int64, or r·k + j when nb is None (q holds R·k
@@ -175,11 +203,7 @@ def gather_add_max(q: torch.Tensor, nb, d: torch.Tensor, w: torch.Tensor, native
     On CPU without autograd, the native kernel (``native_kernels.c: cmg_gather_add_max``) does it
     in one pass that never writes the (R, k, C) edge tensor; otherwise gather, addmm and amax."""
     r, k = d.shape[:2]
-    lib = None
-    if native and q.device.type == "cpu" and not torch.is_grad_enabled() and q.dtype in (torch.float32, torch.bfloat16):
-        from models.cmgnet.native import native_library
-
-        lib = native_library()
+    lib = _native_for(q, native)
     if lib is None:
         edges = rows_at(q, nb) if nb is not None else q.view(r, k, q.shape[-1])
         return _edge_addmm_(edges, d, w).amax(dim=1)

@@ -1,4 +1,5 @@
-"""The optional native CPU kernels (``native_kernels.c``: patch kNN, fused gather-add-max): compiled
+"""The optional native CPU kernels (``native_kernels.c``: patch kNN, fused gather-add-max, fused
+affine-ReLU): compiled
 on first use, loaded with ctypes.
 
 The C file is built once per machine with the system C compiler (``$CC``, else ``cc``) into
@@ -69,6 +70,9 @@ def _load(path: Path):
     lib.cmg_gather_add_max.argtypes = [ctypes.c_void_p, ctypes.c_int, i64, ctypes.c_void_p, ctypes.c_void_p,
                                        ctypes.c_void_p, i64, i64, ctypes.c_int, ctypes.c_void_p]
     lib.cmg_gather_add_max.restype = None
+    lib.cmg_affine_relu.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, i64, i64,
+                                    ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
+    lib.cmg_affine_relu.restype = None
     lib.cmg_knn_max_k.restype = lib.cmg_knn_max_n.restype = ctypes.c_int
     return lib
 
@@ -76,7 +80,7 @@ def _load(path: Path):
 @functools.lru_cache(maxsize=None)
 def native_library():
     """The loaded kernels (ctypes CDLL: ``cmg_knn``, ``cmg_knn_max_k``, ``cmg_knn_max_n``,
-    ``cmg_gather_add_max``) or None."""
+    ``cmg_gather_add_max``, ``cmg_affine_relu``) or None."""
     if os.environ.get("CMGPIPE_NATIVE", "1") == "0":
         return None
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")

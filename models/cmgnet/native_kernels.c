@@ -1,13 +1,13 @@
-/* CMG-Net's native CPU kernels (built and loaded by native.py): patch kNN and a fused
- * gather + add + max over k.
+/* CMG-Net's native CPU kernels (built and loaded by native.py): patch kNN, a fused
+ * gather + add + max over k, and a fused affine + ReLU (+ bf16 cast).
  *
  * cmg_knn: exact k nearest neighbours inside each patch of a batch (the graph layers).
  * pt: (B, 3, N) float32 contiguous (coordinates of each patch as three rows). For query row
  * r = b*m + i (patch b, point i < m), the k nearest of the candidates j < n by squared Euclidean
  * distance are written to out[r*k ... r*k + k) as int64 indices into the patch, nearest first,
  * ties by smaller index. include_self != 0: i is rank 0 (even among duplicates of i); otherwise
- * i is not a candidate. NaN distances count as +inf. Caller guarantees 1 <= k <= KMAX, n <= NMAX, m <= n, and k <= n
- * (k <= n - 1 without self).
+ * i is not a candidate. NaN distances count as +inf. Caller guarantees 1 <= k <= KMAX,
+ * n <= NMAX, m <= n, and k <= n (k <= n - 1 without self).
  *
  * Per row: one vectorised pass of distances; a threshold tau with k <= #{d <= tau} <= k + slack,
  * found by counting passes from the previous row's k-th distance (neighbouring rows of a patch
@@ -16,6 +16,7 @@
  * and written to its rank if below k.
  */
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 
 #define KMAX 256
@@ -175,5 +176,49 @@ void cmg_gather_add_max(const void *q, int q_bf16, int64_t C, const int64_t *nb,
         } else {
             GATHER_ADD_MAX(LOAD_F32)
         }
+    }
+}
+
+/* out (L, C) = max(x * s + t, 0) per channel (an eval BatchNorm's affine, then ReLU), read from
+ * float32 or bfloat16 x and written as float32 or bfloat16 (round to nearest even), one pass.
+ * PyTorch runs it as addcmul, relu_ and, under bf16 autocast, a cast for the next GEMM: three
+ * passes, the first two at float32 width. */
+static inline uint16_t f32_to_bf16(float f) {
+    union { float f; uint32_t u; } v;
+    v.f = f;
+    if ((v.u & 0x7fffffffu) > 0x7f800000u) return (uint16_t)((v.u >> 16) | 0x40u); /* quiet NaN */
+    return (uint16_t)((v.u + 0x7fffu + ((v.u >> 16) & 1u)) >> 16);
+}
+
+#define AFFINE_RELU(LOAD, STORE)                                                                   \
+    for (int64_t l = 0; l < L; ++l)                                                                \
+        for (int64_t c = 0; c < C; ++c) {                                                          \
+            const float v = LOAD(l * C + c) * s[c] + t[c];                                         \
+            STORE(l * C + c, v > 0.0f ? v : 0.0f);                                                 \
+        }
+#define XF(i) xf[i]
+#define XH(i) bf16_to_f32(xh[i])
+#define OF(i, v) (of[i] = (v))
+#define OH(i, v) (oh[i] = f32_to_bf16(v))
+
+static void affine_relu_rows(const float *xf, const uint16_t *xh, const float *s, const float *t,
+                             int64_t L, int64_t C, float *of, uint16_t *oh) {
+    if (xh && oh) { AFFINE_RELU(XH, OH) }
+    else if (xh) { AFFINE_RELU(XH, OF) }
+    else if (oh) { AFFINE_RELU(XF, OH) }
+    else { AFFINE_RELU(XF, OF) }
+}
+
+void cmg_affine_relu(const void *x, int x_bf16, const float *s, const float *t, int64_t L, int64_t C,
+                     void *out, int out_bf16, int threads) {
+    const int64_t parts = threads > 1 ? threads : 1;
+    const size_t xb = x_bf16 ? 2 : 4, ob = out_bf16 ? 2 : 4;
+#pragma omp parallel for num_threads(parts) schedule(static, 1) if (parts > 1 && L * C >= 65536)
+    for (int64_t p = 0; p < parts; ++p) {
+        const int64_t l0 = L * p / parts, l1 = L * (p + 1) / parts;
+        const char *xp = (const char *)x + (size_t)(l0 * C) * xb;
+        char *op = (char *)out + (size_t)(l0 * C) * ob;
+        affine_relu_rows(x_bf16 ? NULL : (const float *)xp, x_bf16 ? (const uint16_t *)xp : NULL, s, t,
+                         l1 - l0, C, out_bf16 ? NULL : (float *)op, out_bf16 ? (uint16_t *)op : NULL);
     }
 }

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, flat_neighbours, float32_on_cpu,
+from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, affine_relu, flat_neighbours, float32_on_cpu,
                                   gather, gather_add_max, in_chunks, linear_relu, max_over_points,
                                   rows_at)
 from models.cmgnet.neighbours import PatchNeighbours
@@ -383,6 +383,7 @@ class PFF(nn.Module):
 
     factorized = True
     edge_chunk = EDGE_CHUNK
+    native = True  # the native affine-ReLU kernel where it loads (CMGNet.set_native)
 
     def forward(self, code, pr, idx):
         """code (B, M, C_code), pr (B, N, 3), idx (B, M, k) → (B, M, H)."""
@@ -432,9 +433,9 @@ class PFF(nn.Module):
             pf = torch.cat([delta, self.pos(delta)], dim=-1)
             net = F.linear(pf, self.inp.weight[:, :npf]).add_(per_point[0][sl].unsqueeze(1))
             for ((s1, t1), w1, b1, w2, w_pf), pp in zip(layers, per_point[1:]):
-                y = linear_relu(F.relu_(torch.addcmul(t1, net, s1)), w1, b1, relu=True)
+                y = linear_relu(affine_relu(net, s1, t1, self.native), w1, b1, relu=True)
                 net = _addmm_(_addmm_(net, y, w2), pf, w_pf).add_(pp[sl].unsqueeze(1))
-            return F.linear(F.relu_(torch.addcmul(t_out, net, s_out)), self.out.weight).amax(dim=1)
+            return F.linear(affine_relu(net, s_out, t_out, self.native), self.out.weight).amax(dim=1)
 
         return in_chunks(pooled, bsz * m, max(1, self.edge_chunk // k)).view(bsz, m, -1) + self.out.bias
 
@@ -501,7 +502,7 @@ class CMGNet(nn.Module):
 
     def set_native(self, on: bool = True) -> "CMGNet":
         """Use the native CPU kernels where they load (``native.py``: patch kNN, the hierarchy's
-        gather-add-max); off: PyTorch only. Same results up to float rounding and kNN ties."""
+        gather-add-max, PFF's affine-ReLU); off: PyTorch only. Same results up to float rounding and kNN ties."""
         for mod in self.modules():
             if hasattr(type(mod), "native"):
                 mod.native = bool(on)
