@@ -222,3 +222,76 @@ void cmg_affine_relu(const void *x, int x_bf16, const float *s, const float *t, 
                          l1 - l0, C, out_bf16 ? NULL : (float *)op, out_bf16 ? (uint16_t *)op : NULL);
     }
 }
+
+/* One LFE EdgeBlock's per-edge pipeline (network.EdgeBlock._forward_channels_first), fused: for
+ * every centre r < L and neighbour j < k (e = nb[r*k + j], a column of proj):
+ *   a_0 = act(proj[:, e] + centre[0][:, r]),
+ *   a_i = act(W_i · [a_{i-1}, ..., a_0] + centre[i][:, r])      (i = 1 .. nl-1),
+ * act = ReLU except for the last layer (identity); out[(nl-1-i)*G + c, r] = max over j of a_i[c]
+ * (the order of the PyTorch form's concatenation). proj (G, L), centre (nl, G, L), out (nl*G, L),
+ * all float32 channels-first; w packs W_1 (G, G), W_2 (G, 2G), ... row-major, with column blocks
+ * for a_{i-1} first. Centres go 16 at a time, one per vector lane, so every layer is G * i*G
+ * lane-wide FMAs per neighbour and no per-edge tensor leaves the registers and L1. */
+#define LANES 16
+#define GMAX 64
+#define LMAX 8
+
+typedef float vf __attribute__((vector_size(4 * LANES)));   /* one float per centre (lane) */
+typedef int32_t vi __attribute__((vector_size(4 * LANES)));
+
+static inline vf relu_v(vf x) { const vf z = {0}; return (vf)((vi)x & (x > z)); }
+static inline vf max_v(vf a, vf b) { const vi m = a > b; return (vf)(((vi)a & m) | ((vi)b & ~m)); }
+
+int cmg_edge_block_max_g(void) { return GMAX; }
+int cmg_edge_block_max_layers(void) { return LMAX; }
+
+void cmg_edge_block(const float *proj, const float *centre, const float *w, const int64_t *nb, int64_t L,
+                    int64_t G, int64_t nl, int64_t k, int threads, float *out) {
+    const int64_t blocks = (L + LANES - 1) / LANES;
+#pragma omp parallel for num_threads(threads > 1 ? threads : 1) schedule(static) if (threads > 1)
+    for (int64_t blk = 0; blk < blocks; ++blk) {
+        const int64_t r0 = blk * LANES, nv = L - r0 < LANES ? L - r0 : LANES;
+        int64_t rows[LANES];
+        for (int64_t l = 0; l < LANES; ++l) rows[l] = r0 + (l < nv ? l : nv - 1);
+        vf cen[LMAX][GMAX], act[LMAX][GMAX], best[LMAX][GMAX];
+        for (int64_t i = 0; i < nl; ++i)
+            for (int64_t c = 0; c < G; ++c) {
+                const float *row = centre + (i * G + c) * L;
+                for (int64_t l = 0; l < LANES; ++l) {
+                    cen[i][c][l] = row[rows[l]];
+                    best[i][c][l] = -INFINITY;
+                }
+            }
+        for (int64_t j = 0; j < k; ++j) {
+            int64_t src[LANES];
+            for (int64_t l = 0; l < LANES; ++l) src[l] = nb[rows[l] * k + j];
+            for (int64_t c = 0; c < G; ++c) {
+                const float *row = proj + c * L;
+                vf v;
+                for (int64_t l = 0; l < LANES; ++l) v[l] = row[src[l]];
+                v += cen[0][c];
+                act[0][c] = nl > 1 ? relu_v(v) : v;
+            }
+            const float *wi = w;
+            for (int64_t i = 1; i < nl; ++i) {
+                for (int64_t o = 0; o < G; ++o) {
+                    vf t = cen[i][o];
+                    const float *wrow = wi + o * i * G;
+                    for (int64_t jj = 0; jj < i; ++jj) {
+                        const vf *a = act[i - 1 - jj];
+                        for (int64_t c = 0; c < G; ++c) t += wrow[jj * G + c] * a[c];
+                    }
+                    act[i][o] = i < nl - 1 ? relu_v(t) : t;
+                }
+                wi += G * i * G;
+            }
+            for (int64_t i = 0; i < nl; ++i)
+                for (int64_t c = 0; c < G; ++c) best[i][c] = max_v(act[i][c], best[i][c]);
+        }
+        for (int64_t i = 0; i < nl; ++i)
+            for (int64_t c = 0; c < G; ++c) {
+                float *o = out + ((nl - 1 - i) * G + c) * L + r0;
+                for (int64_t l = 0; l < nv; ++l) o[l] = best[i][c][l];
+            }
+    }
+}

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, affine_relu, flat_neighbours, float32_on_cpu,
+from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, _native_for, affine_relu, flat_neighbours, float32_on_cpu,
                                   gather, gather_add_max, in_chunks, linear_relu, max_over_points,
                                   rows_at)
 from models.cmgnet.neighbours import PatchNeighbours
@@ -74,6 +74,7 @@ class EdgeBlock(nn.Module):
         self.mlp = nn.ModuleList(mlp)
 
     factorized = True
+    native = True  # the native fused edge-block kernel in eval where it loads (CMGNet.set_native)
 
     def forward(self, x, pos, idx):
         if self.factorized:
@@ -128,6 +129,11 @@ class EdgeBlock(nn.Module):
             last = i == len(self.mlp) - 1 and not layer.relu and layer.bn is None
             specs.append((layer, cols, torch.addmm(b[:, None], cols[-1], h_cf), last))
 
+        lib = _native_for(proj, self.native) if not self.training else None
+        if lib is not None and self._native_fits(lib, specs):
+            pooled_all = self._native_pooled(lib, proj, centre0, specs, nb_all)
+            return torch.cat([pooled_all, h_cf], dim=0).t().reshape(b_, n, -1)
+
         def pooled(sl):
             flat = nb_all[sl].t().reshape(-1)  # (k·R), k-major
             r = flat.numel() // k
@@ -146,6 +152,27 @@ class EdgeBlock(nn.Module):
 
         step = bn if self.training else max(1, self.edge_chunk // k)
         return torch.cat([in_chunks(pooled, bn, step, dim=1), h_cf], dim=0).t().reshape(b_, n, -1)
+
+
+    def _native_fits(self, lib, specs) -> bool:
+        g = {layer.linear.out_features for layer in self.mlp}
+        return (len(g) == 1 and g.pop() <= lib.cmg_edge_block_max_g() and len(self.mlp) <= lib.cmg_edge_block_max_layers()
+                and all(layer.relu for layer, *_ in specs[:-1]) and (not specs or specs[-1][3]))
+
+    @staticmethod
+    def _native_pooled(lib, proj, centre0, specs, nb_all):
+        """The per-edge pipeline of ``_forward_channels_first`` for all centres in one native call
+        (``native_kernels.c: cmg_edge_block``) → (C_out − T, B·N), float32."""
+        g, cols_n = proj.shape
+        nl = 1 + len(specs)
+        centre = torch.stack([centre0] + [c for _, _, c, _ in specs]).float().contiguous()  # (nl, G, B·N)
+        w = torch.cat([torch.cat(cols[:-1], dim=1).reshape(-1) for _, cols, _, _ in specs]).float().contiguous() \
+            if specs else torch.zeros(1)
+        proj, nb = proj.float().contiguous(), nb_all.contiguous()
+        out = torch.empty(nl * g, cols_n)
+        lib.cmg_edge_block(proj.data_ptr(), centre.data_ptr(), w.data_ptr(), nb.data_ptr(), cols_n, g, nl,
+                           nb.shape[1], torch.get_num_threads(), out.data_ptr())
+        return out
 
 
 class LFEBranch(nn.Module):
@@ -502,7 +529,7 @@ class CMGNet(nn.Module):
 
     def set_native(self, on: bool = True) -> "CMGNet":
         """Use the native CPU kernels where they load (``native.py``: patch kNN, the hierarchy's
-        gather-add-max, PFF's affine-ReLU); off: PyTorch only. Same results up to float rounding and kNN ties."""
+        gather-add-max, PFF's affine-ReLU, LFE's edge blocks); off: PyTorch only. Same results up to float rounding and kNN ties."""
         for mod in self.modules():
             if hasattr(type(mod), "native"):
                 mod.native = bool(on)
