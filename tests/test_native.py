@@ -162,13 +162,15 @@ def test_model_with_and_without_native_kernels(lib):
 
 @pytest.mark.parametrize("x_dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("autocast", [False, True])
-def test_affine_relu_matches_pytorch(lib, x_dtype, autocast):
+@pytest.mark.parametrize("per_centre", [False, True])
+def test_affine_relu_matches_pytorch(lib, x_dtype, autocast, per_centre):
     from models.cmgnet.layers import affine_relu
 
     g = torch.Generator().manual_seed(1)
-    x = torch.randn(300, 7, 33, generator=g).to(x_dtype)  # 2,100 rows of 33 channels
-    s, t = torch.randn(33, generator=g), torch.randn(33, generator=g)
-    ref = torch.relu(x.float() * s + t)
+    x = torch.randn(300, 7, 33, generator=g).to(x_dtype)  # 300 centres × 7 edges × 33 channels
+    s = torch.randn(33, generator=g)
+    t = torch.randn(300, 33, generator=g) if per_centre else torch.randn(33, generator=g)
+    ref = torch.relu(x.float() * s + (t.unsqueeze(1) if per_centre else t))
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
         got, slow = affine_relu(x, s, t), affine_relu(x, s, t, native=False)
     want = torch.bfloat16 if autocast else x_dtype

@@ -177,21 +177,23 @@ def _native_for(x: torch.Tensor, native: bool):
 
 
 def affine_relu(x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, native: bool = True) -> torch.Tensor:
-    """(..., C) → ReLU(x·scale + shift) (an eval BatchNorm, then ReLU), in the dtype the next GEMM
-    wants: the CPU autocast dtype when autocast is on, else x's dtype.
+    """ReLU(x·scale + shift) (an eval BatchNorm, then ReLU) in the dtype the next GEMM wants: the CPU
+    autocast dtype when autocast is on, else x's dtype. x (..., C), scale (C,); shift (C,), or
+    (R, C) for x (R, k, C): a per-centre shift broadcast over k.
 
     Native on CPU without autograd: one pass (``cmg_affine_relu``) instead of addcmul, relu_ and a
     cast (the first two at float32 width, since addcmul promotes bf16 x with float32 scale)."""
     lib = _native_for(x, native)
     out_dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    per_centre = shift.dim() == 2
     if lib is None or out_dtype not in (torch.float32, torch.bfloat16):
-        return F.relu_(torch.addcmul(shift, x, scale)).to(out_dtype)
+        return F.relu_(torch.addcmul(shift.unsqueeze(1) if per_centre else shift, x, scale)).to(out_dtype)
     x = x.contiguous()
     s, t = scale.float().contiguous(), shift.float().contiguous()
     out = torch.empty(x.shape, dtype=out_dtype)
     lib.cmg_affine_relu(x.data_ptr(), int(x.dtype == torch.bfloat16), s.data_ptr(), t.data_ptr(),
-                        x.numel() // x.shape[-1], x.shape[-1], out.data_ptr(), int(out_dtype == torch.bfloat16),
-                        torch.get_num_threads())
+                        x.shape[1] if per_centre else 0, x.numel() // x.shape[-1], x.shape[-1], out.data_ptr(),
+                        int(out_dtype == torch.bfloat16), torch.get_num_threads())
     return out
 
 

@@ -70,7 +70,7 @@ def _load(path: Path):
     lib.cmg_gather_add_max.argtypes = [ctypes.c_void_p, ctypes.c_int, i64, ctypes.c_void_p, ctypes.c_void_p,
                                        ctypes.c_void_p, i64, i64, ctypes.c_int, ctypes.c_void_p]
     lib.cmg_gather_add_max.restype = None
-    lib.cmg_affine_relu.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, i64, i64,
+    lib.cmg_affine_relu.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, i64, i64, i64,
                                     ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
     lib.cmg_affine_relu.restype = None
     lib.cmg_edge_block.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, i64, i64, i64,

@@ -179,10 +179,11 @@ void cmg_gather_add_max(const void *q, int q_bf16, int64_t C, const int64_t *nb,
     }
 }
 
-/* out (L, C) = max(x * s + t, 0) per channel (an eval BatchNorm's affine, then ReLU), read from
- * float32 or bfloat16 x and written as float32 or bfloat16 (round to nearest even), one pass.
- * PyTorch runs it as addcmul, relu_ and, under bf16 autocast, a cast for the next GEMM: three
- * passes, the first two at float32 width. */
+/* out (L, C) = max(x * s + t, 0): an eval BatchNorm's affine, then ReLU, read from float32 or
+ * bfloat16 x and written as float32 or bfloat16 (round to nearest even), one pass. t is per
+ * channel (C) when group == 0, else per group of `group` consecutive rows ((L / group, C)): a
+ * per-centre shift broadcast over its k edges. PyTorch runs it as a broadcast add, addcmul,
+ * relu_ and, under bf16 autocast, a cast for the next GEMM, the middle two at float32 width. */
 static inline uint16_t f32_to_bf16(float f) {
     union { float f; uint32_t u; } v;
     v.f = f;
@@ -191,26 +192,29 @@ static inline uint16_t f32_to_bf16(float f) {
 }
 
 #define AFFINE_RELU(LOAD, STORE)                                                                   \
-    for (int64_t l = 0; l < L; ++l)                                                                \
+    for (int64_t l = 0; l < L; ++l) {                                                              \
+        const float *tl = group ? t + ((l0 + l) / group) * C : t;                                  \
         for (int64_t c = 0; c < C; ++c) {                                                          \
-            const float v = LOAD(l * C + c) * s[c] + t[c];                                         \
+            const float v = LOAD(l * C + c) * s[c] + tl[c];                                        \
             STORE(l * C + c, v > 0.0f ? v : 0.0f);                                                 \
-        }
+        }                                                                                          \
+    }
 #define XF(i) xf[i]
 #define XH(i) bf16_to_f32(xh[i])
 #define OF(i, v) (of[i] = (v))
 #define OH(i, v) (oh[i] = f32_to_bf16(v))
 
-static void affine_relu_rows(const float *xf, const uint16_t *xh, const float *s, const float *t,
-                             int64_t L, int64_t C, float *of, uint16_t *oh) {
+/* rows [l0, l0 + L) of the whole; the pointers already point at row l0 */
+static void affine_relu_rows(const float *xf, const uint16_t *xh, const float *s, const float *t, int64_t group,
+                             int64_t l0, int64_t L, int64_t C, float *of, uint16_t *oh) {
     if (xh && oh) { AFFINE_RELU(XH, OH) }
     else if (xh) { AFFINE_RELU(XH, OF) }
     else if (oh) { AFFINE_RELU(XF, OH) }
     else { AFFINE_RELU(XF, OF) }
 }
 
-void cmg_affine_relu(const void *x, int x_bf16, const float *s, const float *t, int64_t L, int64_t C,
-                     void *out, int out_bf16, int threads) {
+void cmg_affine_relu(const void *x, int x_bf16, const float *s, const float *t, int64_t group, int64_t L,
+                     int64_t C, void *out, int out_bf16, int threads) {
     const int64_t parts = threads > 1 ? threads : 1;
     const size_t xb = x_bf16 ? 2 : 4, ob = out_bf16 ? 2 : 4;
 #pragma omp parallel for num_threads(parts) schedule(static, 1) if (parts > 1 && L * C >= 65536)
@@ -218,7 +222,7 @@ void cmg_affine_relu(const void *x, int x_bf16, const float *s, const float *t, 
         const int64_t l0 = L * p / parts, l1 = L * (p + 1) / parts;
         const char *xp = (const char *)x + (size_t)(l0 * C) * xb;
         char *op = (char *)out + (size_t)(l0 * C) * ob;
-        affine_relu_rows(x_bf16 ? NULL : (const float *)xp, x_bf16 ? (const uint16_t *)xp : NULL, s, t,
+        affine_relu_rows(x_bf16 ? NULL : (const float *)xp, x_bf16 ? (const uint16_t *)xp : NULL, s, t, group, l0,
                          l1 - l0, C, out_bf16 ? NULL : (float *)op, out_bf16 ? (uint16_t *)op : NULL);
     }
 }

@@ -74,7 +74,6 @@ class EdgeBlock(nn.Module):
         self.mlp = nn.ModuleList(mlp)
 
     factorized = True
-    native = True  # the native fused edge-block kernel in eval where it loads (CMGNet.set_native)
 
     def forward(self, x, pos, idx):
         if self.factorized:
@@ -129,11 +128,6 @@ class EdgeBlock(nn.Module):
             last = i == len(self.mlp) - 1 and not layer.relu and layer.bn is None
             specs.append((layer, cols, torch.addmm(b[:, None], cols[-1], h_cf), last))
 
-        lib = _native_for(proj, self.native) if not self.training else None
-        if lib is not None and self._native_fits(lib, specs):
-            pooled_all = self._native_pooled(lib, proj, centre0, specs, nb_all)
-            return torch.cat([pooled_all, h_cf], dim=0).t().reshape(b_, n, -1)
-
         def pooled(sl):
             flat = nb_all[sl].t().reshape(-1)  # (k·R), k-major
             r = flat.numel() // k
@@ -154,24 +148,41 @@ class EdgeBlock(nn.Module):
         return torch.cat([in_chunks(pooled, bn, step, dim=1), h_cf], dim=0).t().reshape(b_, n, -1)
 
 
-    def _native_fits(self, lib, specs) -> bool:
+    def native_fits(self, lib) -> bool:
+        """Whether ``cmg_edge_block`` computes this block: equal widths within its limits, ReLU on
+        every layer but the last, the last without BN or ReLU (how __init__ builds it)."""
         g = {layer.linear.out_features for layer in self.mlp}
         return (len(g) == 1 and g.pop() <= lib.cmg_edge_block_max_g() and len(self.mlp) <= lib.cmg_edge_block_max_layers()
-                and all(layer.relu for layer, *_ in specs[:-1]) and (not specs or specs[-1][3]))
+                and all(layer.relu for layer in self.mlp[:-1]) and not self.mlp[-1].relu and self.mlp[-1].bn is None
+                and self.transition.relu)
 
-    @staticmethod
-    def _native_pooled(lib, proj, centre0, specs, nb_all):
-        """The per-edge pipeline of ``_forward_channels_first`` for all centres in one native call
-        (``native_kernels.c: cmg_edge_block``) → (C_out − T, B·N), float32."""
-        g, cols_n = proj.shape
-        nl = 1 + len(specs)
-        centre = torch.stack([centre0] + [c for _, _, c, _ in specs]).float().contiguous()  # (nl, G, B·N)
-        w = torch.cat([torch.cat(cols[:-1], dim=1).reshape(-1) for _, cols, _, _ in specs]).float().contiguous() \
-            if specs else torch.zeros(1)
-        proj, nb = proj.float().contiguous(), nb_all.contiguous()
-        out = torch.empty(nl * g, cols_n)
-        lib.cmg_edge_block(proj.data_ptr(), centre.data_ptr(), w.data_ptr(), nb.data_ptr(), cols_n, g, nl,
-                           nb.shape[1], torch.get_num_threads(), out.data_ptr())
+    def forward_native_cf(self, lib, x_cf, pos_cf, nb_all):
+        """Eval with the native kernel, channels-first throughout: x_cf (C_in, B·N), pos_cf (3, B·N),
+        nb_all (B·N, k) → (C_out, B·N) float32, rows [max a_{L−1}, …, max a_0, h] as ``forward``.
+        The kernel (``native_kernels.c: cmg_edge_block``) writes the pooled rows and every per-point
+        term goes straight into its buffer, so a block costs its GEMMs, the kernel and nothing else."""
+        g, nl, bn = self.mlp[0].linear.out_features, len(self.mlp), x_cf.shape[1]
+        wt, bt = self.transition.weight_bias()
+        t = wt.shape[0]
+        out = torch.empty(nl * g + t, bn)
+        h_cf = torch.addmm(bt[:, None], wt, x_cf, out=out[nl * g:]).relu_()  # (T, B·N)
+        centre = torch.empty(nl, g, bn)
+        w, b = self.mlp[0].weight_bias()
+        if self.first:  # W[p_j − p_i, h_j − h_i] + b = g_j + (b − g_i)
+            proj = torch.addmm(torch.mm(w[:, 3:], h_cf), w[:, :3], pos_cf)
+            torch.sub(b[:, None], proj, out=centre[0])
+        else:
+            proj = torch.mm(w[:, t:2 * t] + w[:, 2 * t:], h_cf)
+            torch.addmm(b[:, None], w[:, :t] - w[:, 2 * t:], h_cf, out=centre[0])
+        packed = []
+        for i, layer in enumerate(self.mlp[1:], start=1):
+            w, b = layer.weight_bias()
+            packed.append(w[:, :i * g].reshape(-1))  # columns a_{i−1}, …, a_0
+            torch.addmm(b[:, None], w[:, i * g:], h_cf, out=centre[i])
+        w_all = torch.cat(packed).contiguous() if packed else torch.zeros(1)
+        nb_all = nb_all.contiguous()
+        lib.cmg_edge_block(proj.data_ptr(), centre.data_ptr(), w_all.data_ptr(), nb_all.data_ptr(), bn, g, nl,
+                           nb_all.shape[1], torch.get_num_threads(), out.data_ptr())
         return out
 
 
@@ -184,8 +195,18 @@ class LFEBranch(nn.Module):
         self.blocks = nn.ModuleList([EdgeBlock(3 if b == 0 else cfg.lfe_out, t, g, n, first=b == 0)
                                      for b in range(cfg.lfe_blocks)])
 
+    native = True  # channels-first blocks on the native kernel in eval where it loads (CMGNet.set_native)
+
     def forward(self, pos, idx):
         """pos (B, N, 3), idx (B, N, k) → (B, N, C_lfe)."""
+        lib = _native_for(pos, self.native) if not self.training else None
+        if lib is not None and pos.dtype == torch.float32 and all(blk.factorized and blk.native_fits(lib) for blk in self.blocks):
+            b, n, _ = pos.shape
+            nb_all, pos_cf = flat_neighbours(idx, n), pos.reshape(b * n, 3).t()
+            x = pos_cf
+            for blk in self.blocks:
+                x = blk.forward_native_cf(lib, x, pos_cf, nb_all)
+            return x.t().reshape(b, n, -1)
         x = pos
         for blk in self.blocks:
             x = blk(x, pos, idx)
@@ -458,11 +479,16 @@ class PFF(nn.Module):
         def pooled(sl):
             delta = rows_at(pr_flat, nb_all[sl]) - centres[sl].unsqueeze(1)  # (R, k, 3)
             pf = torch.cat([delta, self.pos(delta)], dim=-1)
-            net = F.linear(pf, self.inp.weight[:, :npf]).add_(per_point[0][sl].unsqueeze(1))
+            # the stream without its per-point terms; their running sum ``held`` (R, H) enters as a
+            # per-centre shift of each affine-ReLU: relu((net + held)·s + t) = relu(net·s + held·s + t)
+            net = F.linear(pf, self.inp.weight[:, :npf])
+            held = per_point[0][sl].float()
             for ((s1, t1), w1, b1, w2, w_pf), pp in zip(layers, per_point[1:]):
-                y = linear_relu(affine_relu(net, s1, t1, self.native), w1, b1, relu=True)
-                net = _addmm_(_addmm_(net, y, w2), pf, w_pf).add_(pp[sl].unsqueeze(1))
-            return F.linear(affine_relu(net, s_out, t_out, self.native), self.out.weight).amax(dim=1)
+                y = linear_relu(affine_relu(net, s1, torch.addcmul(t1, held, s1), self.native), w1, b1, relu=True)
+                net = _addmm_(_addmm_(net, y, w2), pf, w_pf)
+                held = held + pp[sl]
+            return F.linear(affine_relu(net, s_out, torch.addcmul(t_out, held, s_out), self.native),
+                            self.out.weight).amax(dim=1)
 
         return in_chunks(pooled, bsz * m, max(1, self.edge_chunk // k)).view(bsz, m, -1) + self.out.bias
 
