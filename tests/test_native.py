@@ -179,3 +179,27 @@ def test_affine_relu_matches_pytorch(lib, x_dtype, autocast, per_centre):
     tol = 1e-6 if want == torch.float32 else 1e-2
     torch.testing.assert_close(got.float(), ref, atol=tol, rtol=tol)
     torch.testing.assert_close(got.float(), slow.float(), atol=tol, rtol=tol)
+
+
+@pytest.mark.parametrize("growth,layers", [(4, 2), (6, 3), (12, 3), (12, 1)])
+def test_lfe_branch_native_matches_pytorch(lib, growth, layers):
+    """The fused edge-block kernel has copies specialised for some widths (6, 12) and a generic one."""
+    from models.cmgnet.config import CMGNetConfig
+    from models.cmgnet.network import LFEBranch
+
+    cfg = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
+                       lfe_transition=2 * growth, lfe_growth=growth, lfe_layers=layers, lfe_blocks=2)
+    torch.manual_seed(growth)
+    branch = LFEBranch(cfg).eval()
+    for mod in branch.modules():  # non-trivial folded BatchNorms
+        if isinstance(mod, torch.nn.BatchNorm1d):
+            mod.running_mean.normal_(0, 0.3)
+            mod.running_var.uniform_(0.5, 1.5)
+    p = torch.from_numpy(_patches(b=3, n=64, seed=growth))
+    idx = PatchNeighbours(p)(64, 64, 9, True)[..., 1:]
+    with torch.inference_mode():
+        fast = branch(p, idx)
+        branch.native = False
+        slow = branch(p, idx)
+    assert fast.shape == slow.shape == (3, 64, cfg.lfe_out)
+    torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)

@@ -249,53 +249,81 @@ static inline vf max_v(vf a, vf b) { const vi m = a > b; return (vf)(((vi)a & m)
 int cmg_edge_block_max_g(void) { return GMAX; }
 int cmg_edge_block_max_layers(void) { return LMAX; }
 
-void cmg_edge_block(const float *proj, const float *centre, const float *w, const int64_t *nb, int64_t L,
-                    int64_t G, int64_t nl, int64_t k, int threads, float *out) {
-    const int64_t blocks = (L + LANES - 1) / LANES;
-#pragma omp parallel for num_threads(threads > 1 ? threads : 1) schedule(static) if (threads > 1)
-    for (int64_t blk = 0; blk < blocks; ++blk) {
-        const int64_t r0 = blk * LANES, nv = L - r0 < LANES ? L - r0 : LANES;
-        int64_t rows[LANES];
-        for (int64_t l = 0; l < LANES; ++l) rows[l] = r0 + (l < nv ? l : nv - 1);
-        vf cen[LMAX][GMAX], act[LMAX][GMAX], best[LMAX][GMAX];
-        for (int64_t i = 0; i < nl; ++i)
-            for (int64_t c = 0; c < G; ++c) {
-                const float *row = centre + (i * G + c) * L;
-                for (int64_t l = 0; l < LANES; ++l) {
-                    cen[i][c][l] = row[rows[l]];
-                    best[i][c][l] = -INFINITY;
+/* One block of LANES centres; G is a compile-time constant in the specialised copies below, so
+ * the G output accumulators of a layer stay in registers (independent FMA chains, input channel
+ * outermost) instead of one loop-carried chain per output. */
+static inline __attribute__((always_inline)) void edge_lanes(
+        const float *proj, const float *centre, const float *w, const int64_t *nb, int64_t L, const int64_t G,
+        int64_t nl, int64_t k, int64_t r0, float *out) {
+    const int64_t nv = L - r0 < LANES ? L - r0 : LANES;
+    int64_t rows[LANES];
+    for (int64_t l = 0; l < LANES; ++l) rows[l] = r0 + (l < nv ? l : nv - 1);
+    vf cen[LMAX][GMAX], act[LMAX][GMAX], best[LMAX][GMAX];
+    for (int64_t i = 0; i < nl; ++i)
+        for (int64_t c = 0; c < G; ++c) {
+            const float *row = centre + (i * G + c) * L;
+            for (int64_t l = 0; l < LANES; ++l) {
+                cen[i][c][l] = row[rows[l]];
+                best[i][c][l] = -INFINITY;
+            }
+        }
+    for (int64_t j = 0; j < k; ++j) {
+        for (int64_t l = 0; l < LANES; ++l) {  /* proj is (L, G) here: one neighbour's G values together */
+            const float *src = proj + nb[rows[l] * k + j] * G;
+            for (int64_t c = 0; c < G; ++c) act[0][c][l] = src[c];
+        }
+        for (int64_t c = 0; c < G; ++c) {
+            const vf v = act[0][c] + cen[0][c];
+            act[0][c] = nl > 1 ? relu_v(v) : v;
+        }
+        const float *wi = w;
+        for (int64_t i = 1; i < nl; ++i) {
+            vf t[GMAX];
+            for (int64_t o = 0; o < G; ++o) t[o] = cen[i][o];
+            for (int64_t jj = 0; jj < i; ++jj) {
+                const vf *a = act[i - 1 - jj];
+                for (int64_t c = 0; c < G; ++c) {
+                    const vf ac = a[c];
+                    const float *wc = wi + jj * G + c;  /* W_i[o, jj*G + c] = wc[o * i * G] */
+                    for (int64_t o = 0; o < G; ++o) t[o] += wc[o * i * G] * ac;
                 }
             }
-        for (int64_t j = 0; j < k; ++j) {
-            int64_t src[LANES];
-            for (int64_t l = 0; l < LANES; ++l) src[l] = nb[rows[l] * k + j];
-            for (int64_t c = 0; c < G; ++c) {
-                const float *row = proj + c * L;
-                vf v;
-                for (int64_t l = 0; l < LANES; ++l) v[l] = row[src[l]];
-                v += cen[0][c];
-                act[0][c] = nl > 1 ? relu_v(v) : v;
-            }
-            const float *wi = w;
-            for (int64_t i = 1; i < nl; ++i) {
-                for (int64_t o = 0; o < G; ++o) {
-                    vf t = cen[i][o];
-                    const float *wrow = wi + o * i * G;
-                    for (int64_t jj = 0; jj < i; ++jj) {
-                        const vf *a = act[i - 1 - jj];
-                        for (int64_t c = 0; c < G; ++c) t += wrow[jj * G + c] * a[c];
-                    }
-                    act[i][o] = i < nl - 1 ? relu_v(t) : t;
-                }
-                wi += G * i * G;
-            }
-            for (int64_t i = 0; i < nl; ++i)
-                for (int64_t c = 0; c < G; ++c) best[i][c] = max_v(act[i][c], best[i][c]);
+            for (int64_t o = 0; o < G; ++o) act[i][o] = i < nl - 1 ? relu_v(t[o]) : t[o];
+            wi += G * i * G;
         }
         for (int64_t i = 0; i < nl; ++i)
-            for (int64_t c = 0; c < G; ++c) {
-                float *o = out + ((nl - 1 - i) * G + c) * L + r0;
-                for (int64_t l = 0; l < nv; ++l) o[l] = best[i][c][l];
-            }
+            for (int64_t c = 0; c < G; ++c) best[i][c] = max_v(act[i][c], best[i][c]);
+    }
+    for (int64_t i = 0; i < nl; ++i)
+        for (int64_t c = 0; c < G; ++c) {
+            float *o = out + ((nl - 1 - i) * G + c) * L + r0;
+            for (int64_t l = 0; l < nv; ++l) o[l] = best[i][c][l];
+        }
+}
+
+#define EDGE_BLOCKS(GC)                                                                             \
+    static void edge_blocks_##GC(const float *proj, const float *centre, const float *w, const int64_t *nb, \
+                                 int64_t L, int64_t G, int64_t nl, int64_t k, int threads, float *out) {   \
+        const int64_t blocks = (L + LANES - 1) / LANES;                                           \
+        (void)G;                                                                                  \
+        _Pragma("omp parallel for num_threads(threads > 1 ? threads : 1) schedule(static) if (threads > 1)") \
+        for (int64_t blk = 0; blk < blocks; ++blk)                                                \
+            edge_lanes(proj, centre, w, nb, L, GC, nl, k, blk * LANES, out);                      \
+    }
+EDGE_BLOCKS(6)
+EDGE_BLOCKS(8)
+EDGE_BLOCKS(12)
+EDGE_BLOCKS(16)
+EDGE_BLOCKS(G)
+
+/* proj here is (L, G), point-major (the caller transposes): see edge_lanes. */
+void cmg_edge_block(const float *proj, const float *centre, const float *w, const int64_t *nb, int64_t L,
+                    int64_t G, int64_t nl, int64_t k, int threads, float *out) {
+    switch (G) {
+        case 6: edge_blocks_6(proj, centre, w, nb, L, G, nl, k, threads, out); break;
+        case 8: edge_blocks_8(proj, centre, w, nb, L, G, nl, k, threads, out); break;
+        case 12: edge_blocks_12(proj, centre, w, nb, L, G, nl, k, threads, out); break;
+        case 16: edge_blocks_16(proj, centre, w, nb, L, G, nl, k, threads, out); break;
+        default: edge_blocks_G(proj, centre, w, nb, L, G, nl, k, threads, out);
     }
 }
