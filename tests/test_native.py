@@ -203,3 +203,14 @@ def test_lfe_branch_native_matches_pytorch(lib, growth, layers):
         slow = branch(p, idx)
     assert fast.shape == slow.shape == (3, 64, cfg.lfe_out)
     torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_max_mid_matches_amax(lib, dtype):
+    from models.cmgnet.layers import max_mid
+
+    x = torch.randn(3, 41, 300, generator=torch.Generator().manual_seed(4)).to(dtype)  # 300 > one channel tile
+    with torch.inference_mode():
+        got = max_mid(x)
+    assert got.dtype == dtype
+    torch.testing.assert_close(got, x.amax(dim=1), atol=0, rtol=0)  # the max is one of the inputs: exact

@@ -144,15 +144,27 @@ def in_chunks(fn, rows: int, step: int, dim: int = 0) -> torch.Tensor:
     return torch.cat([fn(slice(s, min(s + step, rows))) for s in range(0, rows, step)], dim=dim)
 
 
-def max_over_points(fn, x: torch.Tensor, step: int) -> torch.Tensor:
+def max_mid(x: torch.Tensor, native: bool = True) -> torch.Tensor:
+    """x (B, N, C) → (B, C) = x.amax(dim=1); natively on CPU without autograd (``cmg_max_mid``: PyTorch's
+    bf16 reduction over a middle dimension is slow on CPU)."""
+    lib = _native_for(x, native) if x.dim() == 3 else None
+    if lib is None:
+        return x.amax(dim=1)
+    x = x.contiguous()
+    out = torch.empty(x.shape[0], x.shape[2], dtype=x.dtype)
+    lib.cmg_max_mid(x.data_ptr(), int(x.dtype == torch.bfloat16), *x.shape, out.data_ptr(), torch.get_num_threads())
+    return out
+
+
+def max_over_points(fn, x: torch.Tensor, step: int, native: bool = True) -> torch.Tensor:
     """x (B, N, C) → (B, C') = fn(x).amax(dim=1), evaluated ``step`` points at a time (a running max),
     so that fn's (B, N, C') output is never held whole. fn acts point-wise."""
     n = x.shape[1]
     if n <= step:
-        return fn(x).amax(dim=1)
-    out = fn(x[:, :step]).amax(dim=1)
+        return max_mid(fn(x), native)
+    out = max_mid(fn(x[:, :step]), native)
     for s in range(step, n, step):
-        out = torch.maximum(out, fn(x[:, s:s + step]).amax(dim=1))
+        out = torch.maximum(out, max_mid(fn(x[:, s:s + step]), native))
     return out
 
 

@@ -327,3 +327,35 @@ void cmg_edge_block(const float *proj, const float *centre, const float *w, cons
         default: edge_blocks_G(proj, centre, w, nb, L, G, nl, k, threads, out);
     }
 }
+
+/* out (B, C) = max over n < N of x (B, N, C), float32 or bfloat16 in and out (the max is one of
+ * the inputs, so bf16 results are exact). PyTorch's bf16 reduction over a middle dimension ran
+ * at about 0.5 ns per element here; this reads each row once, vectorised over channels. */
+void cmg_max_mid(const void *x, int bf16, int64_t B, int64_t N, int64_t C, void *out, int threads) {
+    const int64_t parts = threads > 1 ? threads : 1;
+    const int64_t cb = 256;  /* channel tile: the running max stays in L1 */
+    const int64_t tiles = (C + cb - 1) / cb;
+#pragma omp parallel for num_threads(parts) schedule(static) if (parts > 1 && B * N * C >= 65536)
+    for (int64_t bt = 0; bt < B * tiles; ++bt) {
+        const int64_t b = bt / tiles, c0 = (bt % tiles) * cb, c1 = c0 + cb < C ? c0 + cb : C;
+        float acc[256];
+        for (int64_t c = c0; c < c1; ++c) acc[c - c0] = -INFINITY;
+        if (bf16) {
+            const uint16_t *xb = (const uint16_t *)x + b * N * C;
+            for (int64_t n = 0; n < N; ++n)
+                for (int64_t c = c0; c < c1; ++c) {
+                    const float v = bf16_to_f32(xb[n * C + c]);
+                    acc[c - c0] = v > acc[c - c0] ? v : acc[c - c0];
+                }
+            for (int64_t c = c0; c < c1; ++c) ((uint16_t *)out)[b * C + c] = f32_to_bf16(acc[c - c0]);
+        } else {
+            const float *xf = (const float *)x + b * N * C;
+            for (int64_t n = 0; n < N; ++n)
+                for (int64_t c = c0; c < c1; ++c) {
+                    const float v = xf[n * C + c];
+                    acc[c - c0] = v > acc[c - c0] ? v : acc[c - c0];
+                }
+            for (int64_t c = c0; c < c1; ++c) ((float *)out)[b * C + c] = acc[c - c0];
+        }
+    }
+}

@@ -45,12 +45,13 @@ class QSTN(nn.Module):
         self.register_buffer("identity_q", torch.tensor([1.0, 0.0, 0.0, 0.0]), persistent=False)
 
     edge_chunk = EDGE_CHUNK  # eval: the 1024-wide point features are max-pooled this many rows at a time
+    native = True  # the native max over points where it loads (CMGNet.set_native)
 
     def forward(self, p: torch.Tensor) -> torch.Tensor:
         if self.training:
             g = self.point_mlp(p).amax(dim=1)
         else:
-            g = max_over_points(self.point_mlp, p, max(1, self.edge_chunk // p.shape[0]))
+            g = max_over_points(self.point_mlp, p, max(1, self.edge_chunk // p.shape[0]), self.native)
         return quaternion_to_matrix(self.out(self.fc(g)) + self.identity_q)
 
 
@@ -258,7 +259,7 @@ class HierarchicalStage(nn.Module):
         if self.training:
             g = self.global_conv(f).amax(dim=1)
         else:
-            g = max_over_points(self.global_conv, f, max(1, self.edge_chunk // f.shape[0]))
+            g = max_over_points(self.global_conv, f, max(1, self.edge_chunk // f.shape[0]), self.native)
         g = self.global_fc(g)  # (B, C_g)
         if not self.factorized:
             local = self._local_direct(f, pos, idx, m)
@@ -555,7 +556,7 @@ class CMGNet(nn.Module):
 
     def set_native(self, on: bool = True) -> "CMGNet":
         """Use the native CPU kernels where they load (``native.py``: patch kNN, the hierarchy's
-        gather-add-max, PFF's affine-ReLU, LFE's edge blocks); off: PyTorch only. Same results up to float rounding and kNN ties."""
+        gather-add-max, PFF's affine-ReLU, LFE's edge blocks, max over points); off: PyTorch only. Same results up to float rounding and kNN ties."""
         for mod in self.modules():
             if hasattr(type(mod), "native"):
                 mod.native = bool(on)
