@@ -479,7 +479,8 @@ class PFF(nn.Module):
 
         def pooled(sl):
             delta = rows_at(pr_flat, nb_all[sl]) - centres[sl].unsqueeze(1)  # (R, k, 3)
-            pf = torch.cat([delta, self.pos(delta)], dim=-1)
+            pos_f = self.pos(delta)
+            pf = torch.cat([delta.to(pos_f.dtype), pos_f], dim=-1)  # in the GEMM dtype: cast once, not per GEMM
             # the stream without its per-point terms; their running sum ``held`` (R, H) enters as a
             # per-centre shift of each affine-ReLU: relu((net + held)·s + t) = relu(net·s + held·s + t)
             net = F.linear(pf, self.inp.weight[:, :npf])
