@@ -18,6 +18,9 @@
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 #define KMAX 256
 #define NMAX 16384
@@ -268,10 +271,19 @@ static inline __attribute__((always_inline)) void edge_lanes(
             }
         }
     for (int64_t j = 0; j < k; ++j) {
-        for (int64_t l = 0; l < LANES; ++l) {  /* proj is (L, G) here: one neighbour's G values together */
-            const float *src = proj + nb[rows[l] * k + j] * G;
-            for (int64_t c = 0; c < G; ++c) act[0][c][l] = src[c];
+#if defined(__AVX512F__)
+        {  /* proj (G, L) channels-first: one 16-lane gather per channel, the same lane indices for all */
+            int32_t s32[LANES];
+            for (int64_t l = 0; l < LANES; ++l) s32[l] = (int32_t)nb[rows[l] * k + j];
+            const __m512i vidx = _mm512_loadu_si512((const void *)s32);
+            for (int64_t c = 0; c < G; ++c) act[0][c] = (vf)_mm512_i32gather_ps(vidx, proj + c * L, 4);
         }
+#else
+        for (int64_t l = 0; l < LANES; ++l) {
+            const int64_t e = nb[rows[l] * k + j];
+            for (int64_t c = 0; c < G; ++c) act[0][c][l] = proj[c * L + e];
+        }
+#endif
         for (int64_t c = 0; c < G; ++c) {
             const vf v = act[0][c] + cen[0][c];
             act[0][c] = nl > 1 ? relu_v(v) : v;
@@ -316,7 +328,6 @@ EDGE_BLOCKS(12)
 EDGE_BLOCKS(16)
 EDGE_BLOCKS(G)
 
-/* proj here is (L, G), point-major (the caller transposes): see edge_lanes. */
 void cmg_edge_block(const float *proj, const float *centre, const float *w, const int64_t *nb, int64_t L,
                     int64_t G, int64_t nl, int64_t k, int threads, float *out) {
     switch (G) {

@@ -181,7 +181,7 @@ class EdgeBlock(nn.Module):
             packed.append(w[:, :i * g].reshape(-1))  # columns a_{i−1}, …, a_0
             torch.addmm(b[:, None], w[:, i * g:], h_cf, out=centre[i])
         w_all = torch.cat(packed).contiguous() if packed else torch.zeros(1)
-        nb_all, proj = nb_all.contiguous(), proj.t().contiguous()  # the kernel reads proj point-major (B·N, G)
+        nb_all, proj = nb_all.contiguous(), proj.contiguous()
         lib.cmg_edge_block(proj.data_ptr(), centre.data_ptr(), w_all.data_ptr(), nb_all.data_ptr(), bn, g, nl,
                            nb_all.shape[1], torch.get_num_threads(), out.data_ptr())
         return out
