@@ -8,6 +8,9 @@ STAMP  := $(VENV)/.installed
 $(STAMP): setup.cfg pyproject.toml
 	@if command -v apt-get >/dev/null 2>&1 && ! dpkg -s libusb-1.0-0 >/dev/null 2>&1; then \
 		apt-get update -qq && apt-get install -y -qq libusb-1.0-0 libgomp1; fi
+	@# a C compiler builds CMG-Net's native CPU kernels on first use; without one it runs PyTorch-only
+	@if ! command -v cc >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then \
+		(apt-get update -qq && apt-get install -y -qq gcc) || echo "no C compiler: CMG-Net will run its PyTorch paths"; fi
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0

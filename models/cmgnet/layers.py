@@ -144,6 +144,17 @@ def in_chunks(fn, rows: int, step: int, dim: int = 0) -> torch.Tensor:
     return torch.cat([fn(slice(s, min(s + step, rows))) for s in range(0, rows, step)], dim=dim)
 
 
+def _native_for(x: torch.Tensor, native: bool):
+    """The native kernels if they apply to x: asked for, CPU, no autograd, float32 or bf16; else None."""
+    if not native or x.device.type != "cpu" or torch.is_grad_enabled():
+        return None
+    if x.dtype not in (torch.float32, torch.bfloat16):
+        return None
+    from models.cmgnet.native import native_library
+
+    return native_library()
+
+
 def max_mid(x: torch.Tensor, native: bool = True) -> torch.Tensor:
     """x (B, N, C) → (B, C) = x.amax(dim=1); natively on CPU without autograd (``cmg_max_mid``: PyTorch's
     bf16 reduction over a middle dimension is slow on CPU)."""
@@ -177,15 +188,6 @@ def flat_neighbours(idx: torch.Tensor, n: int) -> torch.Tensor:
 def rows_at(x: torch.Tensor, ii: torch.Tensor) -> torch.Tensor:
     """x (L, C), ii (R, k) int64 → (R, k, C) = x[ii] (one index_select)."""
     return x.index_select(0, ii.reshape(-1)).view(*ii.shape, x.shape[-1])
-
-
-def _native_for(x: torch.Tensor, native: bool):
-    """The native kernels if they apply to x: asked for, CPU, no autograd, float32 or bf16; else None."""
-    if not native or x.device.type != "cpu" or torch.is_grad_enabled() or x.dtype not in (torch.float32, torch.bfloat16):
-        return None
-    from models.cmgnet.native import native_library
-
-    return native_library()
 
 
 def affine_relu(x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, native: bool = True) -> torch.Tensor:

@@ -1,12 +1,12 @@
-"""The optional native CPU kernels (``native_kernels.c``: patch kNN, fused gather-add-max, fused
-affine-ReLU, fused LFE edge block, max over points): compiled
-on first use, loaded with ctypes.
+"""The optional native CPU kernels (``native_kernels.c``): patch kNN, fused gather-add-max, fused
+affine-ReLU, fused LFE edge block, max over points. Compiled on first use, loaded with ctypes.
 
 The C file is built once per machine with the system C compiler (``$CC``, else ``cc``) into
-``$CMGPIPE_CACHE`` (default ``~/.cache/cmgpipe``, else a per-user temp folder), named by a hash of source, flags and compiler,
-written to a temporary name and renamed, so concurrent first runs never load a half-written library.
-When no compiler is found, compilation fails, or ``CMGPIPE_NATIVE=0`` is set, ``native_library()``
-returns None and callers use the PyTorch paths (same results up to float rounding and ties in kNN).
+``$CMGPIPE_CACHE`` (default ``~/.cache/cmgpipe``, else a per-user temp folder), named by a hash of
+source, flags and compiler, written to a temporary name and renamed, so concurrent first runs never
+load a half-written library. When no compiler is found, compilation fails, or ``CMGPIPE_NATIVE=0``
+is set, ``native_library()`` returns None and callers use the PyTorch paths (same results up to
+float rounding and ties in kNN).
 
 Threads: the kernels parallelise with OpenMP. Loaded after ``import torch``, its ``libgomp.so.1``
 resolves to the copy PyTorch already loaded, so the rows run on PyTorch's own worker threads. (With

@@ -23,7 +23,7 @@
 #endif
 
 #define KMAX 256
-#define NMAX 16384
+#define NMAX 4096  /* per-row buffers live on the stack: 64 KB per thread */
 
 int cmg_knn_max_k(void) { return KMAX; }
 int cmg_knn_max_n(void) { return NMAX; }
@@ -240,8 +240,8 @@ void cmg_affine_relu(const void *x, int x_bf16, const float *s, const float *t, 
  * for a_{i-1} first. Centres go 16 at a time, one per vector lane, so every layer is G * i*G
  * lane-wide FMAs per neighbour and no per-edge tensor leaves the registers and L1. */
 #define LANES 16
-#define GMAX 64
-#define LMAX 8
+#define GMAX 32  /* stack per thread: 3 * LMAX * GMAX vectors of 64 B = 36 KB */
+#define LMAX 6
 
 typedef float vf __attribute__((vector_size(4 * LANES)));   /* one float per centre (lane) */
 typedef int32_t vi __attribute__((vector_size(4 * LANES)));

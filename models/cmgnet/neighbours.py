@@ -5,7 +5,7 @@ On CPU it runs ``native_kernels.c`` (see ``native.py``) on PyTorch's OpenMP thre
 distance pass and a threshold select per query row, no (B, N, N) matrix. Elsewhere, or without a
 C compiler, it builds the (B, N, N) squared distances once and uses ``topk``. Both are exact; they
 may order exactly tied neighbours differently. Paper preset, batch 16, 2 cores (the four queries
-of one forward): PyTorch about 80 ms, native about 12 ms (``benchmarks/knn_speed.py``).
+of one forward): PyTorch about 60 ms, native about 10 ms (``benchmarks/native_speed.py``).
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ MIN_ROWS_PER_THREAD = 512
 
 
 def pairwise_sq_dist(p: torch.Tensor) -> torch.Tensor:
-    """p (B, N, 3) → (B, N, N) squared distances (‖a‖² + ‖b‖² − 2ab, clamped at 0; exact 0 on the diagonal)."""
+    """p (B, N, 3) → (B, N, N) squared distances (‖a‖² + ‖b‖² − 2ab, clamped at 0; 0 on the diagonal)."""
     p = p.float()
     sq = (p * p).sum(-1)
     with torch.autocast(p.device.type, enabled=False):  # bf16 distances would change the kNN graphs

@@ -153,7 +153,8 @@ class EdgeBlock(nn.Module):
         """Whether ``cmg_edge_block`` computes this block: equal widths within its limits, ReLU on
         every layer but the last, the last without BN or ReLU (how __init__ builds it)."""
         g = {layer.linear.out_features for layer in self.mlp}
-        return (len(g) == 1 and g.pop() <= lib.cmg_edge_block_max_g() and len(self.mlp) <= lib.cmg_edge_block_max_layers()
+        return (len(g) == 1 and g.pop() <= lib.cmg_edge_block_max_g()
+                and len(self.mlp) <= lib.cmg_edge_block_max_layers()
                 and all(layer.relu for layer in self.mlp[:-1]) and not self.mlp[-1].relu and self.mlp[-1].bn is None
                 and self.transition.relu)
 
@@ -201,7 +202,8 @@ class LFEBranch(nn.Module):
     def forward(self, pos, idx):
         """pos (B, N, 3), idx (B, N, k) → (B, N, C_lfe)."""
         lib = _native_for(pos, self.native) if not self.training else None
-        if lib is not None and pos.dtype == torch.float32 and all(blk.factorized and blk.native_fits(lib) for blk in self.blocks):
+        fits = lib is not None and all(blk.factorized and blk.native_fits(lib) for blk in self.blocks)
+        if fits and pos.dtype == torch.float32:
             b, n, _ = pos.shape
             nb_all, pos_cf = flat_neighbours(idx, n), pos.reshape(b * n, 3).t()
             x = pos_cf

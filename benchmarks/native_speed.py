@@ -1,10 +1,11 @@
-"""Patch kNN: the native kernel against PyTorch (distances + top-k), and what it does to the model.
+"""The native CPU kernels (models/cmgnet/native_kernels.c) against the PyTorch-only paths.
 
-For each preset, the four kNN queries of one Encoder forward over a batch of random surface patches
-(milliseconds, best of 5), then the whole model in fp32 and bf16 (patches/s, best of 3) with
-each kNN, measured alternately in one run.
+For each preset: the four kNN queries of one Encoder forward over a batch of random surface patches
+(milliseconds, best of 5, native kernel vs PyTorch distances + top-k), then the whole model in fp32
+and bf16 (patches/s, best of 3) with every native kernel on and off (``CMGNet.set_native``),
+measured alternately in one run.
 
-    python benchmarks/knn_speed.py [--json]
+    python benchmarks/native_speed.py [--json]
 """
 from __future__ import annotations
 
@@ -54,7 +55,7 @@ def main():
 
     tune_allocator()
     if native_library() is None:
-        raise SystemExit("native kNN kernel unavailable (no C compiler?)")
+        raise SystemExit("native kernels unavailable (no C compiler?)")
     res = {"threads": torch.get_num_threads()}
     for preset, batch in (("paper", 16), ("fast", 256)):
         cfg = get_preset(preset)
@@ -74,14 +75,15 @@ def main():
                 for native in (False, True, False, True):
                     model.set_native(native)
                     rates[native] = max(rates.get(native, 0.0), batch / best(lambda: model(p), 3))
-            res[f"{preset}_{prec}_patches_per_s_torch_knn"] = rates[False]
-            res[f"{preset}_{prec}_patches_per_s_native_knn"] = rates[True]
+            res[f"{preset}_{prec}_patches_per_s_pytorch_only"] = rates[False]
+            res[f"{preset}_{prec}_patches_per_s_native"] = rates[True]
         if not a.json:
             print(f"{preset} batch {batch}: kNN of one forward {1e3 * t_torch:7.1f} ms PyTorch, "
                   f"{1e3 * t_native:6.1f} ms native ({t_torch / t_native:.1f}x)")
             for prec in ("fp32", "bf16"):
-                r0, r1 = res[f"{preset}_{prec}_patches_per_s_torch_knn"], res[f"{preset}_{prec}_patches_per_s_native_knn"]
-                print(f"  model {prec}: {r0:7.1f} → {r1:7.1f} patches/s ({r1 / r0:.2f}x)")
+                r0 = res[f"{preset}_{prec}_patches_per_s_pytorch_only"]
+                r1 = res[f"{preset}_{prec}_patches_per_s_native"]
+                print(f"  model {prec}: {r0:7.1f} patches/s PyTorch only, {r1:7.1f} native ({r1 / r0:.2f}x)")
     if a.json:
         print(json.dumps(res))
 
