@@ -214,3 +214,21 @@ def test_max_mid_matches_amax(lib, dtype):
         got = max_mid(x)
     assert got.dtype == dtype
     torch.testing.assert_close(got, x.amax(dim=1), atol=0, rtol=0)  # the max is one of the inputs: exact
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_max_neighbour_distance_matches_gram_form(lib, dtype):
+    from models.cmgnet.layers import flat_neighbours, max_neighbour_distance
+    from models.cmgnet.network import HierarchicalStage
+
+    g = torch.Generator().manual_seed(6)
+    b, nh, m, k, c = 3, 50, 30, 7, 37  # 37 channels: a 16-wide body and a tail
+    f = torch.randn(b, nh, c, generator=g).to(dtype)
+    idx = torch.randint(0, nh, (b, m, k), generator=g)
+    stage = HierarchicalStage(c, 8, 8, geometric=False, has_previous=False, eps=0.0)
+    with torch.inference_mode():
+        got = max_neighbour_distance(f, flat_neighbours(idx, nh), m)
+        ref = stage._feature_radius(f, idx, m).reshape(-1)
+    direct = (f.float()[torch.arange(b)[:, None, None], idx] - f.float()[:, :m, None]).norm(dim=-1).amax(-1)
+    torch.testing.assert_close(got, direct.reshape(-1), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(got, ref, atol=1e-3, rtol=1e-4)

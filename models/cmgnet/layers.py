@@ -155,6 +155,21 @@ def _native_for(x: torch.Tensor, native: bool):
     return native_library()
 
 
+def max_neighbour_distance(f: torch.Tensor, nb: torch.Tensor, m: int, native: bool = True):
+    """f (B, N_h, C), nb (B·m, k) flat rows of f (``flat_neighbours``) → (B·m,) float32
+    max_j ‖f_j − f_i‖ over each centre i's neighbours (centres: the first m points of each patch),
+    natively (``cmg_max_dist``), or None where the kernel does not apply (caller's own path)."""
+    lib = _native_for(f, native)
+    if lib is None:
+        return None
+    b, nh, c = f.shape
+    f, nb = f.contiguous(), nb.contiguous()
+    out = torch.empty(nb.shape[0])
+    lib.cmg_max_dist(f.data_ptr(), int(f.dtype == torch.bfloat16), c, nb.data_ptr(), nb.shape[0], nb.shape[1], m, nh,
+                     torch.get_num_threads(), out.data_ptr())
+    return out
+
+
 def max_mid(x: torch.Tensor, native: bool = True) -> torch.Tensor:
     """x (B, N, C) → (B, C) = x.amax(dim=1); natively on CPU without autograd (``cmg_max_mid``: PyTorch's
     bf16 reduction over a middle dimension is slow on CPU)."""

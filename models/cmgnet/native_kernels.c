@@ -370,3 +370,43 @@ void cmg_max_mid(const void *x, int bf16, int64_t B, int64_t N, int64_t C, void 
         }
     }
 }
+
+/* out[r] = max over j < k of || f[nb[r*k + j]] - f[centre(r)] ||, centre(r) = (r / m) * nh + r % m:
+ * a semantic stage's per-centre feature radius (the first m of each patch's nh rows are the
+ * centres). f (rows, C) float32 or bfloat16, differences and sums in float32. PyTorch gets it from
+ * a float32 Gram matrix of every centre against every point (m * nh * C per patch, k/nh of it
+ * used); this computes the k differences directly, and without the Gram form's cancellation. */
+#define SQDIST(LOAD)                                                                               \
+    {                                                                                              \
+        float acc[16] = {0};                                                                       \
+        int64_t c = 0;                                                                             \
+        for (; c + 16 <= C; c += 16)                                                               \
+            for (int64_t l = 0; l < 16; ++l) {                                                     \
+                const float dv = LOAD(a, c + l) - LOAD(q, c + l);                                 \
+                acc[l] += dv * dv;                                                                 \
+            }                                                                                      \
+        float s2 = 0.0f;                                                                           \
+        for (; c < C; ++c) {                                                                       \
+            const float dv = LOAD(a, c) - LOAD(q, c);                                              \
+            s2 += dv * dv;                                                                         \
+        }                                                                                          \
+        for (int64_t l = 0; l < 16; ++l) s2 += acc[l];                                             \
+        best = s2 > best ? s2 : best;                                                              \
+    }
+#define ROW_F32(p, i) ((const float *)(p))[i]
+#define ROW_BF16(p, i) bf16_to_f32(((const uint16_t *)(p))[i])
+
+void cmg_max_dist(const void *f, int f_bf16, int64_t C, const int64_t *nb, int64_t R, int64_t k, int64_t m,
+                  int64_t nh, int threads, float *out) {
+    const size_t eb = f_bf16 ? 2 : 4;
+#pragma omp parallel for num_threads(threads > 1 ? threads : 1) schedule(static) if (threads > 1)
+    for (int64_t r = 0; r < R; ++r) {
+        const char *q = (const char *)f + (size_t)(((r / m) * nh + r % m) * C) * eb;
+        float best = 0.0f;
+        for (int64_t j = 0; j < k; ++j) {
+            const char *a = (const char *)f + (size_t)(nb[r * k + j] * C) * eb;
+            if (f_bf16) SQDIST(ROW_BF16) else SQDIST(ROW_F32)
+        }
+        out[r] = sqrtf(best);
+    }
+}

@@ -17,7 +17,7 @@ from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
 from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, _native_for, affine_relu, flat_neighbours, float32_on_cpu,
-                                  gather, gather_add_max, in_chunks, linear_relu, max_over_points,
+                                  gather, gather_add_max, in_chunks, linear_relu, max_neighbour_distance, max_over_points,
                                   rows_at)
 from models.cmgnet.neighbours import PatchNeighbours
 
@@ -326,7 +326,8 @@ class HierarchicalStage(nn.Module):
         centre = F.linear(pi, w[:, :3], b)  # (B·m, C)
         if not self.geometric:
             q = F.linear(f, w[:, 6:])
-            r = self._feature_radius(f, idx, m).reshape(-1, 1)  # (B·m, 1)
+            r = max_neighbour_distance(f, nb_all, m, self.native)
+            r = (r + self.eps if r is not None else self._feature_radius(f, idx, m)).reshape(-1, 1)  # (B·m, 1)
             centre = centre - q[:, :m].reshape(-1, c) / r
             q = q.reshape(-1, c)
 
