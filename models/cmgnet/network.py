@@ -267,11 +267,25 @@ class HierarchicalStage(nn.Module):
             local = self._local_direct(f, pos, idx, m)
         else:
             local = (self._local_factorized if self.training else self._local_chunked)(f, pos, idx, m)
+        if self.factorized and not self.training:
+            return self._fuse_eval(local, g, g_prev) + f[:, :m], g
         parts = [g.unsqueeze(1).expand(-1, m, -1)]
         if self.has_previous:
             parts.append(g_prev.unsqueeze(1).expand(-1, m, -1))
         z = torch.cat(parts + [local], dim=-1)
         return self.fuse(z) + f[:, :m], g
+
+    def _fuse_eval(self, local, g, g_prev):
+        """fuse([G, G_prev, local]) without tiling the globals over the m centres: their part of
+        the GEMM is a per-patch term, the fuse layer's bias, entering the affine-ReLU as a
+        per-patch shift (BN folded)."""
+        w, b = self.fuse.weight_bias()
+        cg = g.shape[-1]
+        per_patch = F.linear(g, w[:, :cg], b).float()  # (B, C)
+        if self.has_previous:
+            per_patch = per_patch + F.linear(g_prev, w[:, cg:2 * cg]).float()
+        pre = F.linear(local, w[:, (2 if self.has_previous else 1) * cg:])  # (B, m, C)
+        return affine_relu(pre, torch.ones_like(per_patch[0]), per_patch, self.native)
 
     def _local_direct(self, f, pos, idx, m):
         pi = pos[:, :m]
