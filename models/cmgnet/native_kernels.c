@@ -376,25 +376,43 @@ void cmg_max_mid(const void *x, int bf16, int64_t B, int64_t N, int64_t C, void 
  * centres). f (rows, C) float32 or bfloat16, differences and sums in float32. PyTorch gets it from
  * a float32 Gram matrix of every centre against every point (m * nh * C per patch, k/nh of it
  * used); this computes the k differences directly, and without the Gram form's cancellation. */
-#define SQDIST(LOAD)                                                                               \
-    {                                                                                              \
-        float acc[16] = {0};                                                                       \
-        int64_t c = 0;                                                                             \
-        for (; c + 16 <= C; c += 16)                                                               \
-            for (int64_t l = 0; l < 16; ++l) {                                                     \
-                const float dv = LOAD(a, c + l) - LOAD(q, c + l);                                 \
-                acc[l] += dv * dv;                                                                 \
-            }                                                                                      \
-        float s2 = 0.0f;                                                                           \
-        for (; c < C; ++c) {                                                                       \
-            const float dv = LOAD(a, c) - LOAD(q, c);                                              \
-            s2 += dv * dv;                                                                         \
-        }                                                                                          \
-        for (int64_t l = 0; l < 16; ++l) s2 += acc[l];                                             \
-        best = s2 > best ? s2 : best;                                                              \
+typedef uint32_t vu __attribute__((vector_size(4 * LANES)));
+
+static inline vf load16_f32(const float *p) { vf v; for (int l = 0; l < LANES; ++l) v[l] = p[l]; return v; }
+static inline vf load16_bf16(const uint16_t *p) {  /* widen: bf16 bits are the top half of a float */
+    vu u;
+    for (int l = 0; l < LANES; ++l) u[l] = p[l];
+    return (vf)(u << 16);
+}
+
+static float sq_dist(const void *a, const void *q, int bf16, int64_t C) {
+    vf acc = {0};
+    int64_t c = 0;
+    float s2 = 0.0f;
+    if (bf16) {
+        const uint16_t *x = (const uint16_t *)a, *y = (const uint16_t *)q;
+        for (; c + LANES <= C; c += LANES) {
+            const vf dv = load16_bf16(x + c) - load16_bf16(y + c);
+            acc += dv * dv;
+        }
+        for (; c < C; ++c) {
+            const float dv = bf16_to_f32(x[c]) - bf16_to_f32(y[c]);
+            s2 += dv * dv;
+        }
+    } else {
+        const float *x = (const float *)a, *y = (const float *)q;
+        for (; c + LANES <= C; c += LANES) {
+            const vf dv = load16_f32(x + c) - load16_f32(y + c);
+            acc += dv * dv;
+        }
+        for (; c < C; ++c) {
+            const float dv = x[c] - y[c];
+            s2 += dv * dv;
+        }
     }
-#define ROW_F32(p, i) ((const float *)(p))[i]
-#define ROW_BF16(p, i) bf16_to_f32(((const uint16_t *)(p))[i])
+    for (int l = 0; l < LANES; ++l) s2 += acc[l];
+    return s2;
+}
 
 void cmg_max_dist(const void *f, int f_bf16, int64_t C, const int64_t *nb, int64_t R, int64_t k, int64_t m,
                   int64_t nh, int threads, float *out) {
@@ -404,8 +422,8 @@ void cmg_max_dist(const void *f, int f_bf16, int64_t C, const int64_t *nb, int64
         const char *q = (const char *)f + (size_t)(((r / m) * nh + r % m) * C) * eb;
         float best = 0.0f;
         for (int64_t j = 0; j < k; ++j) {
-            const char *a = (const char *)f + (size_t)(nb[r * k + j] * C) * eb;
-            if (f_bf16) SQDIST(ROW_BF16) else SQDIST(ROW_F32)
+            const float s2 = sq_dist((const char *)f + (size_t)(nb[r * k + j] * C) * eb, q, f_bf16, C);
+            best = s2 > best ? s2 : best;
         }
         out[r] = sqrtf(best);
     }
