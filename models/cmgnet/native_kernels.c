@@ -237,9 +237,17 @@ void cmg_affine_relu(const void *x, int x_bf16, const float *s, const float *t, 
  * act = ReLU except for the last layer (identity); out[(nl-1-i)*G + c, r] = max over j of a_i[c]
  * (the order of the PyTorch form's concatenation). proj (G, L), centre (nl, G, L), out (nl*G, L),
  * all float32 channels-first; w packs W_1 (G, G), W_2 (G, 2G), ... row-major, with column blocks
- * for a_{i-1} first. Centres go 16 at a time, one per vector lane, so every layer is G * i*G
+ * for a_{i-1} first. Centres go LANES at a time, one per vector lane, so every layer is G * i*G
  * lane-wide FMAs per neighbour and no per-edge tensor leaves the registers and L1. */
+/* centres per vector: the widest vector the compiler targets (GCC lowers wider vector types into
+ * slow code: a 16-lane build without AVX-512 ran the edge block 12x slower) */
+#if defined(__AVX512F__)
 #define LANES 16
+#elif defined(__AVX__)
+#define LANES 8
+#else
+#define LANES 4
+#endif
 #define GMAX 32  /* stack per thread: 3 * LMAX * GMAX vectors of 64 B = 36 KB */
 #define LMAX 6
 
@@ -378,8 +386,8 @@ void cmg_max_mid(const void *x, int bf16, int64_t B, int64_t N, int64_t C, void 
  * used); this computes the k differences directly, and without the Gram form's cancellation. */
 typedef uint32_t vu __attribute__((vector_size(4 * LANES)));
 
-static inline vf load16_f32(const float *p) { vf v; for (int l = 0; l < LANES; ++l) v[l] = p[l]; return v; }
-static inline vf load16_bf16(const uint16_t *p) {  /* widen: bf16 bits are the top half of a float */
+static inline vf load_lanes_f32(const float *p) { vf v; for (int l = 0; l < LANES; ++l) v[l] = p[l]; return v; }
+static inline vf load_lanes_bf16(const uint16_t *p) {  /* widen: bf16 bits are the top half of a float */
     vu u;
     for (int l = 0; l < LANES; ++l) u[l] = p[l];
     return (vf)(u << 16);
@@ -392,7 +400,7 @@ static float sq_dist(const void *a, const void *q, int bf16, int64_t C) {
     if (bf16) {
         const uint16_t *x = (const uint16_t *)a, *y = (const uint16_t *)q;
         for (; c + LANES <= C; c += LANES) {
-            const vf dv = load16_bf16(x + c) - load16_bf16(y + c);
+            const vf dv = load_lanes_bf16(x + c) - load_lanes_bf16(y + c);
             acc += dv * dv;
         }
         for (; c < C; ++c) {
@@ -402,7 +410,7 @@ static float sq_dist(const void *a, const void *q, int bf16, int64_t C) {
     } else {
         const float *x = (const float *)a, *y = (const float *)q;
         for (; c + LANES <= C; c += LANES) {
-            const vf dv = load16_f32(x + c) - load16_f32(y + c);
+            const vf dv = load_lanes_f32(x + c) - load_lanes_f32(y + c);
             acc += dv * dv;
         }
         for (; c < C; ++c) {
