@@ -232,3 +232,20 @@ def test_max_neighbour_distance_matches_gram_form(lib, dtype):
     direct = (f.float()[torch.arange(b)[:, None, None], idx] - f.float()[:, :m, None]).norm(dim=-1).amax(-1)
     torch.testing.assert_close(got, direct.reshape(-1), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(got, ref, atol=1e-3, rtol=1e-4)
+
+
+def test_scaled_offsets_match_pytorch_for_any_slice(lib):
+    from models.cmgnet.layers import flat_neighbours, scaled_offsets
+
+    g = torch.Generator().manual_seed(7)
+    b, nh, m, k = 3, 40, 25, 6
+    pos = torch.randn(b, nh, 3, generator=g)
+    nb = flat_neighbours(torch.randint(0, nh, (b, m, k), generator=g), nh)
+    whole = scaled_offsets(pos, nb, m, 1e-8, native=False)
+    bi, i = torch.arange(b * m) // m, torch.arange(b * m) % m
+    d = pos.reshape(-1, 3)[nb] - pos[bi, i].unsqueeze(1)
+    torch.testing.assert_close(whole, d / d.norm(dim=-1).amax(-1)[:, None, None])
+    with torch.inference_mode():
+        for first, stop in ((0, b * m), (7, 31), (50, 75)):  # slices that cut across patches
+            part = scaled_offsets(pos, nb[first:stop], m, 1e-8, first)
+            torch.testing.assert_close(part, whole[first:stop], atol=1e-6, rtol=1e-6)

@@ -170,6 +170,25 @@ def max_neighbour_distance(f: torch.Tensor, nb: torch.Tensor, m: int, native: bo
     return out
 
 
+def scaled_offsets(pos: torch.Tensor, nb: torch.Tensor, m: int, eps: float, first: int = 0,
+                   native: bool = True) -> torch.Tensor:
+    """pos (B, N_h, 3); nb (R, k) flat rows of pos (``flat_neighbours``) for centres first … first+R−1
+    (centre r is point r mod m of patch r div m) → (R, k, 3) float32
+    d_ij = (p_j − p_i) / (max_j ‖p_j − p_i‖ + eps), in one native pass where it applies."""
+    b, nh, _ = pos.shape
+    flat = pos.reshape(-1, 3).float().contiguous()
+    lib = _native_for(pos, native)
+    if lib is None:
+        rr = torch.arange(first, first + nb.shape[0], device=pos.device)
+        d = rows_at(flat, nb) - flat[(rr // m) * nh + rr % m].unsqueeze(1)
+        return d / (d.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True) + eps)
+    nb = nb.contiguous()
+    out = torch.empty(*nb.shape, 3)
+    lib.cmg_scaled_offsets(flat.data_ptr(), nb.data_ptr(), first, nb.shape[0], nb.shape[1], m, nh, float(eps),
+                           torch.get_num_threads(), out.data_ptr())
+    return out
+
+
 def max_mid(x: torch.Tensor, native: bool = True) -> torch.Tensor:
     """x (B, N, C) → (B, C) = x.amax(dim=1); natively on CPU without autograd (``cmg_max_mid``: PyTorch's
     bf16 reduction over a middle dimension is slow on CPU)."""

@@ -1,5 +1,5 @@
 """The optional native CPU kernels (``native_kernels.c``): patch kNN, fused gather-add-max, fused
-affine-ReLU, fused LFE edge block, max over points, feature radii. Compiled on first use, loaded with ctypes.
+affine-ReLU, fused LFE edge block, max over points, feature radii, scaled offsets. Compiled on first use, loaded with ctypes.
 
 The C file is built once per machine with the system C compiler (``$CC``, else ``cc``) into
 ``$CMGPIPE_CACHE`` (default ``~/.cache/cmgpipe``, else a per-user temp folder), named by a hash of
@@ -81,6 +81,9 @@ def _load(path: Path):
     lib.cmg_max_dist.argtypes = [ctypes.c_void_p, ctypes.c_int, i64, ctypes.c_void_p, i64, i64, i64, i64, ctypes.c_int,
                                  ctypes.c_void_p]
     lib.cmg_max_dist.restype = None
+    lib.cmg_scaled_offsets.argtypes = [ctypes.c_void_p, ctypes.c_void_p, i64, i64, i64, i64, i64, ctypes.c_float,
+                                       ctypes.c_int, ctypes.c_void_p]
+    lib.cmg_scaled_offsets.restype = None
     lib.cmg_edge_block_max_g.restype = lib.cmg_edge_block_max_layers.restype = ctypes.c_int
     lib.cmg_knn_max_k.restype = lib.cmg_knn_max_n.restype = ctypes.c_int
     return lib
@@ -89,7 +92,7 @@ def _load(path: Path):
 @functools.lru_cache(maxsize=None)
 def native_library():
     """The loaded kernels (ctypes CDLL: ``cmg_knn``, ``cmg_knn_max_k``, ``cmg_knn_max_n``,
-    ``cmg_gather_add_max``, ``cmg_affine_relu``, ``cmg_edge_block``, ``cmg_max_mid``, ``cmg_max_dist``) or None."""
+    ``cmg_gather_add_max``, ``cmg_affine_relu``, ``cmg_edge_block``, ``cmg_max_mid``, ``cmg_max_dist``, ``cmg_scaled_offsets``) or None."""
     if os.environ.get("CMGPIPE_NATIVE", "1") == "0":
         return None
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")

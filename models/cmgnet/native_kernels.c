@@ -436,3 +436,27 @@ void cmg_max_dist(const void *f, int f_bf16, int64_t C, const int64_t *nb, int64
         out[r] = sqrtf(best);
     }
 }
+
+/* out (R, k, 3) = (p[nb[r, j]] - p[centre(r0 + r)]) / (max_j' |p[nb[r, j']] - p[centre(r0 + r)]| + eps),
+ * float32: a hierarchy stage's scaled neighbour offsets d_ij for centres r0 .. r0 + R - 1 (centre(r) =
+ * (r / m) * nh + r % m, p (rows, 3)). PyTorch: gather, subtract, norm, max, add, divide, six passes. */
+void cmg_scaled_offsets(const float *p, const int64_t *nb, int64_t r0, int64_t R, int64_t k, int64_t m, int64_t nh,
+                        float eps, int threads, float *out) {
+#pragma omp parallel for num_threads(threads > 1 ? threads : 1) schedule(static) if (threads > 1 && R * k >= 4096)
+    for (int64_t r = 0; r < R; ++r) {
+        const float *c = p + (((r0 + r) / m) * nh + (r0 + r) % m) * 3;
+        float *o = out + r * k * 3;
+        float big = 0.0f;
+        for (int64_t j = 0; j < k; ++j) {
+            const float *q = p + nb[r * k + j] * 3;
+            const float dx = q[0] - c[0], dy = q[1] - c[1], dz = q[2] - c[2];
+            o[3 * j] = dx;
+            o[3 * j + 1] = dy;
+            o[3 * j + 2] = dz;
+            const float n2 = dx * dx + dy * dy + dz * dz;
+            big = n2 > big ? n2 : big;
+        }
+        const float inv = 1.0f / (sqrtf(big) + eps);
+        for (int64_t j = 0; j < 3 * k; ++j) o[j] *= inv;
+    }
+}

@@ -16,9 +16,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, _native_for, affine_relu, flat_neighbours, float32_on_cpu,
-                                  gather, gather_add_max, in_chunks, linear_relu, max_neighbour_distance, max_over_points,
-                                  rows_at)
+from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, _native_for, affine_relu, flat_neighbours,
+                                  float32_on_cpu, gather, gather_add_max, in_chunks, linear_relu,
+                                  max_neighbour_distance, max_over_points, rows_at, scaled_offsets)
 from models.cmgnet.neighbours import PatchNeighbours
 
 
@@ -334,7 +334,7 @@ class HierarchicalStage(nn.Module):
         bsz, n_h, c = f.shape
         k = idx.shape[-1]
         nb_all = flat_neighbours(idx, n_h)  # (B·m, k)
-        pos_h = pos[:, :n_h].reshape(-1, 3)
+        pos_h = pos[:, :n_h]
         pi = pos[:, :m].reshape(-1, 3)
         fi = f[:, :m].reshape(-1, c)
         centre = F.linear(pi, w[:, :3], b)  # (B·m, C)
@@ -347,8 +347,7 @@ class HierarchicalStage(nn.Module):
 
         def pooled(sl):
             nb = nb_all[sl]
-            d = rows_at(pos_h, nb) - pi[sl].unsqueeze(1)  # (R, k, 3)
-            d = d / (d.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True) + self.eps)
+            d = scaled_offsets(pos_h, nb, m, self.eps, sl.start, self.native)  # (R, k, 3)
             if self.geometric:
                 t = self.phi_in(d)
                 edges = F.linear(self.phi_res(t).add_(t), w[:, 6:])  # (R, k, C)
