@@ -3,6 +3,8 @@
 Prints (1) GEMM vs other time of one ``paper`` forward (torch.profiler, batch 16), fp32 and bf16
 autocast, with the bound Amdahl's law puts on bf16 (fp32 time ÷ its non-GEMM part); (2) matmul
 GFLOPS fp32 vs bf16 on this CPU; (3) the same elementwise kernels on fp32 and bf16 tensors.
+The profiler does not see the native CPU kernels (ctypes calls, ``models/cmgnet/native.py``): the
+wall time per batch minus the profiled time is theirs (plus Python overhead), printed as well.
 
     python benchmarks/bf16_breakdown.py [--batch 16] [--threads 0]
 """
@@ -65,7 +67,8 @@ def main():
         gemm, total, rate = profile_forward(model, x, prec)
         res[prec] = rate
         print(f"  {prec}: {rate:6.2f} patches/s; profiled {total * 1e3:6.1f} ms, GEMMs {gemm * 1e3:6.1f} ms "
-              f"({gemm / total:.0%}), other {(total - gemm) * 1e3:6.1f} ms")
+              f"({gemm / total:.0%}), other {(total - gemm) * 1e3:6.1f} ms; wall {x.shape[0] / rate * 1e3:6.1f} ms "
+              f"(the difference: native kernels and Python)")
         if prec == "fp32":
             print(f"        bf16 speed-up bound if GEMMs cost nothing and the rest stayed fp32-fast: "
                   f"{total / (total - gemm):.2f}x")

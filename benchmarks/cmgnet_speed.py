@@ -79,7 +79,10 @@ def main():
     torch.manual_seed(0)
     tune_allocator()  # what the product's inference does (models/cmgnet/runtime.py)
     mm_start = matmul_gflops()
-    res = {"matmul_gflops": mm_start, "torch_threads": torch.get_num_threads(), "table": []}
+    from models.cmgnet.native import native_library
+
+    res = {"matmul_gflops": mm_start, "torch_threads": torch.get_num_threads(),
+           "native_kernels": native_library() is not None, "table": []}
     for preset in ("paper", "fast"):
         model = CMGNet(get_preset(preset)).eval()
         g = nominal_gflop(model)
@@ -145,7 +148,8 @@ def main():
     if a.json:
         print(json.dumps(res))
         return
-    print(f"matmul 4096² fp32: {res['matmul_gflops']:.1f} GFLOPS on {res['torch_threads']} threads")
+    print(f"matmul 4096² fp32: {res['matmul_gflops']:.1f} GFLOPS on {res['torch_threads']} threads; "
+          f"native CPU kernels {'on' if res['native_kernels'] else 'off (no C compiler: PyTorch paths)'}")
     print(f"{'preset':<7}{'prec':<6}{'batch':>6}{'patch/s':>10}{'GFLOP/p':>9}{'GFLOPS':>9}{'effic.':>8}")
     for r in res["table"]:
         print(f"{r['preset']:<7}{r['precision']:<6}{r['batch']:>6}{r['patches_per_s']:>10.2f}"
