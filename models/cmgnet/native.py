@@ -21,6 +21,7 @@ import functools
 import hashlib
 import logging
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -37,7 +38,8 @@ def cache_dirs() -> list:
     """Where the built library may live: ``$CMGPIPE_CACHE``, else ``~/.cache/cmgpipe``, then a per-user temp folder."""
     if os.environ.get("CMGPIPE_CACHE"):
         return [Path(os.environ["CMGPIPE_CACHE"])]
-    return [Path.home() / ".cache" / "cmgpipe", Path(tempfile.gettempdir()) / f"cmgpipe-{os.getuid()}"]
+    user = os.getuid() if hasattr(os, "getuid") else os.environ.get("USERNAME", "user")
+    return [Path.home() / ".cache" / "cmgpipe", Path(tempfile.gettempdir()) / f"cmgpipe-{user}"]
 
 
 def _compile(cc: str, flags: list, target: Path) -> bool:
@@ -91,8 +93,9 @@ def _load(path: Path):
 
 @functools.lru_cache(maxsize=None)
 def native_library():
-    """The loaded kernels (ctypes CDLL: ``cmg_knn``, ``cmg_knn_max_k``, ``cmg_knn_max_n``,
-    ``cmg_gather_add_max``, ``cmg_affine_relu``, ``cmg_edge_block``, ``cmg_max_mid``, ``cmg_max_dist``, ``cmg_scaled_offsets``) or None."""
+    """The loaded kernels (ctypes CDLL: ``cmg_knn``, ``cmg_gather_add_max``, ``cmg_affine_relu``,
+    ``cmg_edge_block``, ``cmg_max_mid``, ``cmg_max_dist``, ``cmg_scaled_offsets`` and their size
+    limits), or None: then every caller runs its PyTorch path."""
     if os.environ.get("CMGPIPE_NATIVE", "1") == "0":
         return None
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
@@ -102,12 +105,12 @@ def native_library():
     src = SOURCE.read_bytes()
     for folder in cache_dirs():
         for flags in FLAG_SETS:
-            key = hashlib.sha256(src + " ".join([cc, *flags, os.uname().machine]).encode()).hexdigest()[:16]
+            key = hashlib.sha256(src + " ".join([cc, *flags, platform.machine()]).encode()).hexdigest()[:16]
             target = folder / f"kernels-{key}.so"
             try:
                 if target.exists() or _compile(cc, flags, target):
                     return _load(target)
-            except OSError as e:
+            except (OSError, AttributeError) as e:  # AttributeError: a library without an expected symbol
                 log.debug("native kernels: cannot build or load %s: %s", target, e)
     log.info("native kernels unavailable (see debug log); using PyTorch")
     return None
