@@ -240,7 +240,7 @@ void cmg_affine_relu(const void *x, int x_bf16, const float *s, const float *t, 
  * for a_{i-1} first. Centres go LANES at a time, one per vector lane, so every layer is G * i*G
  * lane-wide FMAs per neighbour and no per-edge tensor leaves the registers and L1. */
 /* centres per vector: the widest vector the compiler targets (GCC lowers wider vector types into
- * slow code: a 16-lane build without AVX-512 ran the edge block 12x slower) */
+ * slow code: a 16-lane build for AVX2 ran the edge block 9x slower than an 8-lane one) */
 #if defined(__AVX512F__)
 #define LANES 16
 #elif defined(__AVX__)

@@ -148,15 +148,14 @@ class EdgeBlock(nn.Module):
         step = bn if self.training else max(1, self.edge_chunk // k)
         return torch.cat([in_chunks(pooled, bn, step, dim=1), h_cf], dim=0).t().reshape(b_, n, -1)
 
-
     def native_fits(self, lib) -> bool:
         """Whether ``cmg_edge_block`` computes this block: equal widths within its limits, ReLU on
         every layer but the last, the last without BN or ReLU (how __init__ builds it)."""
         g = {layer.linear.out_features for layer in self.mlp}
         return (len(g) == 1 and g.pop() <= lib.cmg_edge_block_max_g()
                 and len(self.mlp) <= lib.cmg_edge_block_max_layers()
-                and all(layer.relu for layer in self.mlp[:-1]) and not self.mlp[-1].relu and self.mlp[-1].bn is None
-                and self.transition.relu)
+                and all(layer.relu for layer in self.mlp[:-1])
+                and not self.mlp[-1].relu and self.mlp[-1].bn is None and self.transition.relu)
 
     def forward_native_cf(self, lib, x_cf, pos_cf, nb_all):
         """Eval with the native kernel, channels-first throughout: x_cf (C_in, B·N), pos_cf (3, B·N),
@@ -254,7 +253,7 @@ class HierarchicalStage(nn.Module):
 
     factorized = True
     edge_chunk = EDGE_CHUNK
-    native = True  # the native gather-add-max kernel where it loads (CMGNet.set_native)
+    native = True  # eval: native offsets, radii, gather-add-max, fuse and max-pool where they load
 
     def forward(self, f, pos, idx, m: int, g_prev=None):
         """f (B, N_h, C), pos (B, N, 3), idx (B, m, k) into the first N_h points."""
@@ -572,8 +571,9 @@ class CMGNet(nn.Module):
         return self
 
     def set_native(self, on: bool = True) -> "CMGNet":
-        """Use the native CPU kernels where they load (``native.py``: patch kNN, the hierarchy's
-        gather-add-max, PFF's affine-ReLU, LFE's edge blocks, max over points); off: PyTorch only. Same results up to float rounding and kNN ties."""
+        """Use the native CPU kernels where they load (``native.py``: patch kNN, LFE edge blocks, the
+        stages' offsets, radii, gather-add-max and fuse, PFF's affine-ReLU, max over points); off:
+        PyTorch only. Same results up to float rounding and kNN ties."""
         for mod in self.modules():
             if hasattr(type(mod), "native"):
                 mod.native = bool(on)
