@@ -45,7 +45,9 @@ def test_native_matches_brute_force(lib, m, n, k, include_self):
 
 
 @pytest.mark.parametrize("native_on", [True, False])
-def test_duplicates_self_first_or_absent(lib, native_on):
+def test_duplicates_self_first_or_absent(native_on):
+    if native_on and native.native_library() is None:
+        pytest.skip("no C compiler: the native kNN kernel is not built here")
     p = _patches(b=2, n=80)
     p[:, 40:60] = p[:, :1]  # 21 copies of point 0 (0 and 40…59)
     knn = PatchNeighbours(torch.from_numpy(p), native=native_on)
@@ -241,11 +243,12 @@ def test_scaled_offsets_match_pytorch_for_any_slice(lib):
     b, nh, m, k = 3, 40, 25, 6
     pos = torch.randn(b, nh, 3, generator=g)
     nb = flat_neighbours(torch.randint(0, nh, (b, m, k), generator=g), nh)
-    whole = scaled_offsets(pos, nb, m, 1e-8, native=False)
+    flat = pos.reshape(-1, 3)
+    whole = scaled_offsets(flat, nh, nb, m, 1e-8, native=False)
     bi, i = torch.arange(b * m) // m, torch.arange(b * m) % m
     d = pos.reshape(-1, 3)[nb] - pos[bi, i].unsqueeze(1)
     torch.testing.assert_close(whole, d / d.norm(dim=-1).amax(-1)[:, None, None])
     with torch.inference_mode():
         for first, stop in ((0, b * m), (7, 31), (50, 75)):  # slices that cut across patches
-            part = scaled_offsets(pos, nb[first:stop], m, 1e-8, first)
+            part = scaled_offsets(flat, nh, nb[first:stop], m, 1e-8, first)
             torch.testing.assert_close(part, whole[first:stop], atol=1e-6, rtol=1e-6)

@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from models.cmgnet.native import native_library
+
 
 def float32_on_cpu(t: torch.Tensor):
     """Context that turns CPU autocast off (a no-op elsewhere), for code whose inputs are cast with
@@ -150,8 +152,6 @@ def _native_for(x: torch.Tensor, native: bool):
         return None
     if x.dtype not in (torch.float32, torch.bfloat16):
         return None
-    from models.cmgnet.native import native_library
-
     return native_library()
 
 
@@ -170,16 +170,15 @@ def max_neighbour_distance(f: torch.Tensor, nb: torch.Tensor, m: int, native: bo
     return out
 
 
-def scaled_offsets(pos: torch.Tensor, nb: torch.Tensor, m: int, eps: float, first: int = 0,
+def scaled_offsets(flat: torch.Tensor, nh: int, nb: torch.Tensor, m: int, eps: float, first: int = 0,
                    native: bool = True) -> torch.Tensor:
-    """pos (B, N_h, 3); nb (R, k) flat rows of pos (``flat_neighbours``) for centres first … first+R−1
-    (centre r is point r mod m of patch r div m) → (R, k, 3) float32
-    d_ij = (p_j − p_i) / (max_j ‖p_j − p_i‖ + eps), in one native pass where it applies."""
-    b, nh, _ = pos.shape
-    flat = pos.reshape(-1, 3).float().contiguous()
-    lib = _native_for(pos, native)
+    """flat (B·N_h, 3) float32 contiguous positions, N_h = ``nh`` per patch; nb (R, k) flat rows of
+    them (``flat_neighbours``) for centres first … first+R−1 (centre r is point r mod m of patch
+    r div m) → (R, k, 3) float32 d_ij = (p_j − p_i) / (max_j ‖p_j − p_i‖ + eps), in one native
+    pass where it applies."""
+    lib = _native_for(flat, native)
     if lib is None:
-        rr = torch.arange(first, first + nb.shape[0], device=pos.device)
+        rr = torch.arange(first, first + nb.shape[0], device=flat.device)
         d = rows_at(flat, nb) - flat[(rr // m) * nh + rr % m].unsqueeze(1)
         return d / (d.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True) + eps)
     nb = nb.contiguous()

@@ -1,5 +1,7 @@
-/* CMG-Net's native CPU kernels (built and loaded by native.py): patch kNN, a fused
- * gather + add + max over k, and a fused affine + ReLU (+ bf16 cast).
+/* CMG-Net's native CPU kernels, built and loaded by native.py, each documented where it is defined:
+ * cmg_knn (patch kNN), cmg_gather_add_max (a stage's local max over k), cmg_affine_relu (BN + ReLU
+ * + bf16 cast), cmg_edge_block (an LFE block's per-edge pipeline), cmg_max_mid (max over points),
+ * cmg_max_dist (feature radii), cmg_scaled_offsets (a stage's scaled neighbour offsets).
  *
  * cmg_knn: exact k nearest neighbours inside each patch of a batch (the graph layers).
  * pt: (B, 3, N) float32 contiguous (coordinates of each patch as three rows). For query row

@@ -9,7 +9,6 @@ of one forward): PyTorch about 60 ms, native about 10 ms (``benchmarks/native_sp
 """
 from __future__ import annotations
 
-import ctypes
 import torch
 
 from models.cmgnet.native import native_library
@@ -28,14 +27,13 @@ def pairwise_sq_dist(p: torch.Tensor) -> torch.Tensor:
     return d
 
 
-def native_knn(lib, p: torch.Tensor, m: int, n: int, k: int, include_self: bool) -> torch.Tensor:
-    """p (B, N, 3) on CPU → (B, m, k) int64 via the native kernel, on ``torch.get_num_threads()`` threads."""
-    b, big_n, _ = p.shape
-    pt = p.detach().float().transpose(1, 2).contiguous()  # (B, 3, N)
+def native_knn(lib, pt: torch.Tensor, m: int, n: int, k: int, include_self: bool) -> torch.Tensor:
+    """pt (B, 3, N) float32 contiguous on CPU → (B, m, k) int64 via the native kernel, on
+    ``torch.get_num_threads()`` threads."""
+    b, _, big_n = pt.shape
     out = torch.empty(b, m, k, dtype=torch.int64)
     threads = max(1, min(torch.get_num_threads(), b * m // MIN_ROWS_PER_THREAD))
-    lib.cmg_knn(ctypes.c_void_p(pt.data_ptr()), b, big_n, m, n, k, int(include_self), threads,
-                ctypes.c_void_p(out.data_ptr()))
+    lib.cmg_knn(pt.data_ptr(), b, big_n, m, n, k, int(include_self), threads, out.data_ptr())
     return out
 
 
@@ -50,6 +48,7 @@ class PatchNeighbours:
         self.p = p
         lib = native_library() if native and p.device.type == "cpu" else None
         self.lib = lib if lib is not None and p.shape[1] <= lib.cmg_knn_max_n() else None
+        self._pt = None  # native path: p as (B, 3, N), made once for all queries
         self._d = None  # PyTorch path: (B, N, N) distances, diagonal 0 until a query excludes self
         self._self_excluded = False
 
@@ -61,7 +60,9 @@ class PatchNeighbours:
         if not (0 < m <= n <= self.p.shape[1] and 0 < k <= n - (0 if include_self else 1)):
             raise ValueError(f"kNN query m={m}, n={n}, k={k} does not fit patches of {self.p.shape[1]} points")
         if self.lib is not None and k <= self.lib.cmg_knn_max_k():
-            return native_knn(self.lib, self.p, m, n, k, include_self)
+            if self._pt is None:
+                self._pt = self.p.detach().float().transpose(1, 2).contiguous()
+            return native_knn(self.lib, self._pt, m, n, k, include_self)
         if self._d is None:
             self._d = pairwise_sq_dist(self.p)
         if include_self == self._self_excluded:  # flip the diagonal in place: 0 (self first) or +inf

@@ -333,7 +333,7 @@ class HierarchicalStage(nn.Module):
         bsz, n_h, c = f.shape
         k = idx.shape[-1]
         nb_all = flat_neighbours(idx, n_h)  # (B·m, k)
-        pos_h = pos[:, :n_h]
+        pos_h = pos[:, :n_h].reshape(-1, 3).float().contiguous()  # (B·N_h, 3), once for all slices
         pi = pos[:, :m].reshape(-1, 3)
         fi = f[:, :m].reshape(-1, c)
         centre = F.linear(pi, w[:, :3], b)  # (B·m, C)
@@ -346,7 +346,7 @@ class HierarchicalStage(nn.Module):
 
         def pooled(sl):
             nb = nb_all[sl]
-            d = scaled_offsets(pos_h, nb, m, self.eps, sl.start, self.native)  # (R, k, 3)
+            d = scaled_offsets(pos_h, n_h, nb, m, self.eps, sl.start, self.native)  # (R, k, 3)
             if self.geometric:
                 t = self.phi_in(d)
                 edges = F.linear(self.phi_res(t).add_(t), w[:, 6:])  # (R, k, C)
