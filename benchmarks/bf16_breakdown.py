@@ -30,7 +30,7 @@ def profile_forward(model, x, precision: str):
     import torch
     from torch.profiler import ProfilerActivity, profile
 
-    from models.cmgnet.inference import _autocast
+    from cmgpipe.models.cmgnet.inference import _autocast
 
     with torch.inference_mode(), _autocast(torch.device("cpu"), precision):
         rate = x.shape[0] / _seconds(lambda: model(x), 3)
@@ -50,9 +50,9 @@ def main():
 
     import torch
 
-    from models.cmgnet.config import get_preset
-    from models.cmgnet.network import CMGNet
-    from models.cmgnet.runtime import tune_allocator
+    from cmgpipe.models.cmgnet.config import get_preset
+    from cmgpipe.models.cmgnet.network import CMGNet
+    from cmgpipe.models.cmgnet.runtime import tune_allocator
 
     tune_allocator()
     if a.threads:

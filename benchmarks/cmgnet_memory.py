@@ -28,13 +28,13 @@ def main():
 
     import numpy as np
 
-    from models.cmgnet.estimator import auto_batch_size
-    from models.cmgnet.inference import predict_cloud
-    from models.cmgnet.patches import PatchIndex
-    from models.cmgnet.weights import load_weights, shipped_weights
-    from pipeline.data import State
-    from stages.corrupt import Corrupt
-    from stages.load import LoadShape
+    from cmgpipe.core.data import State
+    from cmgpipe.models.cmgnet.estimator import auto_batch_size
+    from cmgpipe.models.cmgnet.inference import predict_cloud
+    from cmgpipe.models.cmgnet.patches import PatchIndex
+    from cmgpipe.models.cmgnet.weights import load_weights, shipped_weights
+    from cmgpipe.stages.corrupt import Corrupt
+    from cmgpipe.stages.load import LoadShape
 
     model, _ = load_weights(shipped_weights("fast"))
     s = Corrupt(noise=0.006).apply(LoadShape("fandisk", a.points).apply(State(seed=0)))

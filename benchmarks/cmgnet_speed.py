@@ -43,7 +43,7 @@ def nominal_gflop(model) -> float:
 
 
 def patches_per_s(model, batch, precision, min_patches) -> float:
-    from models.cmgnet.inference import _autocast
+    from cmgpipe.models.cmgnet.inference import _autocast
 
     x = torch.randn(batch, model.cfg.patch_size, 3)
     x = x / x.norm(dim=-1).amax(1)[:, None, None]
@@ -64,22 +64,22 @@ def main():
     ap.add_argument("--weights-fast", default=None)
     a = ap.parse_args()
 
-    from models.cmgnet.config import get_preset
-    from models.cmgnet.estimator import auto_batch_size, choose_seeds, spread_from_seeds
-    from models.cmgnet.inference import predict_cloud
-    from models.cmgnet.network import CMGNet
-    from models.cmgnet.runtime import tune_allocator
-    from models.cmgnet.weights import default_refine_deg, default_views, load_weights, shipped_weights
-    from pipeline.data import State
-    from stages.corrupt import Corrupt
-    from stages.load import LoadShape
-    from stages.reference import reference_normals
-    from stages.score import rms, unoriented_angles_deg
+    from cmgpipe.core.data import State
+    from cmgpipe.geometry.closest import reference_normals
+    from cmgpipe.models.cmgnet.config import get_preset
+    from cmgpipe.models.cmgnet.estimator import auto_batch_size, choose_seeds, spread_from_seeds
+    from cmgpipe.models.cmgnet.inference import predict_cloud
+    from cmgpipe.models.cmgnet.network import CMGNet
+    from cmgpipe.models.cmgnet.runtime import tune_allocator
+    from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views, load_weights, shipped_weights
+    from cmgpipe.stages.corrupt import Corrupt
+    from cmgpipe.stages.load import LoadShape
+    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
 
     torch.manual_seed(0)
     tune_allocator()  # what the product's inference does (models/cmgnet/runtime.py)
     mm_start = matmul_gflops()
-    from models.cmgnet.native import native_library
+    from cmgpipe.models.cmgnet.native import native_library
 
     res = {"matmul_gflops": mm_start, "torch_threads": torch.get_num_threads(),
            "native_kernels": native_library() is not None, "table": []}

@@ -18,13 +18,13 @@ def main():
     ap.add_argument("--shapes", default="box,fandisk,cylinder")
     a = ap.parse_args()
 
-    from models.base import knn
-    from models.pca import PCAEstimator
-    from pipeline.data import State
-    from stages.corrupt import Corrupt
-    from stages.denoise import bilateral_filter, laplacian_smooth
-    from stages.load import LoadShape
-    from stages.reference import closest_on_mesh
+    from cmgpipe.core.data import State
+    from cmgpipe.geometry.closest import closest_on_mesh
+    from cmgpipe.geometry.neighbours import knn
+    from cmgpipe.models.pca import PCAEstimator
+    from cmgpipe.stages.corrupt import Corrupt
+    from cmgpipe.models.denoise import bilateral_filter, laplacian_smooth
+    from cmgpipe.stages.load import LoadShape
 
     print(f"{'shape':<10}{'method':<22}{'mean dist':>11}{'edge dist':>11}   (x 1e-3 of diagonal)")
     for shape in a.shapes.split(","):

@@ -29,10 +29,10 @@ def main():
     ap.add_argument("--update-metadata", action="store_true")
     a = ap.parse_args()
 
-    from models.cmgnet.estimator import CMGNetEstimator
-    from models.cmgnet.evaluate import evaluate, markdown_table
-    from models.cmgnet.weights import default_refine_deg, default_views, load_weights, shipped_weights
-    from models.jet import JetEstimator
+    from cmgpipe.app.evaluate import evaluate, markdown_table
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views, load_weights, shipped_weights
+    from cmgpipe.models.jet import JetEstimator
 
     weights = a.weights or str(shipped_weights("fast"))
     meta = load_weights(weights)[1]

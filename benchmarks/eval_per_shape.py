@@ -17,10 +17,10 @@ def main():
     ap.add_argument("--noise", default="0.006,0.012")
     a = ap.parse_args()
 
-    from models.cmgnet.data import load_sources
-    from models.cmgnet.estimator import CMGNetEstimator
-    from models.cmgnet.evaluate import score_estimator
-    from models.pca import PCAEstimator
+    from cmgpipe.app.evaluate import score_estimator
+    from cmgpipe.models.cmgnet.data import load_sources
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.pca import PCAEstimator
 
     noise = tuple(float(x) for x in a.noise.split(","))
     clouds = load_sources(test_specs(), 100_000, noise, seed=TEST_SEED)  # the clouds eval_normals.py scores

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import List
 
-from models.cmgnet.evaluate import TEST_SEED, VAL_SEED  # noqa: F401  (re-exported for the scripts)
+from cmgpipe.app.evaluate import TEST_SEED, VAL_SEED  # noqa: F401  (re-exported for the scripts)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes"
 

@@ -46,12 +46,12 @@ def main():
 
     import torch
 
-    from models.cmgnet.config import get_preset
-    from models.cmgnet.inference import _autocast
-    from models.cmgnet.native import native_library
-    from models.cmgnet.network import CMGNet
-    from models.cmgnet.neighbours import PatchNeighbours
-    from models.cmgnet.runtime import tune_allocator
+    from cmgpipe.models.cmgnet.config import get_preset
+    from cmgpipe.models.cmgnet.inference import _autocast
+    from cmgpipe.models.cmgnet.native import native_library
+    from cmgpipe.models.cmgnet.neighbours import PatchNeighbours
+    from cmgpipe.models.cmgnet.network import CMGNet
+    from cmgpipe.models.cmgnet.runtime import tune_allocator
 
     tune_allocator()
     if native_library() is None:

@@ -33,15 +33,15 @@ def main():
 
     import open3d as o3d
 
-    from models.jet import JetEstimator
-    from models.pca import PCAEstimator
-    from pipeline.data import State
-    from pipeline.recipes import reconstruct_pipeline
-    from stages.corrupt import Corrupt
-    from stages.denoise import Denoise
-    from stages.load import LoadShape
-    from stages.reconstruct import poisson_open3d
-    from stages.score import surface_metrics
+    from cmgpipe.app.recipes import reconstruct_pipeline
+    from cmgpipe.core.data import State
+    from cmgpipe.models.jet import JetEstimator
+    from cmgpipe.models.pca import PCAEstimator
+    from cmgpipe.stages.corrupt import Corrupt
+    from cmgpipe.stages.denoise import Denoise
+    from cmgpipe.stages.load import LoadShape
+    from cmgpipe.models.reconstruct import poisson_open3d
+    from cmgpipe.geometry.metrics import surface_metrics
 
     s = Corrupt(noise=0.006).apply(LoadShape(a.shape, a.points).apply(State(seed=0)))
     pts = s.cloud.points
@@ -61,8 +61,8 @@ def main():
     r["jet_s"], _ = best_of(lambda: JetEstimator(k=32).estimate(pts), 1)
     st = s.replace(cloud=s.cloud.replace(normals=normals))
     r["denoise_s"], _ = best_of(lambda: Denoise().apply(st), 1)
-    from stages.orient import orient_oracle
-    from stages.reference import reference_normals
+    from cmgpipe.geometry.closest import reference_normals
+    from cmgpipe.models.orient import orient_oracle
 
     oriented = orient_oracle(normals, reference_normals(s))
     r["poisson_open3d_d8_s"], mesh = best_of(lambda: poisson_open3d(pts, oriented, depth=8), 1)

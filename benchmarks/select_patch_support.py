@@ -20,7 +20,7 @@ class _Model:
         self.model, self.views = model, views
 
     def estimate(self, points, query):
-        from models.cmgnet.inference import predict_cloud
+        from cmgpipe.models.cmgnet.inference import predict_cloud
 
         return predict_cloud(self.model, points, query, 64, progress=False, views=self.views)
 
@@ -39,10 +39,10 @@ def main():
 
     import numpy as np
 
-    from models.cmgnet.data import load_sources
-    from models.cmgnet.evaluate import score_estimator
-    from models.cmgnet.network import CMGNet
-    from models.cmgnet.weights import load_weights, shipped_weights
+    from cmgpipe.app.evaluate import score_estimator
+    from cmgpipe.models.cmgnet.data import load_sources
+    from cmgpipe.models.cmgnet.network import CMGNet
+    from cmgpipe.models.cmgnet.weights import load_weights, shipped_weights
 
     model, _ = load_weights(a.weights or shipped_weights("fast"))
     val = load_sources(val_specs(), 100_000, (0.0, 0.00125, 0.006, 0.012), seed=VAL_SEED)  # eval_normals' clouds

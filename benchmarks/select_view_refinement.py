@@ -33,11 +33,11 @@ def main():
     import numpy as np
     import torch
 
-    from models.cmgnet.data import load_sources
-    from models.cmgnet.evaluate import query_indices, summarise
-    from models.cmgnet.inference import combine_views, predict_views
-    from models.cmgnet.weights import default_views, load_weights, shipped_weights
-    from stages.score import unoriented_angles_deg
+    from cmgpipe.app.evaluate import query_indices, summarise
+    from cmgpipe.models.cmgnet.data import load_sources
+    from cmgpipe.models.cmgnet.inference import combine_views, predict_views
+    from cmgpipe.models.cmgnet.weights import default_views, load_weights, shipped_weights
+    from cmgpipe.geometry.metrics import unoriented_angles_deg
 
     weights = a.weights or str(shipped_weights("fast"))
     model, meta = load_weights(weights)

@@ -29,10 +29,11 @@ def main():
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling benchmark script
     from cmgnet_speed import matmul_gflops, nominal_gflop
-    from models.cmgnet.config import get_preset
-    from models.cmgnet.loss import cmgnet_loss
-    from models.cmgnet.network import CMGNet
-    from models.cmgnet.runtime import tune_allocator
+
+    from cmgpipe.models.cmgnet.config import get_preset
+    from cmgpipe.models.cmgnet.loss import cmgnet_loss
+    from cmgpipe.models.cmgnet.network import CMGNet
+    from cmgpipe.models.cmgnet.runtime import tune_allocator
 
     torch.manual_seed(0)
     tune_allocator()  # as the Trainer does

@@ -1,4 +1,2 @@
-"""Normal estimators behind one protocol: ``estimate(points (N,3), query (Q,) | None) -> (Q,3)``.
-
-``models`` never imports ``pipeline`` composition; stages call into models.
-"""
+"""Providers behind one protocol per family (``cmgpipe.models.base``): normal estimators (pca, jet, gt,
+cmgnet), orienters, denoisers and reconstructors. Stages call into models; models never import stages."""

@@ -10,14 +10,16 @@ from typing import Optional
 
 import numpy as np
 
-from models.base import normalize
-from pipeline.errors import InputError
-from pipeline.registry import ESTIMATORS
+from cmgpipe.core.errors import InputError
+from cmgpipe.core.registry import ESTIMATORS
+from cmgpipe.geometry.points import normalize
 
 
 @ESTIMATORS.register("gt")
 @dataclass(frozen=True)
 class GroundTruthEstimator:
+    """Ground-truth normals (closest GT-surface point, or the nearest clean annotated point): an upper bound."""
+
     name = "gt"
     needs_reference = True
 

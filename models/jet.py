@@ -12,9 +12,10 @@ from typing import Optional
 
 import numpy as np
 
-from models.base import check_points, knn, normalize
-from pipeline.errors import ConfigError
-from pipeline.registry import ESTIMATORS
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.registry import ESTIMATORS
+from cmgpipe.geometry.neighbours import knn
+from cmgpipe.geometry.points import check_points, normalize
 
 
 def monomial_exponents(degree: int) -> np.ndarray:

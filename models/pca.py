@@ -6,9 +6,10 @@ from typing import Optional
 
 import numpy as np
 
-from models.base import check_points, normalize
-from pipeline.errors import ConfigError
-from pipeline.registry import ESTIMATORS
+from cmgpipe.core.data import bbox_diagonal
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.registry import ESTIMATORS
+from cmgpipe.geometry.points import check_points, normalize
 
 
 @ESTIMATORS.register("pca")
@@ -41,8 +42,6 @@ class PCAEstimator:
         if self.radius is None:
             param = o3d.geometry.KDTreeSearchParamKNN(int(self.k))
         else:
-            from pipeline.data import bbox_diagonal
-
             param = o3d.geometry.KDTreeSearchParamHybrid(float(self.radius) * bbox_diagonal(pts), int(self.k))
         pc.estimate_normals(param, fast_normal_computation=False)
         n = np.asarray(pc.normals, dtype=np.float32)

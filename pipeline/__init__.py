@@ -1,9 +1,12 @@
-"""cmgpipe core: data containers, the Stage protocol, pipelines, registry, I/O and the CLI.
+"""cmgpipe: point-cloud normals (PCA, jet, CMG-Net), normal-guided denoising, Poisson reconstruction
+and scoring against ground truth.
 
-Heavy libraries (open3d, torch, pymeshlab) are imported lazily inside functions so that
-``cmgpipe --help`` stays instant.
+Layers, each importing only those below it: ``cmgpipe.app`` (CLI, compare, plots, training and
+evaluation front ends) → ``cmgpipe.stages`` → ``cmgpipe.models`` (providers: estimators, orienters,
+denoisers, reconstructors, CMG-Net) → ``cmgpipe.geometry`` (pure array functions) → ``cmgpipe.core``
+(containers, I/O, stages, pipelines, registries, reports).
 """
-from pipeline.errors import CmgpipeError, InputError
+from cmgpipe.core.errors import CmgpipeError, ConfigError, InputError
 
 __version__ = "0.1.0"
-__all__ = ["CmgpipeError", "InputError", "__version__"]
+__all__ = ["CmgpipeError", "ConfigError", "InputError", "__version__"]

@@ -1,4 +1,5 @@
 """Stage families: load, corrupt, normals, orient, denoise, reconstruct, score.
 
-Each module holds pure array functions and the thin Stage dataclasses that call them.
+Each stage is a thin frozen dataclass over a provider (``cmgpipe.models``) or a pure array function
+(``cmgpipe.geometry``).
 """

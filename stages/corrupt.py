@@ -10,10 +10,10 @@ from typing import Optional
 
 import numpy as np
 
-from pipeline.data import PointCloud, State, rng_for
-from pipeline.errors import ConfigError
-from pipeline.registry import STAGES
-from pipeline.stage import Stage
+from cmgpipe.core.data import PointCloud, State, rng_for
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.registry import STAGES
+from cmgpipe.core.stage import Stage
 
 
 def gaussian_noise(points: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
@@ -47,6 +47,7 @@ def uniform_outliers(points: np.ndarray, fraction: float, rng: np.random.Generat
     return rng.uniform(lo - pad, hi + pad, size=(m, 3)).astype(np.float32)
 
 
+@STAGES.register("corrupt")
 @dataclass(frozen=True)
 class Corrupt(Stage):
     """Apply density variation, then Gaussian noise (``noise`` × diagonal), then outliers.
@@ -93,5 +94,3 @@ class Corrupt(Stage):
     def summary(self, state):
         return f"{len(state.cloud)} points, noise {self.noise:g} of diagonal"
 
-
-STAGES.register("corrupt")(Corrupt)

@@ -1,30 +1,42 @@
-"""Load stages: a built-in shape sampled from its exact mesh, or a file (with optional GT mesh)."""
+"""Load stages: a built-in shape sampled from its exact mesh, a scan file (with an optional GT mesh),
+or a finished result (mesh or cloud) to score."""
 from __future__ import annotations
 
 import logging
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from pipeline.data import PointCloud, State, rng_for
-from pipeline.errors import ConfigError
-from pipeline.io import is_mesh_file, read_cloud, read_mesh
-from pipeline.registry import STAGES
-from pipeline.stage import Stage
-from stages.shapes import SHAPES, make_shape, sample_mesh
+from cmgpipe.core import pcpnet
+from cmgpipe.core.data import Mesh, PointCloud, State, rng_for
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.io import is_mesh_file, read_cloud, read_indices, read_mesh
+from cmgpipe.core.registry import STAGES
+from cmgpipe.core.stage import Stage
+from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.geometry.shapes import SHAPES, make_shape
 
 log = logging.getLogger(__name__)
-NOISY_NAME = re.compile(r"^(?P<clean>.+)_noise_white_[0-9.eE+-]+$")
 
 
-def sampled_state(mesh, points: int, seed: int, tag: str) -> State:
+def fresh_state(state: State, **fields) -> State:
+    """A new State with ``fields``, keeping the run's seed, device and metrics so far."""
+    return State(seed=state.seed, device=state.device, metrics=state.metrics, **fields)
+
+
+def sampled_state(state: State, mesh: Mesh, points: int, tag: str) -> State:
     """State with ``points`` samples of ``mesh`` (exact normals), the mesh as ground truth."""
-    pts, nrm, _ = sample_mesh(mesh, points, rng_for(seed, tag))
+    pts, nrm, _ = sample_mesh(mesh, points, rng_for(state.seed, tag))
     cloud = PointCloud(pts, gt_normals=nrm, meta=dict(mesh.meta))
-    return State(cloud=cloud, gt_mesh=mesh, clean=cloud, scale=mesh.bbox_diagonal(), seed=seed)
+    return fresh_state(state, cloud=cloud, gt_mesh=mesh, clean=cloud, scale=mesh.bbox_diagonal())
 
 
+def _check_points(points: int) -> None:
+    if points < 1:
+        raise ConfigError("points must be positive")
+
+
+@STAGES.register("shape")
 @dataclass(frozen=True)
 class LoadShape(Stage):
     """Sample ``points`` points from the built-in shape ``shape`` (see ``cmgpipe shapes``)."""
@@ -36,56 +48,61 @@ class LoadShape(Stage):
     def validate(self):
         if self.shape not in SHAPES:
             raise ConfigError(f"unknown shape {self.shape!r}; valid names: {', '.join(SHAPES)}")
-        if int(self.points) < 1:
-            raise ConfigError("points must be positive")
+        _check_points(self.points)
 
     def apply(self, state: State) -> State:
         self.validate()
-        s = sampled_state(make_shape(self.shape), int(self.points), state.seed, f"shape:{self.shape}")
-        return s.replace(seed=state.seed, metrics=state.metrics)
+        return sampled_state(state, make_shape(self.shape), self.points, f"shape:{self.shape}")
 
     def summary(self, state):
         return f"{len(state.cloud)} points sampled from {self.shape}"
 
 
+@STAGES.register("read")
 @dataclass(frozen=True)
 class LoadFile(Stage):
     """Read a scan (cloud file, or a mesh file to sample ``points`` from) and an optional GT mesh.
 
-    PCPNet shapes named ``NAME_noise_white_S.xyz`` find their clean ``NAME.xyz``/``.normals``
-    beside them; it becomes the CND reference.
+    ``indices``: a PCPNet ``.pidx`` file of query points. PCPNet shapes named
+    ``NAME_noise_white_S.xyz`` find their clean ``NAME.xyz``/``.normals`` beside them; it becomes the
+    CND reference.
     """
 
     path: str = ""
     gt: Optional[str] = None
     points: int = 100_000
+    indices: Optional[str] = None
     type_name = "read"
 
     def validate(self):
         if not self.path:
             raise ConfigError("read: 'path' is required")
+        _check_points(self.points)
 
     def apply(self, state: State) -> State:
         self.validate()
         path = Path(self.path)
         gt_mesh = read_mesh(self.gt) if self.gt else None
         if is_mesh_file(path):
-            mesh = read_mesh(path)
-            s = sampled_state(mesh, int(self.points), state.seed, f"file:{path.name}")
+            s = sampled_state(state, read_mesh(path), self.points, f"file:{path.name}")
             if gt_mesh is not None:
                 s = s.replace(gt_mesh=gt_mesh, scale=gt_mesh.bbox_diagonal())
-            return s.replace(metrics=state.metrics)
+            return self._with_indices(s)
         cloud = read_cloud(path)
         clean = cloud if cloud.gt_normals is not None else None
-        m = NOISY_NAME.match(path.stem)
-        if m:
-            clean_path = path.with_name(m.group("clean") + path.suffix)
-            if clean_path.exists():
-                clean = read_cloud(clean_path)
-                if clean.gt_normals is not None and len(clean) == len(cloud):
-                    cloud = cloud.replace(gt_normals=clean.gt_normals)
+        clean_path = pcpnet.clean_path(path)
+        if clean_path is not None and clean_path.exists():
+            clean = read_cloud(clean_path)
+            if clean.gt_normals is not None and len(clean) == len(cloud):
+                cloud = cloud.replace(gt_normals=clean.gt_normals)
         scale = gt_mesh.bbox_diagonal() if gt_mesh is not None else (clean or cloud).bbox_diagonal()
-        return State(cloud=cloud, gt_mesh=gt_mesh, clean=clean, scale=scale, seed=state.seed, metrics=state.metrics)
+        return self._with_indices(fresh_state(state, cloud=cloud, gt_mesh=gt_mesh, clean=clean, scale=scale))
+
+    def _with_indices(self, state: State) -> State:
+        if not self.indices:
+            return state
+        cloud = state.cloud
+        return state.replace(cloud=cloud.replace(indices=read_indices(self.indices, len(cloud))))
 
     def summary(self, state):
         c = state.cloud
@@ -93,5 +110,25 @@ class LoadFile(Stage):
         return f"{len(c)} points from {Path(self.path).name}{extra}"
 
 
-STAGES.register("shape")(LoadShape)
-STAGES.register("read")(LoadFile)
+@STAGES.register("read_result")
+@dataclass(frozen=True)
+class LoadResult(Stage):
+    """Read a finished reconstruction (a mesh, or a cloud) and the GT mesh it is scored against."""
+
+    path: str = ""
+    gt: str = ""
+    type_name = "read_result"
+
+    def validate(self):
+        if not self.path or not self.gt:
+            raise ConfigError("read_result: 'path' and 'gt' are required")
+
+    def apply(self, state: State) -> State:
+        self.validate()
+        gt_mesh = read_mesh(self.gt)
+        fields = {"mesh": read_mesh(self.path)} if is_mesh_file(self.path) else {"cloud": read_cloud(self.path)}
+        return fresh_state(state, gt_mesh=gt_mesh, scale=gt_mesh.bbox_diagonal(), **fields)
+
+    def summary(self, state):
+        what = f"mesh of {len(state.mesh.faces)} faces" if state.mesh is not None else f"{len(state.cloud)} points"
+        return f"{what} from {Path(self.path).name}"

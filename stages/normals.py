@@ -1,50 +1,29 @@
 """The normals stage: any registered estimator, on all points or only the query points."""
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.data import State
-from pipeline.errors import ConfigError
-from pipeline.registry import ESTIMATORS, STAGES
-from pipeline.stage import Stage
-from stages.reference import reference_normals
+from cmgpipe.core.data import State
+from cmgpipe.core.registry import ESTIMATORS, STAGES, parameter_names
+from cmgpipe.core.stage import Stage, describe
+from cmgpipe.geometry.closest import reference_normals
 
 
-def parse_estimator_spec(spec: str) -> tuple:
-    """``"pca:k=64,radius=0.1"`` → ("pca", {"k": 64, "radius": 0.1}); values parsed as YAML scalars."""
-    import yaml
-
-    name, _, rest = spec.partition(":")
-    params = {}
-    for item in filter(None, rest.split(",") if rest else []):
-        key, eq, val = item.partition("=")
-        if not eq:
-            raise ConfigError(f"estimator parameter {item!r} must look like key=value")
-        params[key.strip()] = yaml.safe_load(val.strip())
-    return name.strip(), params
-
-
-def build_estimator(method: str, params: dict | None = None):
-    """Instantiate a registered estimator; bad parameters become a ConfigError."""
-    cls = ESTIMATORS.get(method)
+def build_estimator(method: str, params: dict | None = None, device: str | None = None):
+    """Instantiate a registered estimator (bad parameters become a ConfigError); an estimator with a
+    ``device`` parameter that ``params`` does not set gets ``device``."""
     params = dict(params or {})
-    names = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set(params)
-    unknown = sorted(set(params) - names)
-    if unknown:
-        raise ConfigError(f"estimator {method!r} has no parameter(s) {', '.join(unknown)}; "
-                          f"valid: {', '.join(sorted(names)) or 'none'}")
-    try:
-        return cls(**params)
-    except TypeError as e:
-        raise ConfigError(f"estimator {method!r}: {e}") from None
+    if device is not None and "device" not in params and "device" in parameter_names(ESTIMATORS.get(method)):
+        params["device"] = device
+    return ESTIMATORS.build(method, params)
 
 
+@STAGES.register("normals")
 @dataclass(frozen=True)
 class EstimateNormals(Stage):
-    """Estimate unoriented normals with ``method`` (pca, jet, cmgnet, gt) and its ``params``.
+    """Estimate unoriented normals with ``method`` (pca, jet, cmgnet, gt, …) and its ``params``.
 
     ``queries_only``: estimate only at the cloud's query indices (PCPNet sparse evaluation);
     the other points keep no normal (zeros) and the cloud is not fit for reconstruction.
@@ -60,7 +39,7 @@ class EstimateNormals(Stage):
 
     def apply(self, state: State) -> State:
         cloud = state.require_cloud()
-        est = build_estimator(self.method, self.params)
+        est = build_estimator(self.method, self.params, state.device)
         query = cloud.indices if self.queries_only else None
         if getattr(est, "needs_reference", False):
             normals = est.estimate(cloud.points, query, reference=reference_normals(state))
@@ -74,7 +53,4 @@ class EstimateNormals(Stage):
                                                  meta={**cloud.meta, "normals": self.method}))
 
     def summary(self, state):
-        return f"{self.method} normals for {len(state.cloud)} points"
-
-
-STAGES.register("normals")(EstimateNormals)
+        return f"{describe(self.method, self.params)} normals for {len(state.cloud)} points"

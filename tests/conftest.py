@@ -31,12 +31,12 @@ def plane_points(n=4000, seed=0, noise=0.0):
 
 
 def run_cli(args):
-    """Run ``cmgpipe ARGS`` through ``pipeline.cli.main`` (its error handling included) in-process.
+    """Run ``cmgpipe ARGS`` through ``cmgpipe.app.cli.main`` (its error handling included) in-process.
 
     Returns the click Result (exit_code, stdout, stderr)."""
     from click.testing import CliRunner
 
-    from pipeline.cli import main
+    from cmgpipe.app.cli import main
 
     class _Entry:  # what CliRunner needs of a command: a ``main`` taking the arguments
         name = "cmgpipe"

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-from models.cmgnet.config import PAPER, CMGNetConfig, get_preset
-from models.cmgnet.inference import predict_cloud
-from models.cmgnet.loss import cmgnet_loss, sine_loss, true_weights
-from models.cmgnet.network import CMGNet, count_parameters, quaternion_to_matrix
-from models.cmgnet.patches import PatchIndex, make_patches, normalize_patches
-from models.cmgnet.weights import load_weights, save_weights
-from pipeline.errors import ConfigError, InputError
-from stages.score import unoriented_angles_deg
+from cmgpipe.core.errors import ConfigError, InputError
+from cmgpipe.models.cmgnet.config import PAPER, CMGNetConfig, get_preset
+from cmgpipe.models.cmgnet.inference import predict_cloud
+from cmgpipe.models.cmgnet.loss import cmgnet_loss, sine_loss, true_weights
+from cmgpipe.models.cmgnet.network import CMGNet, count_parameters, quaternion_to_matrix
+from cmgpipe.models.cmgnet.patches import PatchIndex, make_patches, normalize_patches
+from cmgpipe.models.cmgnet.weights import load_weights, save_weights
+from cmgpipe.geometry.metrics import unoriented_angles_deg
 from tests.conftest import run_cli, sphere_points
 
 TINY = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
@@ -235,8 +235,8 @@ def test_weights_roundtrip_and_mismatch(tmp_path):
 
 
 def test_cli_normals_with_user_checkpoint(tmp_path):
-    from pipeline.data import PointCloud
-    from pipeline.io import read_cloud, write_cloud
+    from cmgpipe.core.data import PointCloud
+    from cmgpipe.core.io import read_cloud, write_cloud
 
     save_weights(tmp_path / "user.pt", tiny(2), "tiny")
     write_cloud(tmp_path / "s.ply", PointCloud(sphere_points(500)))
@@ -257,8 +257,8 @@ def test_cli_normals_with_user_checkpoint(tmp_path):
 
 
 def test_cli_refine_deg_reaches_the_estimator(tmp_path):
-    from pipeline.data import PointCloud
-    from pipeline.io import read_cloud, write_cloud
+    from cmgpipe.core.data import PointCloud
+    from cmgpipe.core.io import read_cloud, write_cloud
 
     torch.manual_seed(5)
     m = CMGNet(STRIDED).eval()
@@ -278,7 +278,7 @@ def test_cli_refine_deg_reaches_the_estimator(tmp_path):
 
 
 def test_budget_mode_spreads_seed_normals():
-    from models.cmgnet.estimator import choose_seeds, spread_from_seeds
+    from cmgpipe.models.cmgnet.estimator import choose_seeds, spread_from_seeds
 
     pts = sphere_points(4000)
     rng = np.random.default_rng(0)
@@ -291,12 +291,12 @@ def test_budget_mode_spreads_seed_normals():
 
 
 def test_shipped_fast_weights_load_and_predict_sensible_normals():
-    from models.cmgnet.estimator import CMGNetEstimator
-    from models.cmgnet.weights import shipped_weights
-    from pipeline.data import State
-    from stages.corrupt import Corrupt
-    from stages.load import LoadShape
-    from stages.reference import reference_normals
+    from cmgpipe.core.data import State
+    from cmgpipe.geometry.closest import reference_normals
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.weights import shipped_weights
+    from cmgpipe.stages.corrupt import Corrupt
+    from cmgpipe.stages.load import LoadShape
 
     path = shipped_weights("fast")
     assert path is not None
@@ -311,7 +311,7 @@ def test_shipped_fast_weights_load_and_predict_sensible_normals():
 
 
 def test_cloud_smaller_than_a_patch_warns_and_still_gives_unit_normals(caplog):
-    from models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
 
     pts = sphere_points(150)
     with caplog.at_level("WARNING"):
@@ -321,7 +321,7 @@ def test_cloud_smaller_than_a_patch_warns_and_still_gives_unit_normals(caplog):
 
 
 def test_bf16_autocast_runs_and_stays_close_to_fp32():
-    from models.cmgnet.inference import predict_patches
+    from cmgpipe.models.cmgnet.inference import predict_patches
 
     m = randomise_batchnorm(tiny())
     x = unit_patches(8, 64)
@@ -335,7 +335,7 @@ def test_bf16_autocast_runs_and_stays_close_to_fp32():
 
 def test_bf16_keeps_local_feature_extraction_in_float32_on_cpu():
     """The LFE branches run in float32 under CPU bf16 autocast (faster there); the hierarchy does not."""
-    from models.cmgnet.inference import predict_patches
+    from cmgpipe.models.cmgnet.inference import predict_patches
 
     m = tiny()
     seen = {}
@@ -348,7 +348,7 @@ def test_bf16_keeps_local_feature_extraction_in_float32_on_cpu():
 def test_fused_linear_matches_linear_relu_and_only_runs_without_autograd():
     import torch.nn.functional as F
 
-    from models.cmgnet.layers import fused_linear, fused_linear_applies
+    from cmgpipe.models.cmgnet.layers import fused_linear, fused_linear_applies
 
     if not torch.backends.mkldnn.is_available():
         pytest.skip("this PyTorch build has no oneDNN")
@@ -371,7 +371,7 @@ STRIDED = dataclasses.replace(TINY, patch_support=160)
 
 def _single_view(model, pts, q, phase):
     p, u = make_patches(PatchIndex(pts), q, model.cfg.patch_ranks(phase))
-    from models.cmgnet.inference import predict_patches
+    from cmgpipe.models.cmgnet.inference import predict_patches
 
     return (predict_patches(model, p).unsqueeze(1) @ u.transpose(1, 2)).squeeze(1).numpy()
 
@@ -418,7 +418,7 @@ def test_views_keep_rotation_equivariance_and_refuse_dense_patches():
 
 
 def test_estimator_views_default_to_the_weights_metadata(tmp_path):
-    from models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
 
     torch.manual_seed(2)
     m = CMGNet(STRIDED).eval()
@@ -434,7 +434,7 @@ def test_estimator_views_default_to_the_weights_metadata(tmp_path):
 
 
 def test_adaptive_views_run_the_extra_views_only_where_the_first_two_disagree():
-    from models.cmgnet.inference import combine_views, disagreement_deg, predict_views
+    from cmgpipe.models.cmgnet.inference import combine_views, disagreement_deg, predict_views
 
     torch.manual_seed(3)
     m = CMGNet(STRIDED).eval()
@@ -461,7 +461,7 @@ def test_adaptive_views_run_the_extra_views_only_where_the_first_two_disagree():
 
 
 def test_estimator_refine_deg_defaults_to_the_weights_metadata(tmp_path):
-    from models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
 
     torch.manual_seed(4)
     m = CMGNet(STRIDED).eval()

@@ -4,14 +4,18 @@ import re
 
 import pytest
 
-import pipeline.compare as cmp
-from pipeline.cli import split_estimators
-from pipeline.plots import make_plots, write_html
+import cmgpipe.app.compare as cmp
+from cmgpipe.app.plots import make_plots, write_html
+from cmgpipe.core.specs import split_specs as split_estimators
 from tests.conftest import run_cli
 
 
+def grid(shapes, noises, estimators, **kw):
+    return cmp.Grid(tuple(shapes), tuple(noises), tuple(estimators), **kw).cells()
+
+
 def small_grid(estimators=("pca:k=12", "jet")):
-    return cmp.build_grid(["sphere", "box"], [0.0, 0.01], list(estimators), points=3000, depth=5)
+    return grid(["sphere", "box"], [0.0, 0.01], estimators, points=3000, depth=5)
 
 
 def test_split_estimators():
@@ -53,7 +57,7 @@ def test_resume_skips_finished_cells(tmp_path, monkeypatch):
 
 
 def test_failing_cell_is_recorded_and_run_goes_on(tmp_path):
-    cells = cmp.build_grid(["sphere"], [0.0], ["pca:k=12", "cmgnet:weights=missing.pt"], points=2000, depth=5)
+    cells = grid(["sphere"], [0.0], ["pca:k=12", "cmgnet:weights=missing.pt"], points=2000, depth=5)
     rows = cmp.run_grid(cells, tmp_path, progress=False)
     assert rows[0]["status"] == "ok"
     assert rows[1]["status"] == "error" and "missing.pt" in rows[1]["error"]
@@ -91,7 +95,7 @@ def test_cli_compare_exit_codes(tmp_path):
 
 
 def test_parallel_jobs_give_the_same_rows(tmp_path):
-    cells = cmp.build_grid(["torus"], [0.006], ["pca:k=12", "jet"], points=2000, downstream=False)
+    cells = grid(["torus"], [0.006], ["pca:k=12", "jet"], points=2000, downstream=False)
     serial = cmp.run_grid(cells, tmp_path / "a", progress=False)
     parallel = cmp.run_grid(cells, tmp_path / "b", jobs=2, progress=False)
     for a, b in zip(serial, parallel):

@@ -1,11 +1,19 @@
 import numpy as np
 import pytest
 
-from pipeline.data import PointCloud
-from pipeline.errors import InputError
-from pipeline.io import (atomic_path, is_mesh_file, read_cloud, read_indices, read_mesh, write_cloud,
-                         write_mesh, write_normals)
-from stages.shapes import make_shape
+from cmgpipe.core.data import PointCloud
+from cmgpipe.core.errors import InputError
+from cmgpipe.core.io import (
+    atomic_path,
+    is_mesh_file,
+    read_cloud,
+    read_indices,
+    read_mesh,
+    write_cloud,
+    write_mesh,
+    write_normals,
+)
+from cmgpipe.geometry.shapes import make_shape
 from tests.conftest import sphere_points
 
 

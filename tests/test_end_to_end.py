@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from pipeline.recipes import reconstruct_pipeline
+from cmgpipe.app.recipes import reconstruct_pipeline
 
 
 @pytest.mark.parametrize("shape,noise,smd_max,cnd_max", [("torus", 0.006, 0.004, 30.0), ("fandisk", 0.0, 0.001, 15.0)])
 def test_reconstruct_builtin_shapes_metric_bounds(shape, noise, smd_max, cnd_max):
-    state, rep = reconstruct_pipeline(shape=shape, points=30000, noise=noise, depth=7).run()
+    state, rep = reconstruct_pipeline(shape, points=30000, noise=noise, depth=7).run()
     m = rep.metrics
     assert m["smd"] < smd_max and m["fscore"] > 0.97 and m["cd"] < 1e-4
     assert m["normal_cnd_deg"] < cnd_max and m["orientation_error_rate"] < 0.05
@@ -15,21 +15,21 @@ def test_reconstruct_builtin_shapes_metric_bounds(shape, noise, smd_max, cnd_max
 
 
 def test_denoising_improves_noisy_reconstruction():
-    _, with_dn = reconstruct_pipeline(shape="box", points=30000, noise=0.006, depth=7, denoise=True).run()
-    _, without = reconstruct_pipeline(shape="box", points=30000, noise=0.006, depth=7, denoise=False).run()
+    _, with_dn = reconstruct_pipeline("box", points=30000, noise=0.006, depth=7, denoise=True).run()
+    _, without = reconstruct_pipeline("box", points=30000, noise=0.006, depth=7, denoise=False).run()
     assert with_dn.metrics["smd"] < without.metrics["smd"]
 
 
 def test_real_pcd_scan_with_nans(shared_data):
-    from pipeline.io import read_cloud
+    from cmgpipe.core.io import read_cloud
 
     c = read_cloud(shared_data / "scans/pcl/table_scene_mug_stereo_textured.pcd")
     assert 150_000 < len(c) < 307_200 and c.meta["dropped_invalid"] > 0 and np.isfinite(c.points).all()
 
 
 def test_pcpnet_shape_with_query_indices(shared_data):
-    from pipeline.composition import Pipeline
-    from pipeline.stage import stage_from_config as S
+    from cmgpipe.core.composition import Pipeline
+    from cmgpipe.core.stage import stage_from_config as S
 
     pipe = Pipeline([("load", S("read", {"path": str(shared_data / "pcpnet/armadillo100k.xyz")})),
                      ("normals", S("normals", {"method": "pca", "params": {"k": 32}, "queries_only": True})),
@@ -42,8 +42,8 @@ def test_pcpnet_shape_with_query_indices(shared_data):
 def test_registered_bunny_range_scans_score_against_reference(shared_data):
     from scipy.spatial.transform import Rotation
 
-    from pipeline.io import read_cloud, read_mesh
-    from stages.score import distances_to
+    from cmgpipe.core.io import read_cloud, read_mesh
+    from cmgpipe.geometry.metrics import distances_to
 
     folder = shared_data / "scans/stanford_bunny_range"
     pts = []

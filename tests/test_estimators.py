@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from models.base import check_points
-from models.jet import JetEstimator, jet_normals
-from models.pca import PCAEstimator
-from pipeline.errors import ConfigError, InputError
-from stages.score import unoriented_angles_deg
+from cmgpipe.core.errors import ConfigError, InputError
+from cmgpipe.geometry.points import check_points
+from cmgpipe.models.jet import JetEstimator, jet_normals
+from cmgpipe.models.pca import PCAEstimator
+from cmgpipe.geometry.metrics import unoriented_angles_deg
 from tests.conftest import plane_points, sphere_points
 
 
@@ -40,7 +40,7 @@ def test_jet_exact_on_quadric_patch():
     expected = np.array([-0.1, 0.0, 1.0]) / np.linalg.norm([-0.1, 0, 1])
     # near-exact (the fit runs in the tilted PCA frame, where the quadric is only nearly polynomial)
     assert unoriented_angles_deg(n, expected[None])[0] < 0.05
-    from models.base import pca_normals_from_neighbors
+    from cmgpipe.geometry.neighbours import pca_normals_from_neighbors
 
     pca = pca_normals_from_neighbors(np.concatenate([uv, w[..., None]], -1))
     assert unoriented_angles_deg(pca, expected[None])[0] > 0.5

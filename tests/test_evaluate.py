@@ -1,7 +1,7 @@
 import numpy as np
 
-from models.cmgnet.evaluate import evaluate, markdown_table, paired_difference
-from models.pca import PCAEstimator
+from cmgpipe.app.evaluate import evaluate, markdown_table, paired_difference
+from cmgpipe.models.pca import PCAEstimator
 
 
 def test_paired_difference_of_an_estimator_with_itself_is_exactly_zero():

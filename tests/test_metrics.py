@@ -1,10 +1,11 @@
 import numpy as np
 import pytest
 
-from pipeline.data import Mesh
-from stages.reference import closest_on_mesh
-from stages.score import normal_metrics, surface_metrics, unoriented_angles_deg
-from stages.shapes import make_shape, sample_mesh
+from cmgpipe.core.data import Mesh
+from cmgpipe.geometry.closest import closest_on_mesh
+from cmgpipe.geometry.shapes import make_shape
+from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.geometry.metrics import normal_metrics, surface_metrics, unoriented_angles_deg
 
 
 def test_chamfer_of_mesh_against_itself_is_zero():

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from models.cmgnet import native
-from models.cmgnet.layers import gather_add_max
-from models.cmgnet.neighbours import PatchNeighbours
+from cmgpipe.models.cmgnet import native
+from cmgpipe.models.cmgnet.layers import gather_add_max
+from cmgpipe.models.cmgnet.neighbours import PatchNeighbours
 
 
 def brute_knn(p: np.ndarray, m: int, n: int, k: int, include_self: bool) -> np.ndarray:
@@ -147,8 +147,8 @@ def test_gather_add_max_matches_pytorch(lib, dtype, indexed):
 
 
 def test_model_with_and_without_native_kernels(lib):
-    from models.cmgnet.config import CMGNetConfig
-    from models.cmgnet.network import CMGNet
+    from cmgpipe.models.cmgnet.config import CMGNetConfig
+    from cmgpipe.models.cmgnet.network import CMGNet
 
     cfg = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
                        qstn=(16, 32, 64, 32, 16), lfe_transition=6, lfe_growth=4, lfe_layers=2, lfe_blocks=2,
@@ -166,7 +166,7 @@ def test_model_with_and_without_native_kernels(lib):
 @pytest.mark.parametrize("autocast", [False, True])
 @pytest.mark.parametrize("per_centre", [False, True])
 def test_affine_relu_matches_pytorch(lib, x_dtype, autocast, per_centre):
-    from models.cmgnet.layers import affine_relu
+    from cmgpipe.models.cmgnet.layers import affine_relu
 
     g = torch.Generator().manual_seed(1)
     x = torch.randn(300, 7, 33, generator=g).to(x_dtype)  # 300 centres × 7 edges × 33 channels
@@ -186,8 +186,8 @@ def test_affine_relu_matches_pytorch(lib, x_dtype, autocast, per_centre):
 @pytest.mark.parametrize("growth,layers", [(4, 2), (6, 3), (12, 3), (12, 1)])
 def test_lfe_branch_native_matches_pytorch(lib, growth, layers):
     """The fused edge-block kernel has copies specialised for some widths (6, 12) and a generic one."""
-    from models.cmgnet.config import CMGNetConfig
-    from models.cmgnet.network import LFEBranch
+    from cmgpipe.models.cmgnet.config import CMGNetConfig
+    from cmgpipe.models.cmgnet.network import LFEBranch
 
     cfg = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
                        lfe_transition=2 * growth, lfe_growth=growth, lfe_layers=layers, lfe_blocks=2)
@@ -209,7 +209,7 @@ def test_lfe_branch_native_matches_pytorch(lib, growth, layers):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_max_mid_matches_amax(lib, dtype):
-    from models.cmgnet.layers import max_mid
+    from cmgpipe.models.cmgnet.layers import max_mid
 
     x = torch.randn(3, 41, 300, generator=torch.Generator().manual_seed(4)).to(dtype)  # 300 > one channel tile
     with torch.inference_mode():
@@ -220,8 +220,8 @@ def test_max_mid_matches_amax(lib, dtype):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_max_neighbour_distance_matches_gram_form(lib, dtype):
-    from models.cmgnet.layers import flat_neighbours, max_neighbour_distance
-    from models.cmgnet.network import HierarchicalStage
+    from cmgpipe.models.cmgnet.layers import flat_neighbours, max_neighbour_distance
+    from cmgpipe.models.cmgnet.network import HierarchicalStage
 
     g = torch.Generator().manual_seed(6)
     b, nh, m, k, c = 3, 50, 30, 7, 37  # 37 channels: a 16-wide body and a tail
@@ -237,7 +237,7 @@ def test_max_neighbour_distance_matches_gram_form(lib, dtype):
 
 
 def test_scaled_offsets_match_pytorch_for_any_slice(lib):
-    from models.cmgnet.layers import flat_neighbours, scaled_offsets
+    from cmgpipe.models.cmgnet.layers import flat_neighbours, scaled_offsets
 
     g = torch.Generator().manual_seed(7)
     b, nh, m, k = 3, 40, 25, 6

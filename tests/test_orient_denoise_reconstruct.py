@@ -1,16 +1,19 @@
 import numpy as np
 import pytest
 
-from models.pca import PCAEstimator
-from pipeline.data import State
-from stages.corrupt import Corrupt
-from stages.denoise import bilateral_filter, laplacian_smooth
-from stages.load import LoadShape
-from stages.orient import orient_mst, orient_oracle, orient_viewpoint, orientation_error_rate
-from stages.reconstruct import Reconstruct, poisson_meshlab, poisson_open3d
-from stages.reference import closest_on_mesh
-from stages.score import surface_metrics
-from stages.shapes import make_shape, sample_mesh
+from cmgpipe.core.data import State
+from cmgpipe.geometry.closest import closest_on_mesh
+from cmgpipe.geometry.shapes import make_shape
+from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.models.pca import PCAEstimator
+from cmgpipe.stages.corrupt import Corrupt
+from cmgpipe.models.denoise import bilateral_filter, laplacian_smooth
+from cmgpipe.stages.load import LoadShape
+from cmgpipe.models.orient import orient_mst, orient_oracle, orient_viewpoint
+from cmgpipe.geometry.metrics import orientation_error_rate
+from cmgpipe.models.reconstruct import poisson_meshlab, poisson_open3d
+from cmgpipe.stages.reconstruct import Reconstruct
+from cmgpipe.geometry.metrics import surface_metrics
 from tests.conftest import sphere_points
 
 
@@ -38,7 +41,7 @@ def _edge_and_total_error(name, denoise):
     d_after = closest_on_mesh(s.gt_mesh, out)[0]
     clean = s.clean.points
     # points near a sharp edge: their clean neighbourhood spans faces with different normals
-    from models.base import knn
+    from cmgpipe.geometry.neighbours import knn
 
     idx = knn(clean, clean, 24)
     gt = s.clean.gt_normals
@@ -64,15 +67,15 @@ def test_poisson_reconstructs_sphere(fn):
 
 
 def test_depth_out_of_range():
-    from pipeline.errors import ConfigError
+    from cmgpipe.core.errors import ConfigError
 
     with pytest.raises(ConfigError, match="out of range"):
-        Reconstruct(depth=0).validate()
+        Reconstruct(params={"depth": 0}).validate()
 
 
 def test_auto_orientation_uses_sensor_origin():
-    from pipeline.data import PointCloud
-    from stages.orient import Orient
+    from cmgpipe.core.data import PointCloud
+    from cmgpipe.stages.orient import Orient
 
     p = sphere_points(2000) + np.float32(5.0)
     n = PCAEstimator(k=16).estimate(p)
@@ -80,5 +83,5 @@ def test_auto_orientation_uses_sensor_origin():
     out = Orient("auto").apply(st)
     # the sensor sits at the centre: every normal must face it (inwards)
     assert orientation_error_rate(out.cloud.normals, -(p - 5.0)) == 0
-    assert Orient("auto").resolved(st.cloud) == "viewpoint"
-    assert Orient("auto").resolved(st.cloud.replace(origin=None)) == "mst"
+    assert Orient("auto").summary(out) == "viewpoint"
+    assert Orient("auto").summary(out.replace(cloud=out.cloud.replace(origin=None))) == "mst"

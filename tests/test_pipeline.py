@@ -3,12 +3,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.composition import Pipeline
-from pipeline.errors import ConfigError
-from pipeline.registry import ESTIMATORS, STAGES, Registry
-from pipeline.stage import stage_from_config
-from stages.load import LoadShape
-from stages.normals import EstimateNormals, parse_estimator_spec
+from cmgpipe.core.composition import Pipeline
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.registry import ESTIMATORS, STAGES, Registry
+from cmgpipe.core.stage import stage_from_config
+from cmgpipe.stages.load import LoadShape
+from cmgpipe.core.specs import parse_spec as parse_estimator_spec
+from cmgpipe.stages.normals import EstimateNormals
 
 
 def test_registry_rejects_duplicates_and_lists_names():
@@ -25,7 +26,7 @@ def test_registry_rejects_duplicates_and_lists_names():
 def test_every_stage_is_a_frozen_dataclass_with_roundtrip_params(name):
     cls = STAGES.get(name)
     assert dataclasses.is_dataclass(cls)
-    params = {"path": "x.ply"} if name == "read" else {}
+    params = {"read": {"path": "x.ply"}, "read_result": {"path": "x.ply", "gt": "y.ply"}}.get(name, {})
     stage = stage_from_config(name, params)
     with pytest.raises(dataclasses.FrozenInstanceError):
         setattr(stage, next(iter(stage.get_params()), "x"), 1)

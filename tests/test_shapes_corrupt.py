@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 
-from pipeline.data import State
-from pipeline.errors import ConfigError
-from stages.corrupt import Corrupt, density_mask, gaussian_noise, uniform_outliers
-from stages.load import LoadShape
-from stages.shapes import SHAPES, make_shape, sample_mesh
+from cmgpipe.core.data import State
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.geometry.shapes import SHAPES, make_shape
+from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.stages.corrupt import Corrupt, density_mask, gaussian_noise, uniform_outliers
+from cmgpipe.stages.load import LoadShape
 
 
 @pytest.mark.parametrize("name", list(SHAPES))

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from models.cmgnet.data import PatchSampler, load_sources
-from models.cmgnet.train import TrainConfig, Trainer, lr_factor
-from models.cmgnet.weights import load_weights
+from cmgpipe.models.cmgnet.data import PatchSampler, load_sources
+from cmgpipe.models.cmgnet.train import TrainConfig, Trainer, lr_factor
+from cmgpipe.models.cmgnet.weights import load_weights
 from tests.test_cmgnet import TINY
 
 
@@ -99,8 +99,8 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     assert json.loads((tmp_path / "last.json").read_text())["training"]["selected"] == "last"
     r = run_cli(args)
     assert r.exit_code == 2 and "already holds a run" in r.stderr
-    from pipeline.data import PointCloud
-    from pipeline.io import write_cloud
+    from cmgpipe.core.data import PointCloud
+    from cmgpipe.core.io import write_cloud
 
     write_cloud(tmp_path / "s.ply", PointCloud(sphere_points(1000)))
     r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "n.normals"), "--method", "cmgnet",
@@ -112,8 +112,8 @@ def test_procedural_cad_parts_are_closed_outward_and_seeded():
     import numpy as np
     import open3d as o3d
 
-    from stages.procedural import random_cad_parts
-    from stages.shapes import sample_mesh
+    from cmgpipe.geometry.procedural import random_cad_parts
+    from cmgpipe.geometry.sampling import sample_mesh
 
     parts = random_cad_parts(4, seed=5)
     again = random_cad_parts(4, seed=5)
@@ -131,7 +131,7 @@ def test_procedural_cad_parts_are_closed_outward_and_seeded():
 def test_procedural_source_spec():
     import pytest
 
-    from pipeline.errors import InputError
+    from cmgpipe.core.errors import InputError
 
     cl = load_sources(["procedural:cad:2:7"], points=2000, noise_levels=(0.0, 0.01))
     assert [c.name for c in cl] == ["cad7_0@0", "cad7_0@0.01", "cad7_1@0", "cad7_1@0.01"]

@@ -5,7 +5,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Tuple
 
-from pipeline.errors import ConfigError
+from cmgpipe.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -12,21 +12,26 @@ bbox diagonal (so S = 1e-2, 5e-2, 1e-1 give the paper's 0.12 %, 0.6 %, 1.2 %) an
 from __future__ import annotations
 
 import logging
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional
 
 import numpy as np
+import torch
+from scipy.spatial import cKDTree
 
-from pipeline.data import bbox_diagonal, rng_for
-from pipeline.errors import InputError
-from pipeline.io import MESH_SUFFIXES, read_cloud, read_list, read_mesh
+from cmgpipe.core import pcpnet
+from cmgpipe.core.data import bbox_diagonal, rng_for
+from cmgpipe.core.errors import InputError
+from cmgpipe.core.io import MESH_READERS, read_cloud, read_mesh, suffixes
+from cmgpipe.geometry.closest import closest_on_mesh, raycasting_scene
+from cmgpipe.geometry.procedural import random_cad_parts
+from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.geometry.shapes import make_shape
+from cmgpipe.models.cmgnet.patches import PatchIndex, gather_patch_points, normalize_patches
 
 log = logging.getLogger(__name__)
-PCPNET_NOISE = {"1.00e-02": 0.00125, "5.00e-02": 0.006, "1.00e-01": 0.012}
 DEFAULT_NOISE = (0.0, 0.00125, 0.006, 0.012)
-NOISY = re.compile(r"^(?P<clean>.+)_noise_white_(?P<s>[0-9.eE+-]+)$")
 
 
 @dataclass
@@ -45,8 +50,6 @@ class TrainingCloud:
 
     @property
     def index(self):
-        from models.cmgnet.patches import PatchIndex
-
         if self._index is None:
             self._index = PatchIndex(self.points)
         return self._index
@@ -54,9 +57,6 @@ class TrainingCloud:
 
 def clouds_from_mesh(mesh, name: str, points: int = 100_000, noise_levels=DEFAULT_NOISE, seed: int = 0) -> List[TrainingCloud]:
     """Sample ``mesh`` once, then one TrainingCloud per noise level (sigma × GT diagonal)."""
-    from stages.reference import closest_on_mesh, raycasting_scene
-    from stages.shapes import sample_mesh
-
     rng = rng_for(seed, f"train:{name}")
     clean, ann, _ = sample_mesh(mesh, points, rng)
     diag = mesh.bbox_diagonal()
@@ -71,23 +71,21 @@ def clouds_from_mesh(mesh, name: str, points: int = 100_000, noise_levels=DEFAUL
 
 def clouds_from_pcpnet(folder: Path, names: List[str], cache: Optional[Path] = None, seed: int = 0) -> List[TrainingCloud]:
     """PCPNet shapes ``names`` in ``folder`` (noisy variants generated and cached when absent)."""
-    from scipy.spatial import cKDTree
-
     out = []
     clean_cache = {}
     for name in names:
-        m = NOISY.match(name)
-        clean_name = m.group("clean") if m else name
+        split = pcpnet.split_noisy(name)
+        clean_name = split[0] if split else name
         if clean_name not in clean_cache:
             c = read_cloud(folder / f"{clean_name}.xyz")
             if c.gt_normals is None:
                 raise InputError(f"{folder / clean_name}.normals: PCPNet shapes need their .normals")
             clean_cache[clean_name] = c
         clean = clean_cache[clean_name]
-        if not m:
+        if not split:
             out.append(TrainingCloud(name, clean.points, clean.gt_normals, clean.gt_normals, 0.0))
             continue
-        sigma = PCPNET_NOISE.get(m.group("s"), 0.12 * float(m.group("s")))
+        sigma = split[1]
         path = folder / f"{name}.xyz"
         cached = cache / f"{name}.xyz" if cache else None
         if path.exists():
@@ -110,11 +108,9 @@ def load_sources(specs: List[str], points: int = 100_000, noise_levels=DEFAULT_N
     """Training clouds from source specs:
 
     ``builtin:NAME[,NAME...]`` built-in shapes; ``procedural:cad:COUNT[:SEED]`` random CAD-like
-    parts (``stages.procedural``); a mesh file; a folder of meshes; ``LIST.txt`` in a PCPNet folder
+    parts (``cmgpipe.geometry.procedural``); a mesh file; a folder of meshes; ``LIST.txt`` in a PCPNet folder
     (its shapes); a PCPNet ``.xyz`` file (that shape, clean).
     """
-    from stages.shapes import make_shape
-
     clouds: List[TrainingCloud] = []
     for spec in specs:
         if spec.startswith("builtin:"):
@@ -122,8 +118,6 @@ def load_sources(specs: List[str], points: int = 100_000, noise_levels=DEFAULT_N
                 clouds += clouds_from_mesh(make_shape(name), name, points, noise_levels, seed)
             continue
         if spec.startswith("procedural:"):
-            from stages.procedural import random_cad_parts
-
             kind, *args = spec[len("procedural:"):].split(":")
             try:
                 count, part_seed = int(args[0]), int(args[1]) if len(args) > 1 else 0
@@ -138,14 +132,13 @@ def load_sources(specs: List[str], points: int = 100_000, noise_levels=DEFAULT_N
         if not p.exists():
             raise InputError(f"{p}: training data not found")
         if p.is_dir():
-            meshes = sorted(f for f in p.iterdir() if f.suffix.lower() in MESH_SUFFIXES)
+            meshes = sorted(f for f in p.iterdir() if f.suffix.lower() in suffixes(MESH_READERS))
             if not meshes:
-                raise InputError(f"{p}: no meshes ({', '.join(MESH_SUFFIXES)}) in this folder")
+                raise InputError(f"{p}: no meshes ({', '.join(suffixes(MESH_READERS))}) in this folder")
             for f in meshes:
                 clouds += clouds_from_mesh(read_mesh(f), f.stem, points, noise_levels, seed)
         elif p.suffix == ".txt":
-            folder = p.parent.parent if p.parent.name == "lists" else p.parent
-            clouds += clouds_from_pcpnet(folder, read_list(p), cache, seed)
+            clouds += clouds_from_pcpnet(pcpnet.list_folder(p), pcpnet.read_list(p), cache, seed)
         elif p.suffix == ".xyz":
             clouds += clouds_from_pcpnet(p.parent, [p.stem], cache, seed)
         else:
@@ -172,10 +165,6 @@ class PatchSampler:
     def patches(self, flat: np.ndarray, ranks: np.ndarray, target: str = "cnd"):
         """Flat point ids (B,) and (N,) patch ranks → (patches (B, N, 3), targets (B, 3) in the PCA
         frame, U (B, 3, 3))."""
-        import torch
-
-        from models.cmgnet.patches import gather_patch_points, normalize_patches
-
         cid = np.searchsorted(self.offsets, flat, side="right") - 1
         raw = np.empty((len(flat), len(ranks), 3), np.float32)
         tgt = np.empty((len(flat), 3), np.float32)

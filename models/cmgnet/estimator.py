@@ -9,9 +9,10 @@ from typing import Optional
 
 import numpy as np
 
-from models.base import check_points, knn, normalize
-from pipeline.errors import ConfigError, InputError
-from pipeline.registry import ESTIMATORS
+from cmgpipe.core.errors import ConfigError, InputError
+from cmgpipe.core.registry import ESTIMATORS
+from cmgpipe.geometry.neighbours import knn
+from cmgpipe.geometry.points import check_points, normalize
 
 log = logging.getLogger(__name__)
 
@@ -104,19 +105,20 @@ class CMGNetEstimator:
             raise ConfigError(f"cmgnet: refine_deg must be an angle >= 0 degrees, got {self.refine_deg!r}")
 
     def load(self):
-        from models.cmgnet.inference import resolve_device
-        from models.cmgnet.weights import load_weights, shipped_weights
+        """(model, metadata) of the weights, from the process's model cache (``weights.MODELS``)."""
+        from cmgpipe.models.cmgnet.inference import resolve_device
+        from cmgpipe.models.cmgnet.weights import MODELS, shipped_weights
 
         path = self.weights or shipped_weights(self.preset)
         if path is None:
             raise InputError(f"cmgnet: no trained weights are shipped for preset {self.preset!r}; "
                              f"train with `cmgpipe train` and pass --weights PATH")
-        return load_weights(path, str(resolve_device(self.device)))
+        return MODELS.load(path, str(resolve_device(self.device)))
 
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
-        from models.cmgnet.inference import predict_cloud
-        from models.cmgnet.weights import default_refine_deg, default_views
+        from cmgpipe.models.cmgnet.inference import predict_cloud
+        from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
 
         model, meta = self.load()
         cfg = model.cfg

@@ -14,9 +14,9 @@ from typing import Optional
 import numpy as np
 import torch
 
-from models.cmgnet.network import CMGNet
-from models.cmgnet.patches import PatchIndex, normalize_patches, select_ranks
-from models.cmgnet.runtime import tune_allocator
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.models.cmgnet.network import CMGNet
+from cmgpipe.models.cmgnet.patches import PatchIndex, normalize_patches, select_ranks
 
 log = logging.getLogger(__name__)
 
@@ -25,8 +25,6 @@ def resolve_device(device: str = "auto") -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device == "cuda" and not torch.cuda.is_available():
-        from pipeline.errors import ConfigError
-
         raise ConfigError("--device cuda requested but CUDA is not available")
     return torch.device(device)
 
@@ -41,8 +39,6 @@ def _autocast(device: torch.device, precision: str):
 def predict_patches(model: CMGNet, patches: torch.Tensor, batch_size: int = 256, precision: str = "fp32") -> torch.Tensor:
     """(Q, N, 3) PCA-frame patches → (Q, 3) float32 normals in the PCA frame."""
     dev = next(model.parameters()).device
-    if dev.type == "cpu":
-        tune_allocator()
     out = []
     for s in range(0, len(patches), batch_size):
         x = patches[s:s + batch_size].to(dev)
@@ -98,8 +94,6 @@ def _ordered_ranks(cfg, views: int) -> list:
 
 
 def _check_views(cfg, views: int, refine_deg: Optional[float] = None):
-    from pipeline.errors import ConfigError
-
     if views < 1 or (views > 1 and not cfg.has_views):
         raise ConfigError(f"cmgnet: views={views}: needs views >= 1, and views > 1 needs a strided patch "
                           f"(patch_support {cfg.patch_support} > patch_size {cfg.patch_size})")

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.cmgnet.native import native_library
+from cmgpipe.models.cmgnet.native import native_library
 
 
 def float32_on_cpu(t: torch.Tensor):

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from models.cmgnet.native import native_library
+from cmgpipe.models.cmgnet.native import native_library
 
 MIN_ROWS_PER_THREAD = 512
 

@@ -15,11 +15,25 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.layers import (EDGE_CHUNK, ChannelBN, Dense, _native_for, affine_relu, flat_neighbours,
-                                  float32_on_cpu, gather, gather_add_max, in_chunks, linear_relu,
-                                  max_neighbour_distance, max_over_points, rows_at, scaled_offsets)
-from models.cmgnet.neighbours import PatchNeighbours
+from cmgpipe.models.cmgnet.config import CMGNetConfig
+from cmgpipe.models.cmgnet.layers import (
+    EDGE_CHUNK,
+    ChannelBN,
+    Dense,
+    _native_for,
+    affine_relu,
+    flat_neighbours,
+    float32_on_cpu,
+    gather,
+    gather_add_max,
+    in_chunks,
+    linear_relu,
+    max_neighbour_distance,
+    max_over_points,
+    rows_at,
+    scaled_offsets,
+)
+from cmgpipe.models.cmgnet.neighbours import PatchNeighbours
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:

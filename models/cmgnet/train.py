@@ -15,13 +15,15 @@ from typing import List, Optional
 import numpy as np
 import torch
 
-from models.cmgnet.config import get_preset
-from models.cmgnet.data import PatchSampler, TrainingCloud
-from models.cmgnet.inference import resolve_device
-from models.cmgnet.loss import cmgnet_loss
-from models.cmgnet.network import CMGNet
-from models.cmgnet.runtime import tune_allocator
-from pipeline.errors import ConfigError
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.io import atomic_path
+from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
+from cmgpipe.models.cmgnet.config import CMGNetConfig, get_preset
+from cmgpipe.models.cmgnet.data import PatchSampler, TrainingCloud
+from cmgpipe.models.cmgnet.inference import predict_cloud, resolve_device
+from cmgpipe.models.cmgnet.loss import cmgnet_loss
+from cmgpipe.models.cmgnet.network import CMGNet
+from cmgpipe.models.cmgnet.weights import load_weights, save_weights, sha256
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +51,7 @@ class TrainConfig:
     device: str = "auto"
     checkpoint_minutes: float = 5.0
     val_queries: int = 400
-    threads: int = 0
+    threads: int = 0  # recorded with the recipe; the ``train`` command applies it
     data: List[str] = field(default_factory=list)
     val_data: List[str] = field(default_factory=list)
     model_config: Optional[dict] = None  # overrides the preset's sizes (e.g. tiny models in tests)
@@ -58,20 +60,20 @@ class TrainConfig:
 
 
 class Trainer:
-    """Owns the model, optimiser, sampler and run folder; ``fit()`` runs or resumes to the end."""
+    """Owns the model, optimiser, sampler and run folder; ``fit()`` runs or resumes to the end.
+
+    Torch's global random state is left alone: the model is initialised from ``cfg.seed`` and the
+    training loop draws from the Trainer's own torch random state (saved in checkpoints), each inside
+    ``torch.random.fork_rng``. Nothing is written before ``fit()`` or ``save()``."""
 
     def __init__(self, cfg: TrainConfig, train: List[TrainingCloud], val: List[TrainingCloud], run_dir: Path):
         self.cfg, self.train_clouds, self.val_clouds, self.run_dir = cfg, train, val, Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
-        tune_allocator()
-        torch.manual_seed(cfg.seed)
         self.device = resolve_device(cfg.device)
-        from models.cmgnet.config import CMGNetConfig
-
         mcfg = CMGNetConfig.from_dict(cfg.model_config) if cfg.model_config else get_preset(cfg.preset)
-        self.model = CMGNet(mcfg).to(self.device)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            self.model = CMGNet(mcfg).to(self.device)
+            self.torch_rng = torch.get_rng_state()
         self.ckpt = self.run_dir / "checkpoint.pt"
         # a resumed run takes its weights and its record of the init entry from the checkpoint
         self.init_meta = self._load_init(cfg.init) if cfg.init and not self.ckpt.exists() else None
@@ -85,8 +87,6 @@ class Trainer:
     def _load_init(self, path: str) -> dict:
         """Start from a weights entry (same architecture; ``patch_support`` may differ, it changes no
         weight). Returns what the export records: path, sha256, and the entry's own training summary."""
-        from models.cmgnet.weights import load_weights, sha256
-
         model, meta = load_weights(path)
         if dataclasses.replace(model.cfg, patch_support=self.model.cfg.patch_support) != self.model.cfg:
             raise ConfigError(f"{path}: its {meta.get('preset', '?')} config differs from this run's model")
@@ -102,12 +102,10 @@ class Trainer:
         return {"model": self.model.state_dict(), "opt": self.opt.state_dict(), "epoch": self.epoch,
                 "step_in_epoch": self.step_in_epoch, "samples_seen": self.samples_seen,
                 "best_val": self.best_val, "history": json.dumps(self.history),
-                "train_config": json.dumps(asdict(self.cfg)), "torch_rng": torch.get_rng_state(),
+                "train_config": json.dumps(asdict(self.cfg)), "torch_rng": self.torch_rng,
                 "init_meta": json.dumps(self.init_meta)}
 
     def save(self):
-        from pipeline.io import atomic_path
-
         with atomic_path(self.ckpt) as tmp:
             torch.save(self.state_dict(), tmp)
         log.info("checkpoint: epoch %d step %d", self.epoch, self.step_in_epoch)
@@ -122,7 +120,7 @@ class Trainer:
         self.samples_seen, self.best_val = int(s["samples_seen"]), float(s["best_val"])
         self.history = json.loads(s["history"])
         self.init_meta = json.loads(s.get("init_meta", "null"))
-        torch.set_rng_state(s["torch_rng"])
+        self.torch_rng = s["torch_rng"]
         log.info("resumed at epoch %d step %d", self.epoch, self.step_in_epoch)
         return True
 
@@ -137,9 +135,6 @@ class Trainer:
 
     def validate(self) -> dict:
         """RMS unoriented angle to the CND targets (degrees), per noise level and overall."""
-        from models.cmgnet.inference import predict_cloud
-        from stages.score import rms, unoriented_angles_deg
-
         if not self._val_sets:
             return {}
         per = {}
@@ -161,9 +156,16 @@ class Trainer:
 
     # --- loop ---
     def fit(self, progress: bool = True) -> dict:
+        """Train to ``cfg.epochs`` from where the run stands (checkpointing as it goes) → last validation."""
+        with torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(self.torch_rng)
+            return self._fit(progress)
+
+    def _fit(self, progress: bool) -> dict:
         from tqdm.auto import tqdm
 
         cfg = self.cfg
+        self.run_dir.mkdir(parents=True, exist_ok=True)
         csv_path = self.run_dir / "log.csv"
         fields = ["epoch", "step", "lr", "loss", "normal", "weight", "ortho", "zdir", "samples_per_s"]
         new_csv = not csv_path.exists()
@@ -203,6 +205,7 @@ class Trainer:
                 bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{sps:.1f}")
                 bar.update(1)
                 if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
+                    self.torch_rng = torch.get_rng_state()
                     self.save()
                     last_ckpt = time.time()
             val = self.validate()
@@ -215,6 +218,7 @@ class Trainer:
                 torch.save(self.model.state_dict(), self.run_dir / "best.pt")
             self.epoch += 1
             self.step_in_epoch = 0
+            self.torch_rng = torch.get_rng_state()
             self.save()
             last_ckpt = time.time()
         bar.close()
@@ -225,8 +229,6 @@ class Trainer:
                command: Optional[str] = None) -> dict:
         """Write a weights entry (best validation state by default) with its training record
         (``command``: the command line that started the run, when known)."""
-        from models.cmgnet.weights import save_weights
-
         best = self.run_dir / "best.pt"
         if use_best and best.exists():
             self.model.load_state_dict(torch.load(best, map_location=self.device, weights_only=True))

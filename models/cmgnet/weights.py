@@ -8,14 +8,16 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections import OrderedDict
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 
-from models.cmgnet.config import CMGNetConfig
-from models.cmgnet.network import CMGNet, count_parameters
-from pipeline.errors import InputError
+from cmgpipe.core.errors import InputError
+from cmgpipe.core.io import atomic_path, write_text
+from cmgpipe.models.cmgnet.config import CMGNetConfig
+from cmgpipe.models.cmgnet.network import CMGNet, count_parameters
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
@@ -48,8 +50,6 @@ def default_refine_deg(meta: dict) -> Optional[float]:
 
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
     """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns the metadata."""
-    from pipeline.io import atomic_path, write_text
-
     path = Path(path).with_suffix(".pt")
     sd = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().clone()
           for k, v in model.state_dict().items()}
@@ -62,8 +62,9 @@ def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, 
     return info
 
 
-def load_weights(path, device: str = "cpu") -> Tuple[CMGNet, dict]:
-    """Build the model described by ``path``'s metadata and load its state_dict (eval mode, float32)."""
+def load_weights(path, device: str = "cpu", digest: Optional[str] = None) -> Tuple[CMGNet, dict]:
+    """Build the model described by ``path``'s metadata and load its state_dict (eval mode, float32).
+    ``digest``: the file's sha256 when the caller has it already."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: weights file not found")
@@ -74,7 +75,7 @@ def load_weights(path, device: str = "cpu") -> Tuple[CMGNet, dict]:
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as e:
         raise InputError(f"{meta_path}: invalid JSON ({e.msg})") from None
-    if meta.get("sha256") and meta["sha256"] != sha256(path):
+    if meta.get("sha256") and meta["sha256"] != (digest or sha256(path)):
         raise InputError(f"{path}: sha256 does not match its metadata (corrupt or replaced file)")
     cfg = CMGNetConfig.from_dict(meta.get("config", {}))
     model = CMGNet(cfg)
@@ -88,3 +89,39 @@ def load_weights(path, device: str = "cpu") -> Tuple[CMGNet, dict]:
         raise InputError(f"{path}: state_dict does not match the {meta.get('preset', '?')} model "
                          f"({str(e).splitlines()[0]})") from None
     return model.to(device).eval(), meta
+
+
+class ModelCache:
+    """Loaded models keyed by (resolved path, sha256, device), least recently used dropped past
+    ``maxsize``. A file's sha256 is remembered by (path, size, mtime), so a repeated load neither
+    re-reads nor re-hashes it; a changed file is hashed and loaded again. Cached models are shared:
+    treat them as read-only."""
+
+    def __init__(self, maxsize: int = 4):
+        self.maxsize = maxsize
+        self._digests: Dict[tuple, str] = {}
+        self._models: "OrderedDict[tuple, Tuple[CMGNet, dict]]" = OrderedDict()
+
+    def digest(self, path: Path) -> str:
+        st = path.stat()
+        key = (str(path), st.st_size, st.st_mtime_ns)
+        if key not in self._digests:
+            self._digests[key] = sha256(path)
+        return self._digests[key]
+
+    def load(self, path, device: str = "cpu") -> Tuple[CMGNet, dict]:
+        path = Path(path).resolve()
+        if not path.exists():
+            raise InputError(f"{path}: weights file not found")
+        key = (str(path), self.digest(path), str(device))
+        if key in self._models:
+            self._models.move_to_end(key)
+            return self._models[key]
+        entry = load_weights(path, device, digest=key[1])
+        self._models[key] = entry
+        while len(self._models) > self.maxsize:
+            self._models.popitem(last=False)
+        return entry
+
+
+MODELS = ModelCache()

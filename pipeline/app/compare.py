@@ -17,16 +17,29 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import numpy as np
 
-from pipeline.errors import CmgpipeError
+from cmgpipe.app import recipes
+from cmgpipe.core import pcpnet
+from cmgpipe.core.composition import Pipeline
+from cmgpipe.core.errors import CmgpipeError, ConfigError
+from cmgpipe.core.io import MESH_READERS, atomic_path, suffixes, write_mesh, write_text
+from cmgpipe.core.metric_table import METRICS, by_family
+from cmgpipe.core.registry import ESTIMATORS, ORIENTERS, RECONSTRUCTORS
+from cmgpipe.core.report import package_versions
+from cmgpipe.core.specs import number_list, parse_spec, split_specs
+from cmgpipe.geometry.closest import closest_on_mesh
+from cmgpipe.geometry.metrics import pgp_curve
+from cmgpipe.geometry.shapes import SHAPES
 
 log = logging.getLogger(__name__)
 PGP_CURVE = list(range(0, 31))
-NORMAL_KEYS = ("normal_rmse_deg", "normal_cnd_deg", "pgp5", "pgp10", "pgp15", "pgp20", "pgp25", "pgp30", "pgp_auc")
+NORMAL_KEYS = tuple(by_family("normals"))
 SURFACE_KEYS = ("cd", "smd", "hausdorff", "fscore", "orientation_error_rate")
+TABLE_METRICS = ("normal_cnd_deg", "normal_rmse_deg", "pgp_auc", "smd", "cd", "hausdorff", "fscore",
+                 "normals_seconds")
 
 
 @dataclass(frozen=True)
@@ -62,25 +75,33 @@ class Cell:
     def shape_name(self) -> str:
         return Path(self.shape).stem if Path(self.shape).suffix else self.shape
 
+    def pipeline(self) -> Pipeline:
+        """The cell's run, from the same recipes as ``cmgpipe reconstruct``."""
+        name, params = parse_spec(self.estimator)
+        steps = (recipes.load_steps(self.shape, self.points, noise=self.noise, density=self.density,
+                                    outliers=self.outliers)
+                 + recipes.normal_steps(name, params, self.orient))
+        if self.downstream:
+            steps += recipes.surface_steps(self.denoise, None, self.reconstructor,
+                                           {"depth": self.depth}, samples=max(20_000, self.points))
+        return Pipeline(steps, seed=self.seed)
+
 
 def expand_shapes(specs: List[str]) -> List[str]:
     """Built-in names, mesh/cloud files, folders of meshes, PCPNet list files → list of shape specs."""
-    from pipeline.io import MESH_SUFFIXES, read_list
-    from stages.shapes import SHAPES
-
+    mesh_suffixes = suffixes(MESH_READERS)
     out = []
     for spec in specs:
         p = Path(spec)
         if spec in SHAPES:
             out.append(spec)
         elif p.is_dir():
-            found = sorted(str(f) for f in p.iterdir() if f.suffix.lower() in MESH_SUFFIXES)
+            found = sorted(str(f) for f in p.iterdir() if f.suffix.lower() in mesh_suffixes)
             if not found:
                 raise CmgpipeError(f"{p}: no meshes in this folder")
             out += found
         elif p.suffix == ".txt" and p.exists():
-            folder = p.parent.parent if p.parent.name == "lists" else p.parent
-            out += [str(folder / f"{n}.xyz") for n in read_list(p)]
+            out += [str(f) for f in pcpnet.list_shapes(p)]
         elif p.exists():
             out.append(str(p))
         else:
@@ -88,78 +109,77 @@ def expand_shapes(specs: List[str]) -> List[str]:
     return out
 
 
-def build_grid(shapes, noises, estimators, densities=(None,), outliers=(0.0,), orient="oracle", denoise=(False,),
-               reconstructor="open3d", depth=8, points=20_000, seed=0, downstream=True) -> List[Cell]:
-    from stages.normals import build_estimator, parse_estimator_spec
+@dataclass(frozen=True)
+class Grid:
+    """The axes of a comparison; ``cells()`` is their product, in order."""
 
-    for e in estimators:  # fail early on a bad estimator spec
-        build_estimator(*parse_estimator_spec(e))
-    return [Cell(s, float(n), d, float(o), e, orient, bool(dn), reconstructor, int(depth), int(points), int(seed),
-                 downstream)
-            for s, n, d, o, e, dn in itertools.product(shapes, noises, densities, outliers, estimators, denoise)]
+    shapes: Tuple[str, ...]
+    noises: Tuple[float, ...]
+    estimators: Tuple[str, ...]
+    densities: Tuple[Optional[str], ...] = (None,)
+    outliers: Tuple[float, ...] = (0.0,)
+    orient: str = "oracle"
+    denoise: Tuple[bool, ...] = (False,)
+    reconstructor: str = "open3d"
+    depth: int = 8
+    points: int = 20_000
+    seed: int = 0
+    downstream: bool = True
 
+    def __post_init__(self):
+        for axis in ("shapes", "noises", "estimators", "densities", "outliers", "denoise"):
+            if not getattr(self, axis):
+                raise ConfigError(f"compare: no {axis} given")
+        for e in self.estimators:  # fail early on a bad estimator spec
+            ESTIMATORS.build(*parse_spec(e))
+        ORIENTERS.build(self.orient)
+        RECONSTRUCTORS.build(self.reconstructor, {"depth": self.depth})
+        bad = [d for d in self.densities if d not in (None, "stripes", "gradient")]
+        if bad:
+            raise ConfigError(f"compare: unknown density {bad[0]!r}; valid: none, stripes, gradient")
 
-def _load_steps(cell: Cell):
-    from pipeline.io import is_mesh_file
-    from pipeline.stage import stage_from_config as S
-    from stages.shapes import SHAPES
+    @classmethod
+    def from_options(cls, shapes: str, noise: str, estimators: str, density: str = "none", outliers: str = "0",
+                     orient: str = "oracle", denoise: str = "off", **kw) -> "Grid":
+        """The grid from the CLI's comma-separated option strings."""
+        return cls(shapes=tuple(expand_shapes([s.strip() for s in shapes.split(",") if s.strip()])),
+                   noises=tuple(number_list(noise, "--noise", minimum=0)),
+                   estimators=tuple(split_specs(estimators)),
+                   densities=tuple(None if d.strip() in ("none", "") else d.strip() for d in density.split(",")),
+                   outliers=tuple(number_list(outliers, "--outliers", minimum=0)), orient=orient,
+                   denoise=tuple({"off": [False], "on": [True], "both": [False, True]}[denoise]), **kw)
 
-    if cell.shape in SHAPES:
-        steps = [("load", S("shape", {"shape": cell.shape, "points": cell.points}))]
-    else:
-        steps = [("load", S("read", {"path": cell.shape, "points": cell.points}))]
-        if not is_mesh_file(cell.shape) and "_noise_white_" in Path(cell.shape).stem:
-            return steps  # a PCPNet noisy shape: already corrupted
-    if cell.noise or cell.density or cell.outliers:
-        steps.append(("corrupt", S("corrupt", {"noise": cell.noise, "density": cell.density,
-                                               "outliers": cell.outliers})))
-    return steps
+    def cells(self) -> List[Cell]:
+        return [Cell(s, float(n), d, float(o), e, self.orient, bool(dn), self.reconstructor, int(self.depth),
+                     int(self.points), int(self.seed), self.downstream)
+                for s, n, d, o, e, dn in itertools.product(self.shapes, self.noises, self.densities, self.outliers,
+                                                           self.estimators, self.denoise)]
 
 
 def run_cell(cell: Cell, out_dir: str) -> dict:
     """Run one cell; returns its result row (status ok or error). Writes mesh and arrays for plots."""
-    from pipeline.composition import Pipeline
-    from pipeline.stage import stage_from_config as S
-    from stages.normals import parse_estimator_spec
-    from stages.reference import closest_on_mesh, reference_normals
-    from stages.score import pgp_curve, unoriented_angles_deg
-
     out = Path(out_dir)
     row = {"key": cell.key, **dataclasses.asdict(cell), "shape_name": cell.shape_name, "status": "ok", "error": ""}
     t0 = time.perf_counter()
     try:
-        name, params = parse_estimator_spec(cell.estimator)
-        steps = _load_steps(cell) + [("normals", S("normals", {"method": name, "params": params})),
-                                     ("orient", S("orient", {"method": cell.orient})),
-                                     ("score_normals", S("score_normals"))]
-        state, rep = Pipeline(steps, seed=cell.seed).run()
+        state, rep = cell.pipeline().run()
         c = state.cloud
-        ref = reference_normals(state, c.points)
         arrays = {"points": c.points}
-        if ref is not None:
-            valid = np.isfinite(ref).all(axis=1)
-            err = np.full(len(c.points), np.nan)
-            err[valid] = unoriented_angles_deg(c.normals[valid], ref[valid])
-            row["pgp_curve"] = [float(v) for v in pgp_curve(err[valid], PGP_CURVE)]
-            arrays["angle_err"] = err
-        stages = list(rep.stages)
+        if "angle_error_deg" in state.extras:
+            err, q = state.extras["angle_error_deg"], state.extras["angle_error_index"]
+            row["pgp_curve"] = [float(v) for v in pgp_curve(err[np.isfinite(err)], PGP_CURVE)]
+            arrays = {"points": c.points[q], "angle_err": err}
         if cell.downstream:
-            down = ([("denoise", S("denoise"))] if cell.denoise else []) + [
-                ("reconstruct", S("reconstruct", {"reconstructor": cell.reconstructor, "depth": cell.depth})),
-                ("score", S("score", {"samples": max(20_000, cell.points)}))]
-            state, rep2 = Pipeline(down, seed=cell.seed).run(state)
-            stages += rep2.stages
-            from pipeline.io import write_mesh
-
             write_mesh(out / "meshes" / f"{cell.key}.ply", state.mesh)
             if state.gt_mesh is not None:
                 arrays["mesh_vertices"] = state.mesh.vertices
                 arrays["mesh_dist"] = closest_on_mesh(state.gt_mesh, state.mesh.vertices)[0] / state.unit
         row.update({k: float(v) for k, v in state.metrics.items() if isinstance(v, (int, float))})
-        row["seconds"] = {s.name: s.seconds for s in stages}
+        row["seconds"] = {s.name: s.seconds for s in rep.stages}
         row["normals_seconds"] = row["seconds"].get("normals")
         rng = np.random.default_rng(0)
-        keep = rng.choice(len(c.points), size=min(20_000, len(c.points)), replace=False)
+        n = len(arrays["points"])
+        keep = rng.choice(n, size=min(20_000, n), replace=False)
         np.savez_compressed(out / "cells" / f"{cell.key}.npz",
                             **{k: (v[keep] if k in ("points", "angle_err") else v) for k, v in arrays.items()})
     except Exception as e:  # a failing cell is recorded, not fatal
@@ -167,9 +187,6 @@ def run_cell(cell: Cell, out_dir: str) -> dict:
         row["error"] = f"{type(e).__name__}: {e}".splitlines()[0]
         log.debug("cell %s failed:\n%s", cell.key, traceback.format_exc())
     row["total_seconds"] = time.perf_counter() - t0
-    from pipeline.composition import package_versions
-    from pipeline.io import write_text
-
     row["versions"] = package_versions()
     write_text(out / "cells" / f"{cell.key}.json", json.dumps(row, indent=1))
     return row
@@ -221,8 +238,6 @@ CSV_COLUMNS = ["key", "shape", "shape_name", "noise", "density", "outliers", "es
 
 def write_tables(rows: List[dict], out_dir) -> None:
     """results.csv, results.json and summary.md (paper-style tables)."""
-    from pipeline.io import atomic_path, write_text
-
     out = Path(out_dir)
     with atomic_path(out / "results.csv") as tmp:
         with open(tmp, "w", newline="") as fh:
@@ -239,8 +254,9 @@ def _mean(vals):
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def paper_table(rows: List[dict], metric: str, fmt: str = "{:.2f}") -> str:
+def paper_table(rows: List[dict], metric: str) -> str:
     """Rows: estimators; columns: noise levels; cell = mean of ``metric`` over shapes (ok cells)."""
+    fmt = METRICS[metric].fmt
     ok = [r for r in rows if r["status"] == "ok"]
     ests = list(dict.fromkeys(r["estimator"] for r in rows))
     noises = sorted({r["noise"] for r in rows})
@@ -260,10 +276,11 @@ def summary_markdown(rows: List[dict]) -> str:
     parts = [f"# Normal estimator comparison\n\n{len(ok)} cells ok, {len(bad)} failed. Shapes: {', '.join(shapes)}. "
              f"Orientation: {', '.join(orient)} (oracle = sign from ground truth, so downstream numbers compare the "
              "estimators' directions, not their orientation). Values are means over shapes.\n"]
-    for metric, fmt in (("normal_cnd_deg", "{:.2f}"), ("normal_rmse_deg", "{:.2f}"), ("pgp_auc", "{:.3f}"),
-                        ("smd", "{:.5f}"), ("cd", "{:.2e}"), ("fscore", "{:.3f}"), ("normals_seconds", "{:.2f}")):
+    for metric in TABLE_METRICS:
         if any(metric in r for r in ok):
-            parts.append(f"## {metric}\n\n" + paper_table(rows, metric, fmt) + "\n")
+            m = METRICS[metric]
+            parts.append(f"## {metric}: {m.label}\n\n{m.definition}" + (f" ({m.unit}; {m.better} is better)."
+                         if m.unit else f" ({m.better} is better).") + "\n\n" + paper_table(rows, metric) + "\n")
     if bad:
         parts.append("## Failed cells\n\n" + "\n".join(f"- {r['shape_name']} σ={r['noise']:g} {r['estimator']}: {r['error']}"
                                                       for r in bad) + "\n")

@@ -11,7 +11,7 @@ from typing import List, Tuple
 
 import numpy as np
 
-from pipeline.data import Mesh
+from cmgpipe.core.data import Mesh
 
 
 def random_profile(rng: np.random.Generator, arc_points: int = 24) -> np.ndarray:

@@ -12,8 +12,9 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from models.cmgnet.data import TrainingCloud, load_sources
-from stages.score import rms, unoriented_angles_deg
+from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
+from cmgpipe.models.cmgnet.data import TrainingCloud, load_sources
+from cmgpipe.models.pca import PCAEstimator
 
 log = logging.getLogger(__name__)
 
@@ -68,8 +69,6 @@ def evaluate(test_specs: List[str], val_specs: List[str], estimators: Dict[str, 
              queries: int = 2000, noise_levels=(0.0, 0.00125, 0.006, 0.012), pca_ks=(16, 32, 64, 128, 256),
              seed: int = 0) -> dict:
     """Run the table. ``estimators``: name → estimator object (PCA with validated k is added)."""
-    from models.pca import PCAEstimator
-
     test = load_sources(test_specs, points, noise_levels, seed=seed + TEST_SEED)
     val = load_sources(val_specs, points, noise_levels, seed=seed + VAL_SEED) if val_specs else test
     val_scores = {k: score_estimator(PCAEstimator(k=k), val, queries // 2, seed) for k in pca_ks}

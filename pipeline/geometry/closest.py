@@ -10,7 +10,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from pipeline.data import Mesh, PointCloud, State
+from cmgpipe.core.data import Mesh, PointCloud, State
 
 
 def raycasting_scene(mesh: Mesh):

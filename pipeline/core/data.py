@@ -12,7 +12,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from pipeline.errors import InputError
+from cmgpipe.core.errors import InputError
 
 
 def _as_points(a, name: str = "points") -> np.ndarray:
@@ -91,6 +91,13 @@ class PointCloud:
     def bbox_diagonal(self) -> float:
         """Length of the axis-aligned bounding-box diagonal (float)."""
         return bbox_diagonal(self.points)
+
+    @classmethod
+    def from_open3d(cls, pc, **meta) -> "PointCloud":
+        """An ``open3d.geometry.PointCloud`` (points, and normals and colours when it has them)."""
+        return cls(np.asarray(pc.points, np.float32),
+                   normals=np.asarray(pc.normals, np.float32) if pc.has_normals() else None,
+                   colors=np.asarray(pc.colors, np.float32) if pc.has_colors() else None, meta=dict(meta))
 
     def to_open3d(self):
         import open3d as o3d
@@ -177,6 +184,8 @@ class State:
         scale: the unit length (bbox diagonal of the clean shape) for fractions given by users.
         metrics: metrics so far (float values).
         seed: the run's seed; stages derive their own generators from it.
+        device: torch device for learned providers that are not given one (auto | cpu | cuda).
+        extras: per-point arrays that stages leave for reports (e.g. ``angle_error_deg``).
     """
 
     cloud: Optional[PointCloud] = None
@@ -186,6 +195,7 @@ class State:
     scale: Optional[float] = None
     metrics: dict = field(default_factory=dict)
     seed: int = 0
+    device: str = "auto"
     extras: dict = field(default_factory=dict)
 
     def replace(self, **changes) -> "State":

@@ -1,91 +1,16 @@
-"""Pipelines of named stages, their YAML form, and the run report."""
+"""Pipelines of named stages (scikit-learn style) and their data form (PDAL style: YAML or a dict)."""
 from __future__ import annotations
 
-import json
 import logging
-import platform
 import time
-from dataclasses import asdict, dataclass, field
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
-import numpy as np
-
-from pipeline.data import State
-from pipeline.errors import ConfigError
-from pipeline.stage import Stage, stage_from_config
+from cmgpipe.core.data import State
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.report import Report, StageRecord, jsonable
+from cmgpipe.core.stage import Stage, stage_from_config
 
 log = logging.getLogger(__name__)
-
-METRIC_DEFINITIONS = {
-    "cd": "Chamfer distance (paper Eq. 1): mean squared nearest distance recon→GT plus GT→recon, "
-          "distances divided by the GT bbox diagonal",
-    "smd": "surface mean distance: 0.5 * (mean dist recon→GT surface + mean dist GT→recon surface) / GT diagonal",
-    "hausdorff": "max of both one-sided maximum distances / GT diagonal",
-    "fscore": "harmonic mean of precision (recon samples within tau of GT) and recall (GT samples within tau "
-              "of recon), tau a fraction of the GT diagonal",
-    "normal_rmse_deg": "RMS unoriented angle (degrees) to the annotated normals of the query points",
-    "normal_cnd_deg": "RMS unoriented angle (degrees) to the normal of the closest clean-surface point (CND)",
-    "pgp{a}": "fraction of query points with unoriented angle error (CND) below a degrees",
-    "pgp_auc": "area under the PGP curve over 0..30 degrees, normalised to [0, 1]",
-    "orientation_error_rate": "fraction of oriented normals pointing against the ground-truth normal",
-}
-
-
-def package_versions() -> Dict[str, str]:
-    from importlib import metadata
-
-    out = {"python": platform.python_version()}
-    for pkg in ("cmgpipe", "numpy", "scipy", "open3d", "torch", "pymeshlab", "click"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "missing"
-    return out
-
-
-@dataclass
-class StageRecord:
-    name: str
-    type: str
-    params: Dict[str, Any]
-    seconds: float
-    summary: str
-
-
-@dataclass
-class Report:
-    """The record of one run: stages applied, metrics, seed and package versions."""
-
-    stages: List[StageRecord] = field(default_factory=list)
-    metrics: Dict[str, float] = field(default_factory=dict)
-    seed: int = 0
-    versions: Dict[str, str] = field(default_factory=package_versions)
-    definitions: Dict[str, str] = field(default_factory=lambda: dict(METRIC_DEFINITIONS))
-
-    def to_dict(self) -> dict:
-        return _jsonable(asdict(self))
-
-    def to_json(self, **kw) -> str:
-        return json.dumps(self.to_dict(), indent=2, **kw)
-
-    @property
-    def total_seconds(self) -> float:
-        return float(sum(s.seconds for s in self.stages))
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
-
 
 Step = Tuple[str, Stage]
 
@@ -127,13 +52,17 @@ class Pipeline:
     def named_steps(self) -> Dict[str, Stage]:
         return dict(self.steps)
 
-    def run(self, state: Optional[State] = None, progress: bool = False) -> Tuple[State, Report]:
-        """Apply every stage in order → (final state, report). ``progress``: a bar over stages."""
+    def run(self, state: Optional[State] = None, progress: bool = False,
+            device: Optional[str] = None) -> Tuple[State, Report]:
+        """Apply every stage in order → (final state, report). ``progress``: a bar over stages;
+        ``device``: the torch device for learned providers not given one (default: the state's)."""
         from tqdm.auto import tqdm
 
         state = state if state is not None else State(seed=self.seed)
         if state.seed != self.seed:
             state = state.replace(seed=self.seed)
+        if device is not None and state.device != device:
+            state = state.replace(device=device)
         report = Report(seed=self.seed)
         bar = tqdm(self.steps, unit="stage", disable=not progress, leave=False)
         for name, stage in bar:
@@ -150,7 +79,7 @@ class Pipeline:
     # --- pipelines as data (PDAL) ---
     def to_config(self) -> dict:
         return {"seed": self.seed,
-                "steps": [{"name": n, "type": s.type_name, "params": _jsonable(s.get_params())}
+                "steps": [{"name": n, "type": s.type_name, "params": jsonable(s.get_params())}
                           for n, s in self.steps]}
 
     @classmethod

@@ -1,4 +1,7 @@
-"""Comparison plots (matplotlib, headless Agg) and the self-contained HTML report."""
+"""Comparison plots and the self-contained HTML report.
+
+Figures are plain ``matplotlib.figure.Figure`` objects rendered straight to PNG: no pyplot, no
+process-wide backend choice."""
 from __future__ import annotations
 
 import base64
@@ -8,34 +11,32 @@ from typing import Dict, List
 
 import numpy as np
 
-from pipeline.compare import PGP_CURVE, paper_table
+from cmgpipe.app.compare import PGP_CURVE, TABLE_METRICS, paper_table
+from cmgpipe.core.io import atomic_path, write_text
+from cmgpipe.core.metric_table import METRICS
 
 
-def _plt():
-    import matplotlib
+def _figure(rows: int = 1, cols: int = 1, figsize=(5, 3.6)):
+    """(figure, (rows, cols) array of axes)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(rows, cols, squeeze=False)
 
 
 def _save(fig, path: Path) -> str:
-    from pipeline.io import atomic_path
-
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
-    _plt().close(fig)
     return path.name
 
 
 def pgp_curves(rows, out: Path) -> List[str]:
     """One PNG per noise level: PGP(α) for α = 0…30°, mean over shapes, one line per estimator."""
-    plt = _plt()
     names = []
     ok = [r for r in rows if r["status"] == "ok" and r.get("pgp_curve")]
     for noise in sorted({r["noise"] for r in ok}):
-        fig, ax = plt.subplots(figsize=(5, 3.6))
+        fig, axes = _figure()
+        ax = axes[0][0]
         for est in dict.fromkeys(r["estimator"] for r in ok):
             curves = [r["pgp_curve"] for r in ok if r["noise"] == noise and r["estimator"] == est]
             if curves:
@@ -49,17 +50,18 @@ def pgp_curves(rows, out: Path) -> List[str]:
 
 
 def metrics_vs_noise(rows, out: Path) -> str:
-    plt = _plt()
     ok = [r for r in rows if r["status"] == "ok"]
-    keys = [k for k in ("normal_cnd_deg", "normal_rmse_deg", "smd", "fscore") if any(k in r for r in ok)] or ["normals_seconds"]
-    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4), squeeze=False)
+    keys = [k for k in ("normal_cnd_deg", "normal_rmse_deg", "smd", "fscore") if any(k in r for r in ok)]
+    keys = keys or ["normals_seconds"]
+    fig, axes = _figure(1, len(keys), figsize=(4 * len(keys), 3.4))
     noises = sorted({r["noise"] for r in ok})
     for ax, k in zip(axes[0], keys):
         for est in dict.fromkeys(r["estimator"] for r in ok):
             ys = [np.nanmean([r.get(k, np.nan) for r in ok if r["estimator"] == est and r["noise"] == n] or [np.nan])
                   for n in noises]
             ax.plot(noises, ys, marker="o", label=est)
-        ax.set(xlabel="noise (fraction of diagonal)", title=k)
+        ax.set(xlabel="noise (fraction of diagonal)", title=METRICS[k].label,
+               ylabel=f"{k} ({METRICS[k].unit})" if METRICS[k].unit else k)
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     return _save(fig, out / "metrics_vs_noise.png")
@@ -67,9 +69,9 @@ def metrics_vs_noise(rows, out: Path) -> str:
 
 def pareto(rows, out: Path) -> str:
     """Accuracy (CND) against seconds of the normals stage, one point per estimator (mean)."""
-    plt = _plt()
     ok = [r for r in rows if r["status"] == "ok" and r.get("normal_cnd_deg") is not None]
-    fig, ax = plt.subplots(figsize=(5, 3.6))
+    fig, axes = _figure()
+    ax = axes[0][0]
     for est in dict.fromkeys(r["estimator"] for r in ok):
         rs = [r for r in ok if r["estimator"] == est]
         x, y = np.mean([r["normals_seconds"] for r in rs]), np.mean([r["normal_cnd_deg"] for r in rs])
@@ -103,7 +105,6 @@ def _scatter_view(ax, pts, vals, vmax, title):
 def error_images(rows, out: Path, max_cells: int = 12) -> List[str]:
     """Per cell: the cloud coloured by angle error and the reconstruction's vertices coloured by
     distance to ground truth (orthographic oblique view, matplotlib, headless)."""
-    plt = _plt()
     names = []
     ok = [r for r in rows if r["status"] == "ok"]
     # prefer the noisiest level: where estimators differ most
@@ -114,7 +115,7 @@ def error_images(rows, out: Path, max_cells: int = 12) -> List[str]:
             continue
         d = np.load(f)
         has_mesh = "mesh_dist" in d
-        fig, axes = plt.subplots(1, 2 if has_mesh else 1, figsize=(7 if has_mesh else 3.6, 3.4), squeeze=False)
+        fig, axes = _figure(1, 2 if has_mesh else 1, figsize=(7 if has_mesh else 3.6, 3.4))
         if "angle_err" in d:
             err = np.nan_to_num(d["angle_err"], nan=90.0)
             sc = _scatter_view(axes[0][0], d["points"], err, 30, f"angle error (deg) {r['estimator']}")
@@ -148,8 +149,6 @@ def _md_table_to_html(md: str) -> str:
 
 def write_html(rows, plots: Dict[str, List[str]], out_dir) -> Path:
     """One self-contained report.html: tables and every image embedded as base64."""
-    from pipeline.io import write_text
-
     out = Path(out_dir)
     ok = [r for r in rows if r["status"] == "ok"]
     bad = [r for r in rows if r["status"] != "ok"]
@@ -159,10 +158,13 @@ def write_html(rows, plots: Dict[str, List[str]], out_dir) -> Path:
         return f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(name)}</figcaption></figure>'
 
     sections = []
-    for metric, fmt in (("normal_cnd_deg", "{:.2f}"), ("normal_rmse_deg", "{:.2f}"), ("pgp_auc", "{:.3f}"),
-                        ("smd", "{:.5f}"), ("cd", "{:.2e}"), ("fscore", "{:.3f}"), ("normals_seconds", "{:.2f}")):
+    for metric in TABLE_METRICS:
         if any(metric in r for r in ok):
-            sections.append(f"<h3>{metric}</h3>" + _md_table_to_html(paper_table(rows, metric, fmt)))
+            m = METRICS[metric]
+            unit = f"; unit {m.unit}" if m.unit else ""
+            sections.append(f"<h3>{html.escape(m.label)} ({metric})</h3><p>{html.escape(m.definition)} "
+                            f"({html.escape(m.better)} is better{html.escape(unit)}).</p>"
+                            + _md_table_to_html(paper_table(rows, metric)))
     orient = ", ".join(sorted({r["orient"] for r in rows}))
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>cmgpipe compare</title>
 <style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}

@@ -1,13 +1,22 @@
-"""``cmgpipe train``: train CMG-Net and export a weights entry."""
+"""``cmgpipe train``: train CMG-Net and export a weights entry.
+
+Torch and the training modules are imported when the command runs, so that ``cmgpipe --help`` stays fast.
+"""
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import shlex
 from pathlib import Path
 
 import click
 
-from pipeline.errors import CmgpipeError
+from cmgpipe.core.errors import CmgpipeError
+from cmgpipe.core.io import write_text
+from cmgpipe.core.specs import number_list
+
+DEFAULT_SEED = 2022
 
 
 @click.command()
@@ -41,20 +50,20 @@ from pipeline.errors import CmgpipeError
 @click.option("--select", "select", type=click.Choice(["best", "last"]), default="best", show_default=True,
               help="Which state --export writes: best validation CND, or the last step.")
 @click.option("--half", is_flag=True, help="Store exported weights as float16.")
-@click.option("--seed", type=int, default=2022, show_default=True)
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-@click.option("--quiet", is_flag=True)
 def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, points, noise, val_noise, val_queries,
           checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, patch_support, phase_jitter, select,
-          half, seed, device, quiet):
+          half):
     """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
-    import logging
+    import torch
 
-    from models.cmgnet.data import load_sources
-    from models.cmgnet.train import TrainConfig, Trainer
+    from cmgpipe.models.cmgnet.config import get_preset
+    from cmgpipe.models.cmgnet.data import load_sources
+    from cmgpipe.models.cmgnet.train import TrainConfig, Trainer
 
-    logging.basicConfig(level=logging.WARNING if quiet else logging.INFO, force=True,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    o = click.get_current_context().obj
+    if o.log_level is None and not o.quiet:  # training reports its epochs at INFO unless told otherwise
+        logging.basicConfig(level=logging.INFO, force=True, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    seed, device = o.seed_or(DEFAULT_SEED), o.device
     if bool(run_dir) == bool(resume_dir):
         raise CmgpipeError("give exactly one of -o RUN_DIR (new run) or --resume RUN_DIR")
     folder = Path(resume_dir or run_dir)
@@ -75,10 +84,6 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
         noise_levels, val_levels = _levels("--noise", noise), _levels("--val-noise", val_noise)
         model_config = None
         if patch_support is not None:
-            import dataclasses
-
-            from models.cmgnet.config import get_preset
-
             if patch_support < 0:
                 raise CmgpipeError(f"--patch-support {patch_support}: must be >= 0")
             model_config = dataclasses.replace(get_preset(preset), patch_support=patch_support).to_dict()
@@ -86,21 +91,20 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
                           lr=lr, target=target, seed=seed, device=device, checkpoint_minutes=checkpoint_minutes,
                           val_queries=val_queries, threads=threads, data=list(data), val_data=list(val),
                           init=init, model_config=model_config, phase_jitter=phase_jitter)
-        folder.mkdir(parents=True, exist_ok=True)
-        from dataclasses import asdict
-
-        from pipeline.io import write_text
-
         command = _command_line(click.get_current_context())
-        saved = {"train": asdict(cfg), "noise": noise_levels, "val_noise": val_levels, "points": points,
-                 "command": command}
-        write_text(cfg_file, json.dumps(saved, indent=2))
+        saved = {"train": dataclasses.asdict(cfg), "noise": noise_levels, "val_noise": val_levels,
+                 "points": points, "command": command}
     cache = folder / "data_cache"
     train_clouds = load_sources(cfg.data, points, noise_levels, cache, cfg.seed)
     val_clouds = load_sources(cfg.val_data, points, val_levels, cache, cfg.seed + 1) if cfg.val_data else []
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     trainer = Trainer(cfg, train_clouds, val_clouds, folder)
+    if not resume_dir:
+        folder.mkdir(parents=True, exist_ok=True)
+        write_text(cfg_file, json.dumps(saved, indent=2))
     trainer.resume()
-    result = trainer.fit(progress=not quiet)
+    result = trainer.fit(progress=not o.quiet)
     click.echo(json.dumps(result))
     if export_path:
         info = trainer.export(Path(export_path), half=half, command=command, use_best=select == "best")
@@ -109,13 +113,7 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
 
 def _levels(option: str, text: str) -> tuple:
     """``"0,0.006"`` → ``(0.0, 0.006)``; a one-line error for anything else (negative levels included)."""
-    try:
-        levels = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        raise CmgpipeError(f"{option} {text!r}: expected comma-separated numbers") from None
-    if any(s < 0 for s in levels):
-        raise CmgpipeError(f"{option} {text!r}: noise levels must be >= 0")
-    return levels
+    return tuple(number_list(text, option, minimum=0))
 
 
 def _command_line(ctx: click.Context) -> str:

@@ -1,0 +1,122 @@
+"""Normal-guided denoising: bilateral point filtering (Digne & de Franchis 2017, with a normal-
+similarity range kernel), and plain Laplacian smoothing as the baseline it is measured against.
+
+Bilateral step for point p_i with unit normal n_i and its k nearest neighbours p_j:
+    h_ij = <n_i, p_j − p_i>                                  (offset to p_i's tangent plane)
+    w_ij = exp(−|p_j − p_i|² / 2σ_s²) · exp(−((1 − |<n_i, n_j>|) / (1 − cos σ_n))²)
+    p_i ← p_i + (Σ_j w_ij h_ij / Σ_j w_ij) · n_i
+The normal kernel stops neighbours across a sharp edge from pulling the point, so edges survive;
+Laplacian smoothing moves each point to its neighbours' mean and rounds them off.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.registry import DENOISERS
+from cmgpipe.geometry.neighbours import knn, pca_normals_from_neighbors
+from cmgpipe.geometry.points import normalize
+
+
+def auto_sigma_spatial(points: np.ndarray, idx: np.ndarray) -> float:
+    """Default spatial sigma: the median distance to the k-th neighbour, halved (density-adaptive)."""
+    far = np.linalg.norm(points[idx[:, -1]] - points, axis=1)
+    return float(np.median(far)) / 2.0
+
+
+def bilateral_step(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, sigma_s: float,
+                   sigma_n_deg: float) -> np.ndarray:
+    """One bilateral iteration. points, normals (N, 3); idx (N, k) neighbours → new (N, 3) points."""
+    d = points[idx] - points[:, None, :]  # (N, k, 3)
+    h = np.einsum("nkd,nd->nk", d, normals)
+    ws = np.exp(-np.einsum("nkd,nkd->nk", d, d) / (2.0 * sigma_s ** 2))
+    cos = np.abs(np.einsum("nkd,nd->nk", normals[idx], normals))
+    wn = np.exp(-((1.0 - cos) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2)
+    w = ws * wn
+    delta = (w * h).sum(1) / np.maximum(w.sum(1), 1e-12)
+    return (points + delta[:, None] * normals).astype(np.float32)
+
+
+def bilateral_filter(points: np.ndarray, normals: np.ndarray, iterations: int = 3, k: int = 32,
+                     sigma_spatial: Optional[float] = None, sigma_normal_deg: float = 25.0,
+                     reestimate_normals: bool = False, normal_k: int = 32) -> tuple:
+    """Bilateral point filtering. points, normals (N, 3) → (points (N, 3), normals (N, 3)).
+
+    ``sigma_spatial`` is absolute (None: density-adaptive); normals may be unoriented.
+    """
+    p = np.asarray(points, np.float32)
+    n = normalize(np.asarray(normals, np.float32))
+    for _ in range(int(iterations)):
+        idx = knn(p, p, k)
+        s = sigma_spatial if sigma_spatial else auto_sigma_spatial(p, idx)
+        p = bilateral_step(p, n, idx, s, sigma_normal_deg)
+        if reestimate_normals:
+            new = pca_normals_from_neighbors(p[knn(p, p, normal_k)])
+            n = np.where((np.sum(new * n, axis=1) < 0)[:, None], -new, new)
+    return p, n
+
+
+def laplacian_smooth(points: np.ndarray, iterations: int = 3, k: int = 16, lam: float = 0.5) -> np.ndarray:
+    """Move each of (N, 3) points a fraction ``lam`` towards the mean of its k neighbours."""
+    p = np.asarray(points, np.float32)
+    for _ in range(int(iterations)):
+        idx = knn(p, p, k)
+        p = ((1 - lam) * p + lam * p[idx].mean(axis=1)).astype(np.float32)
+    return p
+
+
+@DENOISERS.register("bilateral")
+@dataclass(frozen=True)
+class BilateralDenoiser:
+    """Bilateral point filtering guided by the normals (edges survive).
+
+    Args:
+        iterations: filter passes. k: neighbours per point.
+        sigma_spatial: spatial kernel width as a fraction of the bbox diagonal; None = density-adaptive.
+        sigma_normal_deg: normal kernel width in degrees.
+        reestimate_normals: re-estimate PCA normals between iterations (signs kept); on by default
+            because it measured better (benchmarks/denoise_quality.py).
+    """
+
+    iterations: int = 3
+    k: int = 32
+    sigma_spatial: Optional[float] = None
+    sigma_normal_deg: float = 25.0
+    reestimate_normals: bool = True
+    needs_normals = True
+
+    def __post_init__(self):
+        if self.iterations < 0 or self.k < 2:
+            raise ConfigError("denoise bilateral: iterations >= 0 and k >= 2 required")
+        if self.sigma_spatial is not None and not self.sigma_spatial > 0:
+            raise ConfigError("denoise bilateral: sigma_spatial must be positive (or null: adaptive)")
+        if not 0 < self.sigma_normal_deg < 180:
+            raise ConfigError("denoise bilateral: sigma_normal_deg must be in (0, 180)")
+
+    def denoise(self, points, normals, unit: float):
+        sigma = self.sigma_spatial * unit if self.sigma_spatial else None
+        return bilateral_filter(points, normals, self.iterations, self.k, sigma, self.sigma_normal_deg,
+                                self.reestimate_normals)
+
+
+@DENOISERS.register("laplacian")
+@dataclass(frozen=True)
+class LaplacianDenoiser:
+    """Laplacian smoothing: each point moves a fraction ``lam`` towards its ``k`` neighbours' mean (baseline)."""
+
+    iterations: int = 3
+    k: int = 32
+    lam: float = 0.5
+    needs_normals = False
+
+    def __post_init__(self):
+        if self.iterations < 0 or self.k < 2:
+            raise ConfigError("denoise laplacian: iterations >= 0 and k >= 2 required")
+        if not 0 < self.lam <= 1:
+            raise ConfigError("denoise laplacian: lam must be in (0, 1]")
+
+    def denoise(self, points, normals, unit: float):
+        return laplacian_smooth(points, self.iterations, self.k, self.lam), normals

@@ -1,0 +1,316 @@
+"""Reading and writing clouds and meshes; every write is atomic (temporary file, then rename).
+
+Point clouds: PLY, PCD (organized clouds: NaN points dropped and counted), XYZ/PTS/TXT
+(``x y z [nx ny nz]``), PCPNet shapes (``NAME.xyz`` with sibling ``.normals``/``.pidx``),
+LAS/LAZ (laspy, scaled coordinates). Meshes: PLY, OBJ, OFF, STL.
+
+Readers and writers are registries keyed by suffix (``CLOUD_READERS["ply"]``…); a plug-in adds a
+format through the entry-point groups ``cmgpipe.cloud_readers``, ``cmgpipe.mesh_readers``,
+``cmgpipe.cloud_writers`` and ``cmgpipe.mesh_writers`` (name: the suffix without its dot). A cloud
+reader returns a dict of arrays (``points`` and optionally ``normals``, ``colors``, ``gt_normals``,
+``indices``, ``origin``, ``meta``); ``read_cloud`` checks it and builds the PointCloud.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Iterator, Optional
+
+import numpy as np
+
+from cmgpipe.core.data import Mesh, PointCloud
+from cmgpipe.core.errors import InputError
+from cmgpipe.core.registry import Registry
+
+log = logging.getLogger(__name__)
+
+CLOUD_READERS = Registry("point cloud reader", "cmgpipe.cloud_readers")
+MESH_READERS = Registry("mesh reader", "cmgpipe.mesh_readers")
+CLOUD_WRITERS = Registry("point cloud writer", "cmgpipe.cloud_writers")
+MESH_WRITERS = Registry("mesh writer", "cmgpipe.mesh_writers")
+
+
+def suffixes(registry: Registry) -> tuple:
+    """(".ply", ...) the registry knows."""
+    return tuple(f".{n}" for n in registry.names())
+
+
+@contextlib.contextmanager
+def atomic_path(path: os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix); rename it onto ``path`` on success."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_text(path: os.PathLike, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def _check_file(path: Path, suffixes: tuple, what: str) -> str:
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, expected a {what} file")
+    suf = path.suffix.lower()
+    if suf not in suffixes:
+        raise InputError(f"{path}: unknown {what} format {suf or '(none)'}; supported: {', '.join(suffixes)}")
+    if not os.access(path, os.R_OK):
+        raise InputError(f"{path}: not readable")
+    return suf
+
+
+def _finite_or_fail(points: np.ndarray, path: Path) -> None:
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        raise InputError(f"{path}: {int(bad.sum())} points have NaN/Inf coordinates")
+
+
+def _load_table(path: Path) -> np.ndarray:
+    try:
+        with open(path, "r") as fh:
+            first = fh.readline().split()
+        skip = 1 if len(first) == 1 else 0  # PTS files may start with a point count
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": reported below
+            data = np.loadtxt(path, dtype=np.float64, skiprows=skip, ndmin=2, comments="#")
+    except (ValueError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: not a numeric x y z table ({str(e).splitlines()[0]})") from None
+    if data.size == 0:
+        return np.zeros((0, 3))
+    if data.shape[1] < 3:
+        raise InputError(f"{path}: expected at least 3 columns (x y z), found {data.shape[1]}")
+    return data
+
+
+def read_cloud(path: os.PathLike) -> PointCloud:
+    """Read a point cloud file into a PointCloud (see module docstring for formats)."""
+    path = Path(path)
+    suf = _check_file(path, suffixes(CLOUD_READERS), "point cloud")
+    raw = CLOUD_READERS.get(suf[1:])(path)
+    pts = np.asarray(raw["points"], np.float64).reshape(-1, 3)
+    _finite_or_fail(pts, path)
+    if len(pts) == 0:
+        raise InputError(f"{path}: the point cloud is empty")
+    normals = raw.get("normals")
+    if normals is not None:
+        ln = np.linalg.norm(normals, axis=1, keepdims=True)
+        normals = normals / np.maximum(ln, 1e-12)
+        if not np.isfinite(normals).all():
+            normals = None
+    return PointCloud(pts, normals=normals, colors=raw.get("colors"), gt_normals=raw.get("gt_normals"),
+                      indices=raw.get("indices"), origin=raw.get("origin"),
+                      meta={"source": str(path), **raw.get("meta", {})})
+
+
+@CLOUD_READERS.register("xyz")
+@CLOUD_READERS.register("pts")
+@CLOUD_READERS.register("txt")
+def read_table_cloud(path: Path) -> dict:
+    """``x y z [nx ny nz]`` rows; PCPNet's ``.normals``/``.pidx`` beside the file are read too."""
+    data = _load_table(path)
+    out = {"points": data[:, :3], "meta": {}}
+    if data.shape[1] >= 6:
+        out["normals"] = data[:, 3:6]
+    sib_n, sib_i = path.with_suffix(".normals"), path.with_suffix(".pidx")
+    if sib_n.exists():  # PCPNet: annotated normals beside the points
+        gt = _load_table(sib_n)[:, :3]
+        if len(gt) != len(data):
+            raise InputError(f"{sib_n}: {len(gt)} normals for {len(data)} points")
+        out["gt_normals"] = gt
+        out["meta"]["annotated_normals"] = str(sib_n)
+    if sib_i.exists():
+        out["indices"] = read_indices(sib_i, len(data))
+    return out
+
+
+@CLOUD_READERS.register("ply")
+@CLOUD_READERS.register("pcd")
+def read_open3d_cloud(path: Path) -> dict:
+    """PLY/PCD through Open3D; a PCD's invalid (NaN/Inf) points are dropped and counted, its
+    ``VIEWPOINT`` becomes the sensor origin."""
+    import open3d as o3d
+
+    suf = path.suffix.lower()
+    pc = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+    pts = np.asarray(pc.points)
+    if len(pts) == 0 and suf == ".ply":
+        raise InputError(f"{path}: no vertices could be read (not a PLY point cloud?)")
+    out = {"points": pts, "meta": {},
+           "normals": np.asarray(pc.normals) if pc.has_normals() else None,
+           "colors": np.asarray(pc.colors) if pc.has_colors() else None}
+    if suf == ".pcd":
+        out["origin"] = _pcd_viewpoint(path)
+        good = np.isfinite(pts).all(axis=1)
+        if not good.all():
+            log.warning("%s: dropped %d invalid (NaN/Inf) points of %d", path, int((~good).sum()), len(pts))
+            out["meta"]["dropped_invalid"] = int((~good).sum())
+            for key in ("points", "normals", "colors"):
+                out[key] = out[key][good] if out[key] is not None else None
+    return out
+
+
+def _pcd_viewpoint(path: Path) -> Optional[np.ndarray]:
+    """Sensor position from a PCD header's ``VIEWPOINT tx ty tz qw qx qy qz`` line, or None."""
+    with open(path, "rb") as fh:
+        for _ in range(20):
+            line = fh.readline()
+            if line.startswith(b"VIEWPOINT"):
+                vals = line.split()[1:4]
+                try:
+                    return np.array([float(v) for v in vals], np.float32) if len(vals) == 3 else None
+                except ValueError:
+                    return None
+            if line.startswith(b"DATA") or not line:
+                break
+    return None
+
+
+@CLOUD_READERS.register("las")
+@CLOUD_READERS.register("laz")
+def read_las(path: Path) -> dict:
+    """LAS/LAZ through laspy: scaled coordinates, RGB when present."""
+    try:
+        import laspy
+    except ImportError:  # pragma: no cover
+        raise InputError("reading LAS/LAZ needs the 'laspy' package") from None
+    try:
+        las = laspy.read(str(path))
+    except Exception as e:  # laspy raises many types; report one line
+        raise InputError(f"{path}: cannot read LAS/LAZ ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    pts = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)  # scaled coordinates
+    colors = None
+    if {"red", "green", "blue"} <= set(las.point_format.dimension_names):
+        rgb = np.stack([las.red, las.green, las.blue], axis=1).astype(np.float64)
+        colors = rgb / max(rgb.max(), 1.0)
+    return {"points": pts, "colors": colors}
+
+
+def read_indices(path: os.PathLike, n_points: Optional[int] = None) -> np.ndarray:
+    """Read a PCPNet ``.pidx`` file: one integer index per line → (Q,) int64."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    try:
+        idx = np.loadtxt(path, dtype=np.int64, ndmin=1)
+    except ValueError:
+        raise InputError(f"{path}: expected one integer index per line") from None
+    if n_points is not None and idx.size and (idx.min() < 0 or idx.max() >= n_points):
+        raise InputError(f"{path}: indices out of range for {n_points} points")
+    return idx
+
+
+def read_mesh(path: os.PathLike) -> Mesh:
+    """Read a triangle mesh (PLY, OBJ, OFF, STL); a file without faces is an error."""
+    path = Path(path)
+    suf = _check_file(path, suffixes(MESH_READERS), "mesh")
+    v, f = MESH_READERS.get(suf[1:])(path)
+    if len(v) == 0:
+        raise InputError(f"{path}: no vertices could be read")
+    if len(f) == 0:
+        raise InputError(f"{path}: the mesh has no faces (a point cloud cannot be ground truth)")
+    _finite_or_fail(np.asarray(v), path)
+    return Mesh(v, f, meta={"source": str(path)})
+
+
+@MESH_READERS.register("ply")
+@MESH_READERS.register("obj")
+@MESH_READERS.register("off")
+@MESH_READERS.register("stl")
+def read_open3d_mesh(path: Path) -> tuple:
+    """(vertices (V, 3), faces (F, 3)) through Open3D."""
+    import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        m = o3d.io.read_triangle_mesh(str(path))
+    return np.asarray(m.vertices), np.asarray(m.triangles)
+
+
+def is_mesh_file(path: os.PathLike) -> bool:
+    """True when ``path`` holds triangles (a PLY with faces, or any other mesh-only format)."""
+    path = Path(path)
+    suf = path.suffix.lower()
+    if suf == ".ply":
+        if not path.exists():
+            return False
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+        for line in head.split(b"\n"):
+            if line.startswith(b"element face"):
+                return int(line.split()[-1]) > 0
+            if line.startswith(b"end_header"):
+                break
+        return False
+    return suf in suffixes(MESH_READERS) and suf not in suffixes(CLOUD_READERS)
+
+
+def write_cloud(path: os.PathLike, cloud: PointCloud) -> None:
+    """Write a cloud by suffix: ``.ply``/``.pcd`` with normals and colours, or ``.xyz``/``.txt``/``.pts`` text."""
+    path = Path(path)
+    suf = path.suffix.lower()
+    if suf not in suffixes(CLOUD_WRITERS):
+        raise InputError(f"{path}: cannot write point clouds as {suf or '(none)'}; "
+                         f"use one of {', '.join(suffixes(CLOUD_WRITERS))}")
+    with atomic_path(path) as tmp:
+        CLOUD_WRITERS.get(suf[1:])(tmp, cloud)
+
+
+@CLOUD_WRITERS.register("xyz")
+@CLOUD_WRITERS.register("txt")
+@CLOUD_WRITERS.register("pts")
+def write_table_cloud(path: Path, cloud: PointCloud) -> None:
+    cols = [cloud.points] + ([cloud.normals] if cloud.normals is not None else [])
+    np.savetxt(path, np.concatenate(cols, axis=1), fmt="%.6f")
+
+
+@CLOUD_WRITERS.register("ply")
+@CLOUD_WRITERS.register("pcd")
+def write_open3d_cloud(path: Path, cloud: PointCloud) -> None:
+    import open3d as o3d
+
+    if not o3d.io.write_point_cloud(str(path), cloud.to_open3d(), write_ascii=False):
+        raise InputError(f"{path}: could not write point cloud")
+
+
+def write_normals(path: os.PathLike, normals: np.ndarray) -> None:
+    """Write PCPNet-style ``.normals``: one ``nx ny nz`` row per query point."""
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, np.asarray(normals, np.float64), fmt="%.6f")
+
+
+def write_mesh(path: os.PathLike, mesh: Mesh) -> None:
+    """Write a mesh by suffix (PLY, OBJ, OFF, STL)."""
+    path = Path(path)
+    suf = path.suffix.lower()
+    if suf not in suffixes(MESH_WRITERS):
+        raise InputError(f"{path}: cannot write meshes as {suf or '(none)'}; "
+                         f"use one of {', '.join(suffixes(MESH_WRITERS))}")
+    with atomic_path(path) as tmp:
+        MESH_WRITERS.get(suf[1:])(tmp, mesh)
+
+
+@MESH_WRITERS.register("ply")
+@MESH_WRITERS.register("obj")
+@MESH_WRITERS.register("off")
+@MESH_WRITERS.register("stl")
+def write_open3d_mesh(path: Path, mesh: Mesh) -> None:
+    import open3d as o3d
+
+    if not o3d.io.write_triangle_mesh(str(path), mesh.to_open3d(), write_ascii=False):
+        raise InputError(f"{path}: could not write mesh")
