@@ -8,13 +8,20 @@ wall time per batch minus the profiled time is theirs (plus Python overhead), pr
 
     python benchmarks/bf16_breakdown.py [--batch 16] [--threads 0]
 """
+
 from __future__ import annotations
 
 import argparse
 import time
 
-GEMMS = {"aten::mm", "aten::addmm", "aten::addmm_", "aten::bmm", "aten::baddbmm",
-         "mkldnn::_linear_pointwise"}  # the last: fused_linear (GEMM + bias + ReLU)
+GEMMS = {
+    "aten::mm",
+    "aten::addmm",
+    "aten::addmm_",
+    "aten::bmm",
+    "aten::baddbmm",
+    "mkldnn::_linear_pointwise",
+}  # the last: fused_linear (GEMM + bias + ReLU)
 
 
 def _seconds(fn, reps: int) -> float:
@@ -66,12 +73,17 @@ def main():
     for prec in ("fp32", "bf16"):
         gemm, total, rate = profile_forward(model, x, prec)
         res[prec] = rate
-        print(f"  {prec}: {rate:6.2f} patches/s; profiled {total * 1e3:6.1f} ms, GEMMs {gemm * 1e3:6.1f} ms "
-              f"({gemm / total:.0%}), other {(total - gemm) * 1e3:6.1f} ms; wall {x.shape[0] / rate * 1e3:6.1f} ms "
-              f"(the difference: native kernels and Python)")
+        print(
+            f"  {prec}: {rate:6.2f} patches/s; profiled {total * 1e3:6.1f} ms, GEMMs {gemm * 1e3:6.1f} ms "
+            f"({gemm / total:.0%}), other {(total - gemm) * 1e3:6.1f} ms; "
+            f"wall {x.shape[0] / rate * 1e3:6.1f} ms "
+            f"(the difference: native kernels and Python)"
+        )
         if prec == "fp32":
-            print(f"        bf16 speed-up bound if GEMMs cost nothing and the rest stayed fp32-fast: "
-                  f"{total / (total - gemm):.2f}x")
+            print(
+                f"        bf16 speed-up bound if GEMMs cost nothing and the rest stayed fp32-fast: "
+                f"{total / (total - gemm):.2f}x"
+            )
     print(f"  measured bf16 / fp32: {res['bf16'] / res['fp32']:.2f}x")
 
     print("matmul (GFLOPS):")
@@ -86,8 +98,11 @@ def main():
     f32 = torch.randn(1 << 24)
     b16, other32 = f32.bfloat16(), torch.randn(1 << 24)
     other16 = other32.bfloat16()
-    kernels = {"relu_": lambda t, u: t.relu_(), "add_": lambda t, u: t.add_(u),
-               "max over 16": lambda t, u: t.view(-1, 16, 64).amax(1)}
+    kernels = {
+        "relu_": lambda t, u: t.relu_(),
+        "add_": lambda t, u: t.add_(u),
+        "max over 16": lambda t, u: t.view(-1, 16, 64).amax(1),
+    }
     for name, fn in kernels.items():
         t32 = _seconds(lambda: fn(f32, other32), 10) * 1e3
         t16 = _seconds(lambda: fn(b16, other16), 10) * 1e3

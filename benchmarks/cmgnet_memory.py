@@ -7,6 +7,7 @@ the figure barely changes with more chunks; the full cloud costs only time (see 
 
     python benchmarks/cmgnet_memory.py [--points 1000000] [--chunks 3] [--json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,7 +40,7 @@ def main():
     model, _ = load_weights(shipped_weights("fast"))
     s = Corrupt(noise=0.006).apply(LoadShape("fandisk", a.points).apply(State(seed=0)))
     pts = s.cloud.points
-    res = {"points": len(pts), "cloud_mb": pts.nbytes / 2 ** 20, "rss_after_cloud_mb": peak_rss_mb()}
+    res = {"points": len(pts), "cloud_mb": pts.nbytes / 2**20, "rss_after_cloud_mb": peak_rss_mb()}
     t = time.perf_counter()
     index = PatchIndex(pts)
     res["kdtree_seconds"] = time.perf_counter() - t

@@ -13,6 +13,7 @@ default (adaptive views, ``inference.refine_deg``).
 
     python benchmarks/cmgnet_speed.py [--json] [--quick] [--weights-fast PATH]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,7 +30,7 @@ def matmul_gflops(n=4096, reps=3) -> float:
     t = time.perf_counter()
     for _ in range(reps):
         a @ b
-    return 2 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
+    return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
 
 def nominal_gflop(model) -> float:
@@ -66,6 +67,7 @@ def main():
 
     from cmgpipe.core.data import State
     from cmgpipe.geometry.closest import reference_normals
+    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.models.cmgnet.config import get_preset
     from cmgpipe.models.cmgnet.estimator import auto_batch_size, choose_seeds, spread_from_seeds
     from cmgpipe.models.cmgnet.inference import predict_cloud
@@ -74,15 +76,18 @@ def main():
     from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views, load_weights, shipped_weights
     from cmgpipe.stages.corrupt import Corrupt
     from cmgpipe.stages.load import LoadShape
-    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
 
     torch.manual_seed(0)
     tune_allocator()  # what the product's inference does (models/cmgnet/runtime.py)
     mm_start = matmul_gflops()
     from cmgpipe.models.cmgnet.native import native_library
 
-    res = {"matmul_gflops": mm_start, "torch_threads": torch.get_num_threads(),
-           "native_kernels": native_library() is not None, "table": []}
+    res = {
+        "matmul_gflops": mm_start,
+        "torch_threads": torch.get_num_threads(),
+        "native_kernels": native_library() is not None,
+        "table": [],
+    }
     for preset in ("paper", "fast"):
         model = CMGNet(get_preset(preset)).eval()
         g = nominal_gflop(model)
@@ -92,19 +97,33 @@ def main():
                     continue
                 need = batch if preset == "paper" else 2 * batch
                 pps = patches_per_s(model, batch, precision, need)
-                res["table"].append({"preset": preset, "precision": precision, "batch": batch,
-                                     "patches_per_s": pps, "gflop_per_patch": g, "achieved_gflops": g * pps,
-                                     "efficiency": g * pps / res["matmul_gflops"]})
+                res["table"].append(
+                    {
+                        "preset": preset,
+                        "precision": precision,
+                        "batch": batch,
+                        "patches_per_s": pps,
+                        "gflop_per_patch": g,
+                        "achieved_gflops": g * pps,
+                        "efficiency": g * pps / res["matmul_gflops"],
+                    }
+                )
     # the machine's matmul speed drifts: use the faster of two measurements (the stricter efficiency)
     res["matmul_gflops"] = max(mm_start, matmul_gflops())
     for r in res["table"]:
         r["efficiency"] = r["achieved_gflops"] / res["matmul_gflops"]
-    best = lambda p, prec: max((r for r in res["table"] if r["preset"] == p and r["precision"] == prec),  # noqa
-                               key=lambda r: r["patches_per_s"])
-    res.update({"paper_fp32_patches_per_s": best("paper", "fp32")["patches_per_s"],
-                "paper_fp32_efficiency": best("paper", "fp32")["efficiency"],
-                "paper_bf16_patches_per_s": best("paper", "bf16")["patches_per_s"],
-                "fast_fp32_patches_per_s": best("fast", "fp32")["patches_per_s"]})
+    best = lambda p, prec: max(
+        (r for r in res["table"] if r["preset"] == p and r["precision"] == prec),  # noqa
+        key=lambda r: r["patches_per_s"],
+    )
+    res.update(
+        {
+            "paper_fp32_patches_per_s": best("paper", "fp32")["patches_per_s"],
+            "paper_fp32_efficiency": best("paper", "fp32")["efficiency"],
+            "paper_bf16_patches_per_s": best("paper", "bf16")["patches_per_s"],
+            "fast_fp32_patches_per_s": best("fast", "fp32")["patches_per_s"],
+        }
+    )
 
     wpath = a.weights_fast or shipped_weights("fast")
     model, meta = load_weights(wpath) if wpath else (CMGNet(get_preset("fast")).eval(), {})
@@ -121,10 +140,15 @@ def main():
     for frac in (0.05, 0.1, 0.25, 0.5):
         t = time.perf_counter()
         seeds = choose_seeds(pts, frac, "adaptive", np.random.default_rng(0))
-        n = spread_from_seeds(pts, seeds, predict_cloud(model, pts, seeds, bs, progress=False), np.arange(len(pts)))
+        n = spread_from_seeds(
+            pts, seeds, predict_cloud(model, pts, seeds, bs, progress=False), np.arange(len(pts))
+        )
         dt = time.perf_counter() - t
-        res["seed_fractions"][str(frac)] = {"seconds": dt, "cnd_deg": rms(unoriented_angles_deg(n, ref)),
-                                            "cnd_cost_deg": rms(unoriented_angles_deg(n, ref)) - res["fast_all_points_cnd_deg"]}
+        res["seed_fractions"][str(frac)] = {
+            "seconds": dt,
+            "cnd_deg": rms(unoriented_angles_deg(n, ref)),
+            "cnd_cost_deg": rms(unoriented_angles_deg(n, ref)) - res["fast_all_points_cnd_deg"],
+        }
         if frac == 0.1:
             res["fast_100k_seeds_seconds" if n_pts == 100_000 else "fast_20k_seeds_seconds"] = dt
     q = np.random.default_rng(1).choice(len(pts), 2000, replace=False)
@@ -143,25 +167,34 @@ def main():
         t, st = time.perf_counter(), {}
         n = predict_cloud(model, pts, qv, bs, progress=False, views=v, refine_deg=r, stats=st)
         res["views"][str(v) if r is None else f"{v}, refine {r:g}"] = {
-            "seconds": time.perf_counter() - t, "queries": len(qv), "passes_per_point": st["passes"],
-            "cnd_deg": rms(unoriented_angles_deg(n, ref[qv]))}
+            "seconds": time.perf_counter() - t,
+            "queries": len(qv),
+            "passes_per_point": st["passes"],
+            "cnd_deg": rms(unoriented_angles_deg(n, ref[qv])),
+        }
     if a.json:
         print(json.dumps(res))
         return
-    print(f"matmul 4096² fp32: {res['matmul_gflops']:.1f} GFLOPS on {res['torch_threads']} threads; "
-          f"native CPU kernels {'on' if res['native_kernels'] else 'off (no C compiler: PyTorch paths)'}")
+    print(
+        f"matmul 4096² fp32: {res['matmul_gflops']:.1f} GFLOPS on {res['torch_threads']} threads; "
+        f"native CPU kernels {'on' if res['native_kernels'] else 'off (no C compiler: PyTorch paths)'}"
+    )
     print(f"{'preset':<7}{'prec':<6}{'batch':>6}{'patch/s':>10}{'GFLOP/p':>9}{'GFLOPS':>9}{'effic.':>8}")
     for r in res["table"]:
-        print(f"{r['preset']:<7}{r['precision']:<6}{r['batch']:>6}{r['patches_per_s']:>10.2f}"
-              f"{r['gflop_per_patch']:>9.3f}{r['achieved_gflops']:>9.1f}{r['efficiency']:>8.3f}")
+        print(
+            f"{r['preset']:<7}{r['precision']:<6}{r['batch']:>6}{r['patches_per_s']:>10.2f}"
+            f"{r['gflop_per_patch']:>9.3f}{r['achieved_gflops']:>9.1f}{r['efficiency']:>8.3f}"
+        )
     for k, v in res.items():
         if k not in ("table", "seed_fractions", "views") and not isinstance(v, dict):
             print(f"{k}: {v if isinstance(v, str) else round(v, 4)}")
     for f, v in res["seed_fractions"].items():
         print(f"seeds {f}: {v['seconds']:.1f} s, CND {v['cnd_deg']:.2f} deg (cost {v['cnd_cost_deg']:+.2f})")
     for v, r in res["views"].items():
-        print(f"views {v}: {r['seconds']:.1f} s for {r['queries']} query points "
-              f"({r['passes_per_point']:.2f} passes per point), CND {r['cnd_deg']:.2f} deg")
+        print(
+            f"views {v}: {r['seconds']:.1f} s for {r['queries']} query points "
+            f"({r['passes_per_point']:.2f} passes per point), CND {r['cnd_deg']:.2f} deg"
+        )
 
 
 if __name__ == "__main__":

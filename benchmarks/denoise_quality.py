@@ -4,6 +4,7 @@ bbox diagonal). Prints a table; not a test.
 
     python benchmarks/denoise_quality.py [--points 50000] [--noise 0.006]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,9 +22,9 @@ def main():
     from cmgpipe.core.data import State
     from cmgpipe.geometry.closest import closest_on_mesh
     from cmgpipe.geometry.neighbours import knn
+    from cmgpipe.models.denoise import bilateral_filter, laplacian_smooth
     from cmgpipe.models.pca import PCAEstimator
     from cmgpipe.stages.corrupt import Corrupt
-    from cmgpipe.models.denoise import bilateral_filter, laplacian_smooth
     from cmgpipe.stages.load import LoadShape
 
     print(f"{'shape':<10}{'method':<22}{'mean dist':>11}{'edge dist':>11}   (x 1e-3 of diagonal)")
@@ -33,10 +34,12 @@ def main():
         clean, gt = s.clean.points, s.clean.gt_normals
         edge = (np.abs(np.einsum("nkd,nd->nk", gt[knn(clean, clean, 24)], gt)) < 0.9).any(1)
         n = PCAEstimator(k=32).estimate(pts)
-        runs = {"noisy input": pts,
-                "laplacian x3": laplacian_smooth(pts, 3),
-                "bilateral x3": bilateral_filter(pts, n, 3)[0],
-                "bilateral x3 + reest.": bilateral_filter(pts, n, 3, reestimate_normals=True)[0]}
+        runs = {
+            "noisy input": pts,
+            "laplacian x3": laplacian_smooth(pts, 3),
+            "bilateral x3": bilateral_filter(pts, n, 3)[0],
+            "bilateral x3 + reest.": bilateral_filter(pts, n, 3, reestimate_normals=True)[0],
+        }
         for name, p in runs.items():
             d = closest_on_mesh(s.gt_mesh, p)[0] / unit
             print(f"{shape:<10}{name:<22}{1e3 * d.mean():11.3f}{1e3 * d[edge].mean():11.3f}")

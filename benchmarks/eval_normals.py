@@ -8,6 +8,7 @@ weights' JSON metadata).
 The CMG-Net row "default" uses the weights' own inference settings (test-time views, adaptive
 ``refine_deg``). ``--views``: one more row per view count, every view on every point.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,7 +25,9 @@ def main():
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--queries", type=int, default=2000)
     ap.add_argument("--views", default=None, help="comma-separated view counts, one cmgnet row each")
-    ap.add_argument("--seed", type=int, default=0, help="another noise draw and query sample (0: the documented one)")
+    ap.add_argument(
+        "--seed", type=int, default=0, help="another noise draw and query sample (0: the documented one)"
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true")
     a = ap.parse_args()
@@ -40,11 +43,14 @@ def main():
     label = f"{views} view{'s' if views > 1 else ''}"
     if refine is not None and views > 2:
         label += f", refine ≥ {refine:g}°"
-    est = {"jet (k=64)": JetEstimator(k=64),
-           f"cmgnet fast, default ({label})": CMGNetEstimator(weights=weights, device="cpu")}
+    est = {
+        "jet (k=64)": JetEstimator(k=64),
+        f"cmgnet fast, default ({label})": CMGNetEstimator(weights=weights, device="cpu"),
+    }
     for v in [int(x) for x in a.views.split(",")] if a.views else []:
-        est[f"cmgnet fast, {v} view{'s' if v > 1 else ''}"] = CMGNetEstimator(weights=weights, device="cpu", views=v,
-                                                                                refine_deg=0.0)
+        est[f"cmgnet fast, {v} view{'s' if v > 1 else ''}"] = CMGNetEstimator(
+            weights=weights, device="cpu", views=v, refine_deg=0.0
+        )
     res = evaluate(test_specs(), val_specs(), est, points=a.points, queries=a.queries, seed=a.seed)
     res["weights"] = weights
     if a.json:
@@ -55,8 +61,11 @@ def main():
     if a.update_metadata:
         meta_path = Path(weights).with_suffix(".json")
         meta = json.loads(meta_path.read_text())
-        meta["evaluation"] = {**res, "markdown": markdown_table(res),
-                              "command": "python benchmarks/eval_normals.py " + " ".join(sys.argv[1:])}
+        meta["evaluation"] = {
+            **res,
+            "markdown": markdown_table(res),
+            "command": "python benchmarks/eval_normals.py " + " ".join(sys.argv[1:]),
+        }
         meta_path.write_text(json.dumps(meta, indent=2))
 
 

@@ -3,6 +3,7 @@
 
     python benchmarks/eval_per_shape.py [--weights PATH] [--queries 500] [--noise 0.006,0.012]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,8 +25,11 @@ def main():
 
     noise = tuple(float(x) for x in a.noise.split(","))
     clouds = load_sources(test_specs(), 100_000, noise, seed=TEST_SEED)  # the clouds eval_normals.py scores
-    ests = {"pca k=256": PCAEstimator(k=256), "pca k=128": PCAEstimator(k=128),
-            "cmgnet": CMGNetEstimator(weights=a.weights, device="cpu")}
+    ests = {
+        "pca k=256": PCAEstimator(k=256),
+        "pca k=128": PCAEstimator(k=128),
+        "cmgnet": CMGNetEstimator(weights=a.weights, device="cpu"),
+    }
     print("cloud".ljust(22) + "".join(n.rjust(12) for n in ests) + "   (CND, degrees)")
     for c in clouds:
         vals = [score_estimator(e, [c], a.queries)[c.noise]["cnd"] for e in ests.values()]

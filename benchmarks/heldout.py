@@ -1,6 +1,7 @@
 """The held-out split every accuracy benchmark scores: test and validation shapes, built-in ones
 always, the ../shared meshes where that folder exists. Clouds are drawn with ``evaluate``'s seeds,
 so a script that loads them itself sees exactly the clouds of ``eval_normals.py``."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -13,7 +14,8 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshe
 
 def test_specs() -> List[str]:
     return ["builtin:sphere,cylinder,genus2"] + (
-        [str(SHARED / "rocker-arm.obj"), str(SHARED / "libigl_fandisk.off")] if SHARED.exists() else [])
+        [str(SHARED / "rocker-arm.obj"), str(SHARED / "libigl_fandisk.off")] if SHARED.exists() else []
+    )
 
 
 def val_specs() -> List[str]:

@@ -7,6 +7,7 @@ measured alternately in one run.
 
     python benchmarks/native_speed.py [--json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,6 +27,7 @@ def best(fn, reps: int) -> float:
 
 def patches(b: int, n: int, seed: int = 0):
     import torch
+
     g = torch.Generator().manual_seed(seed)
     uv = torch.rand(b, n, 2, generator=g) * 2 - 1
     z = 0.3 * torch.sin(3 * uv[..., :1]) * uv[..., 1:] + 0.01 * torch.randn(b, n, 1, generator=g)
@@ -65,6 +67,7 @@ def main():
             knn = PatchNeighbours(p, native=native)
             for q in queries(cfg):
                 knn(*q)
+
         t_torch, t_native = best(lambda: run(False), 5), best(lambda: run(True), 5)
         res[f"{preset}_knn_ms_torch"], res[f"{preset}_knn_ms_native"] = 1e3 * t_torch, 1e3 * t_native
         torch.manual_seed(0)
@@ -78,8 +81,10 @@ def main():
             res[f"{preset}_{prec}_patches_per_s_pytorch_only"] = rates[False]
             res[f"{preset}_{prec}_patches_per_s_native"] = rates[True]
         if not a.json:
-            print(f"{preset} batch {batch}: kNN of one forward {1e3 * t_torch:7.1f} ms PyTorch, "
-                  f"{1e3 * t_native:6.1f} ms native ({t_torch / t_native:.1f}x)")
+            print(
+                f"{preset} batch {batch}: kNN of one forward {1e3 * t_torch:7.1f} ms PyTorch, "
+                f"{1e3 * t_native:6.1f} ms native ({t_torch / t_native:.1f}x)"
+            )
             for prec in ("fp32", "bf16"):
                 r0 = res[f"{preset}_{prec}_patches_per_s_pytorch_only"]
                 r1 = res[f"{preset}_{prec}_patches_per_s_native"]

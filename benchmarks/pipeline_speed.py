@@ -6,6 +6,7 @@ with PCA ≤ 30 s.
 
     python benchmarks/pipeline_speed.py [--shape fandisk] [--points 100000] [--json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,13 +36,13 @@ def main():
 
     from cmgpipe.app.recipes import reconstruct_pipeline
     from cmgpipe.core.data import State
+    from cmgpipe.geometry.metrics import surface_metrics
     from cmgpipe.models.jet import JetEstimator
     from cmgpipe.models.pca import PCAEstimator
+    from cmgpipe.models.reconstruct import poisson_open3d
     from cmgpipe.stages.corrupt import Corrupt
     from cmgpipe.stages.denoise import Denoise
     from cmgpipe.stages.load import LoadShape
-    from cmgpipe.models.reconstruct import poisson_open3d
-    from cmgpipe.geometry.metrics import surface_metrics
 
     s = Corrupt(noise=0.006).apply(LoadShape(a.shape, a.points).apply(State(seed=0)))
     pts = s.cloud.points
@@ -74,8 +75,15 @@ def main():
     if a.json:
         print(json.dumps(r))
         return
-    targets = {"pca_s": 0.5, "jet_s": 3, "denoise_s": 5, "poisson_open3d_d8_s": 10, "score_s": 2,
-               "reconstruct_pca_total_s": 30, "pca_overhead_ratio": 1.10}
+    targets = {
+        "pca_s": 0.5,
+        "jet_s": 3,
+        "denoise_s": 5,
+        "poisson_open3d_d8_s": 10,
+        "score_s": 2,
+        "reconstruct_pca_total_s": 30,
+        "pca_overhead_ratio": 1.10,
+    }
     print(f"{a.points} points, shape {a.shape}, noise 0.006")
     for k, v in r.items():
         if isinstance(v, dict):

@@ -5,6 +5,7 @@ neighbours form a patch and how many subsamplings are averaged change).
     python benchmarks/select_patch_support.py [--weights PATH] [--supports 700,500,400,300]
         [--views 1] [--queries 1000]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,7 +46,9 @@ def main():
     from cmgpipe.models.cmgnet.weights import load_weights, shipped_weights
 
     model, _ = load_weights(a.weights or shipped_weights("fast"))
-    val = load_sources(val_specs(), 100_000, (0.0, 0.00125, 0.006, 0.012), seed=VAL_SEED)  # eval_normals' clouds
+    val = load_sources(
+        val_specs(), 100_000, (0.0, 0.00125, 0.006, 0.012), seed=VAL_SEED
+    )  # eval_normals' clouds
     best = None
     for support in _ints(a.supports):
         m = CMGNet(dataclasses.replace(model.cfg, patch_support=support)).eval()
@@ -53,11 +56,17 @@ def main():
         for views in _ints(a.views):
             res = score_estimator(_Model(m, views), val, a.queries)
             cnd = float(np.mean([v["cnd"] for v in res.values()]))
-            print(f"patch_support {support} views {views}: "
-                  + " ".join(f"σ={k:g} {v['rmse']:.2f}/{v['cnd']:.2f}" for k, v in res.items())
-                  + f"  mean RMSE {np.mean([v['rmse'] for v in res.values()]):.3f} CND {cnd:.3f}", flush=True)
+            print(
+                f"patch_support {support} views {views}: "
+                + " ".join(f"σ={k:g} {v['rmse']:.2f}/{v['cnd']:.2f}" for k, v in res.items())
+                + f"  mean RMSE {np.mean([v['rmse'] for v in res.values()]):.3f} CND {cnd:.3f}",
+                flush=True,
+            )
             best = min(best or (cnd, support, views), (cnd, support, views))
-    print(f"lowest mean validation CND: patch_support {best[1]} views {best[2]} ({best[0]:.3f}; RMSE/CND per level)")
+    print(
+        f"lowest mean validation CND: patch_support {best[1]} views {best[2]} "
+        f"({best[0]:.3f}; RMSE/CND per level)"
+    )
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ the paper preset at about 0.36 samples/s on this 2-core machine (batch 32, fp32)
 
     python benchmarks/train_speed.py [--presets paper,fast] [--batch 32] [--steps 3] [--json]
 """
+
 from __future__ import annotations
 
 import argparse

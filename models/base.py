@@ -1,5 +1,6 @@
 """The protocols of the provider families. Each provider is a frozen dataclass whose fields are its
 parameters, registered under a name in its family's registry (``cmgpipe.core.registry``)."""
+
 from __future__ import annotations
 
 from typing import Optional, Protocol, Tuple
@@ -26,8 +27,9 @@ class Orienter(Protocol):
     ``needs_reference = True`` is also given ``reference`` (N, 3) ground-truth normals.
     """
 
-    def orient(self, points: np.ndarray, normals: np.ndarray, viewpoint: Optional[np.ndarray] = None,
-               **kw) -> np.ndarray: ...
+    def orient(
+        self, points: np.ndarray, normals: np.ndarray, viewpoint: Optional[np.ndarray] = None, **kw
+    ) -> np.ndarray: ...
 
 
 class Denoiser(Protocol):
@@ -36,8 +38,9 @@ class Denoiser(Protocol):
 
     needs_normals: bool
 
-    def denoise(self, points: np.ndarray, normals: Optional[np.ndarray],
-                unit: float) -> Tuple[np.ndarray, Optional[np.ndarray]]: ...
+    def denoise(
+        self, points: np.ndarray, normals: Optional[np.ndarray], unit: float
+    ) -> Tuple[np.ndarray, Optional[np.ndarray]]: ...
 
 
 class Reconstructor(Protocol):

@@ -8,6 +8,7 @@ Bilateral step for point p_i with unit normal n_i and its k nearest neighbours p
 The normal kernel stops neighbours across a sharp edge from pulling the point, so edges survive;
 Laplacian smoothing moves each point to its neighbours' mean and rounds them off.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,22 +28,30 @@ def auto_sigma_spatial(points: np.ndarray, idx: np.ndarray) -> float:
     return float(np.median(far)) / 2.0
 
 
-def bilateral_step(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, sigma_s: float,
-                   sigma_n_deg: float) -> np.ndarray:
+def bilateral_step(
+    points: np.ndarray, normals: np.ndarray, idx: np.ndarray, sigma_s: float, sigma_n_deg: float
+) -> np.ndarray:
     """One bilateral iteration. points, normals (N, 3); idx (N, k) neighbours → new (N, 3) points."""
     d = points[idx] - points[:, None, :]  # (N, k, 3)
     h = np.einsum("nkd,nd->nk", d, normals)
-    ws = np.exp(-np.einsum("nkd,nkd->nk", d, d) / (2.0 * sigma_s ** 2))
+    ws = np.exp(-np.einsum("nkd,nkd->nk", d, d) / (2.0 * sigma_s**2))
     cos = np.abs(np.einsum("nkd,nd->nk", normals[idx], normals))
-    wn = np.exp(-((1.0 - cos) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2)
+    wn = np.exp(-(((1.0 - cos) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2))
     w = ws * wn
     delta = (w * h).sum(1) / np.maximum(w.sum(1), 1e-12)
     return (points + delta[:, None] * normals).astype(np.float32)
 
 
-def bilateral_filter(points: np.ndarray, normals: np.ndarray, iterations: int = 3, k: int = 32,
-                     sigma_spatial: Optional[float] = None, sigma_normal_deg: float = 25.0,
-                     reestimate_normals: bool = False, normal_k: int = 32) -> tuple:
+def bilateral_filter(
+    points: np.ndarray,
+    normals: np.ndarray,
+    iterations: int = 3,
+    k: int = 32,
+    sigma_spatial: Optional[float] = None,
+    sigma_normal_deg: float = 25.0,
+    reestimate_normals: bool = False,
+    normal_k: int = 32,
+) -> tuple:
     """Bilateral point filtering. points, normals (N, 3) → (points (N, 3), normals (N, 3)).
 
     ``sigma_spatial`` is absolute (None: density-adaptive); normals may be unoriented.
@@ -98,14 +107,15 @@ class BilateralDenoiser:
 
     def denoise(self, points, normals, unit: float):
         sigma = self.sigma_spatial * unit if self.sigma_spatial else None
-        return bilateral_filter(points, normals, self.iterations, self.k, sigma, self.sigma_normal_deg,
-                                self.reestimate_normals)
+        return bilateral_filter(
+            points, normals, self.iterations, self.k, sigma, self.sigma_normal_deg, self.reestimate_normals
+        )
 
 
 @DENOISERS.register("laplacian")
 @dataclass(frozen=True)
 class LaplacianDenoiser:
-    """Laplacian smoothing: each point moves a fraction ``lam`` towards its ``k`` neighbours' mean (baseline)."""
+    """Laplacian smoothing: each point moves ``lam`` of the way to its ``k`` neighbours' mean (baseline)."""
 
     iterations: int = 3
     k: int = 32

@@ -5,6 +5,7 @@ frame with the query at the origin (coordinates scaled by the neighbourhood radi
 height function w = Σ a_ij u^i v^j (i + j ≤ degree) by least squares, and return the normal of
 the fitted surface at the origin, (−a_10, −a_01, 1), rotated back.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -37,7 +38,7 @@ def jet_normals(nbrs: np.ndarray, degree: int = 2, ridge: float = 1e-6) -> np.nd
     local = x @ frame
     u, v, w = local[..., 0], local[..., 1], local[..., 2]
     exps = monomial_exponents(degree)
-    A = np.stack([u ** i * v ** j for i, j in exps], axis=-1)  # (M, k, T)
+    A = np.stack([u**i * v**j for i, j in exps], axis=-1)  # (M, k, T)
     At = A.transpose(0, 2, 1)
     coef = np.linalg.solve(At @ A + ridge * np.eye(len(exps)), At @ w[..., None])[..., 0]
     n_local = np.stack([-coef[:, 1], -coef[:, 2], np.ones(len(coef))], axis=1)
@@ -71,5 +72,5 @@ class JetEstimator:
         idx = knn(pts, pts[q], int(self.k))
         out = np.empty((len(q), 3), np.float32)
         for s in range(0, len(q), self.chunk):
-            out[s:s + self.chunk] = jet_normals(pts[idx[s:s + self.chunk]], int(self.degree))
+            out[s : s + self.chunk] = jet_normals(pts[idx[s : s + self.chunk]], int(self.degree))
         return out

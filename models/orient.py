@@ -8,6 +8,7 @@
 - ``auto``: ``viewpoint`` when a sensor position is known, else ``mst``.
 - ``none``: signs left as estimated.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -96,9 +97,12 @@ class ViewpointOrienter:
     viewpoint: Optional[Sequence[float]] = None
 
     def __post_init__(self):
-        if self.viewpoint is not None and (len(self.viewpoint) != 3 or
-                                           not np.isfinite(np.asarray(self.viewpoint, float)).all()):
-            raise ConfigError(f"orient viewpoint: expected three finite numbers x, y, z, got {self.viewpoint!r}")
+        if self.viewpoint is not None and (
+            len(self.viewpoint) != 3 or not np.isfinite(np.asarray(self.viewpoint, float)).all()
+        ):
+            raise ConfigError(
+                f"orient viewpoint: expected three finite numbers x, y, z, got {self.viewpoint!r}"
+            )
 
     def orient(self, points, normals, viewpoint=None, **kw) -> np.ndarray:
         vp = self.viewpoint if self.viewpoint is not None else viewpoint

@@ -1,4 +1,5 @@
 """PCA normals (Hoppe et al. 1992) through Open3D's KD-tree: k nearest or a radius."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -6,6 +6,7 @@ evaluation front ends) → ``cmgpipe.stages`` → ``cmgpipe.models`` (providers:
 denoisers, reconstructors, CMG-Net) → ``cmgpipe.geometry`` (pure array functions) → ``cmgpipe.core``
 (containers, I/O, stages, pipelines, registries, reports).
 """
+
 from cmgpipe.core.errors import CmgpipeError, ConfigError, InputError
 
 __version__ = "0.1.0"

@@ -3,6 +3,7 @@
 All lengths are fractions of the clean shape's bbox diagonal (``State.unit``). PCPNet's noise
 levels are 0.00125, 0.006 and 0.012.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,8 +22,14 @@ def gaussian_noise(points: np.ndarray, sigma: float, rng: np.random.Generator) -
     return (points + rng.normal(0.0, sigma, size=points.shape)).astype(np.float32)
 
 
-def density_mask(points: np.ndarray, mode: str, rng: np.random.Generator, keep: float = 0.25,
-                 stripes: int = 6, axis: int = 0) -> np.ndarray:
+def density_mask(
+    points: np.ndarray,
+    mode: str,
+    rng: np.random.Generator,
+    keep: float = 0.25,
+    stripes: int = 6,
+    axis: int = 0,
+) -> np.ndarray:
     """(N,) bool mask of kept points for PCPNet-like density variation.
 
     ``stripes``: alternate bands along ``axis`` keep only a fraction ``keep`` of their points.
@@ -39,7 +46,9 @@ def density_mask(points: np.ndarray, mode: str, rng: np.random.Generator, keep: 
     return rng.random(len(points)) < prob
 
 
-def uniform_outliers(points: np.ndarray, fraction: float, rng: np.random.Generator, margin: float = 0.1) -> np.ndarray:
+def uniform_outliers(
+    points: np.ndarray, fraction: float, rng: np.random.Generator, margin: float = 0.1
+) -> np.ndarray:
     """(M, 3) outliers uniform in the bbox of ``points`` grown by ``margin``, M = round(fraction * N)."""
     lo, hi = points.min(0), points.max(0)
     pad = margin * (hi - lo)
@@ -86,11 +95,15 @@ class Corrupt(Stage):
             gt = None
             if cloud.gt_normals is not None:
                 gt = np.vstack([cloud.gt_normals, np.full((len(extra), 3), np.nan, np.float32)])
-            cloud = PointCloud(np.vstack([cloud.points, extra]), gt_normals=gt, indices=cloud.indices,
-                               origin=cloud.origin, meta={**cloud.meta, "outliers": len(extra)})
+            cloud = PointCloud(
+                np.vstack([cloud.points, extra]),
+                gt_normals=gt,
+                indices=cloud.indices,
+                origin=cloud.origin,
+                meta={**cloud.meta, "outliers": len(extra)},
+            )
         meta = {**cloud.meta, "noise": self.noise, "density": self.density, "outlier_fraction": self.outliers}
         return state.replace(cloud=cloud.replace(normals=None, meta=meta))
 
     def summary(self, state):
         return f"{len(state.cloud)} points, noise {self.noise:g} of diagonal"
-

@@ -1,4 +1,5 @@
 """The denoise stage: any registered denoiser (``bilateral``, ``laplacian``, …) with its parameters."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -1,5 +1,6 @@
 """Load stages: a built-in shape sampled from its exact mesh, a scan file (with an optional GT mesh),
 or a finished result (mesh or cloud) to score."""
+
 from __future__ import annotations
 
 import logging
@@ -126,9 +127,15 @@ class LoadResult(Stage):
     def apply(self, state: State) -> State:
         self.validate()
         gt_mesh = read_mesh(self.gt)
-        fields = {"mesh": read_mesh(self.path)} if is_mesh_file(self.path) else {"cloud": read_cloud(self.path)}
+        fields = (
+            {"mesh": read_mesh(self.path)} if is_mesh_file(self.path) else {"cloud": read_cloud(self.path)}
+        )
         return fresh_state(state, gt_mesh=gt_mesh, scale=gt_mesh.bbox_diagonal(), **fields)
 
     def summary(self, state):
-        what = f"mesh of {len(state.mesh.faces)} faces" if state.mesh is not None else f"{len(state.cloud)} points"
+        what = (
+            f"mesh of {len(state.mesh.faces)} faces"
+            if state.mesh is not None
+            else f"{len(state.cloud)} points"
+        )
         return f"{what} from {Path(self.path).name}"

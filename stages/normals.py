@@ -1,4 +1,5 @@
 """The normals stage: any registered estimator, on all points or only the query points."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -49,8 +50,9 @@ class EstimateNormals(Stage):
             full = np.zeros_like(cloud.points)
             full[query] = normals
             normals = full
-        return state.replace(cloud=cloud.replace(normals=normals,
-                                                 meta={**cloud.meta, "normals": self.method}))
+        return state.replace(
+            cloud=cloud.replace(normals=normals, meta={**cloud.meta, "normals": self.method})
+        )
 
     def summary(self, state):
         return f"{describe(self.method, self.params)} normals for {len(state.cloud)} points"

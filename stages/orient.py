@@ -2,6 +2,7 @@
 
 With ground truth at hand it also records ``orientation_error_rate``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -1,4 +1,5 @@
 """The reconstruct stage: any registered reconstructor (``open3d``, ``meshlab``, …) with its parameters."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -14,7 +15,7 @@ from cmgpipe.core.stage import Stage
 @STAGES.register("reconstruct")
 @dataclass(frozen=True)
 class Reconstruct(Stage):
-    """Surface from the oriented cloud with ``method`` (see ``cmgpipe.models.reconstruct``) and its ``params``."""
+    """Surface from the oriented cloud with ``method`` (``cmgpipe.models.reconstruct``) and its ``params``."""
 
     method: str = "open3d"
     params: dict = field(default_factory=dict)

@@ -3,6 +3,7 @@
 The definitions are in ``cmgpipe.geometry.metrics`` and in the metric table
 (``cmgpipe.core.metric_table``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -47,8 +48,13 @@ class ScoreNormals(Stage):
             return state
         state = state.with_metrics(**normal_metrics(cloud.normals[q], ann, ref))
         if ref is not None:
-            state = state.replace(extras={**state.extras, "angle_error_index": q,
-                                          "angle_error_deg": per_point_errors(cloud.normals[q], ref)})
+            state = state.replace(
+                extras={
+                    **state.extras,
+                    "angle_error_index": q,
+                    "angle_error_deg": per_point_errors(cloud.normals[q], ref),
+                }
+            )
         return state
 
     def summary(self, state):
@@ -74,7 +80,9 @@ class ScoreSurface(Stage):
         if state.gt_mesh is None:
             return state
         target = state.mesh if state.mesh is not None else state.require_cloud().points
-        return state.with_metrics(**surface_metrics(target, state.gt_mesh, self.samples, self.tau, state.seed))
+        return state.with_metrics(
+            **surface_metrics(target, state.gt_mesh, self.samples, self.tau, state.seed)
+        )
 
     def summary(self, state):
         m = state.metrics

@@ -8,8 +8,8 @@ import pytest
 
 from cmgpipe.core.data import PointCloud
 from cmgpipe.core.io import write_cloud, write_mesh
-from cmgpipe.geometry.shapes import make_shape
 from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.geometry.shapes import make_shape
 from tests.conftest import run_cli
 
 
@@ -30,8 +30,11 @@ def sphere_cloud(tmp_path):
 
 def test_help_is_fast():
     t = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", "import sys; from cmgpipe.app.cli import main; main(['--help'])"],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", "import sys; from cmgpipe.app.cli import main; main(['--help'])"],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0 and "reconstruct" in out.stdout
     assert time.perf_counter() - t < 5  # generous: the import itself is ~0.1 s
 
@@ -39,13 +42,27 @@ def test_help_is_fast():
 def test_shapes_lists_all():
     code, out, _ = invoke(["shapes"])
     assert code == 0 and {"sphere", "torus", "box", "cylinder", "fandisk", "star", "sheet", "genus2"} <= {
-        ln.split()[0] for ln in out.splitlines()}
+        ln.split()[0] for ln in out.splitlines()
+    }
 
 
 def test_reconstruct_shape_writes_outputs(tmp_path):
     out = tmp_path / "o"
-    code, stdout, _ = invoke(["reconstruct", "--shape", "sphere", "--points", "8000", "--noise", "0.002",
-                              "--depth", "6", "-o", str(out)])
+    code, stdout, _ = invoke(
+        [
+            "reconstruct",
+            "--shape",
+            "sphere",
+            "--points",
+            "8000",
+            "--noise",
+            "0.002",
+            "--depth",
+            "6",
+            "-o",
+            str(out),
+        ]
+    )
     assert code == 0, stdout
     rep = json.loads((out / "report.json").read_text())
     assert [s["name"] for s in rep["stages"]][:3] == ["load", "corrupt", "normals"]
@@ -58,8 +75,22 @@ def test_reconstruct_shape_writes_outputs(tmp_path):
 
 def test_reconstruct_scan_file_with_gt(sphere_cloud):
     out = sphere_cloud / "o"
-    code, stdout, _ = invoke(["reconstruct", str(sphere_cloud / "s.ply"), "--gt", str(sphere_cloud / "gt.ply"),
-                              "--normals", "jet", "--depth", "6", "--reconstructor", "meshlab", "-o", str(out)])
+    code, stdout, _ = invoke(
+        [
+            "reconstruct",
+            str(sphere_cloud / "s.ply"),
+            "--gt",
+            str(sphere_cloud / "gt.ply"),
+            "--normals",
+            "jet",
+            "--depth",
+            "6",
+            "--reconstructor",
+            "meshlab",
+            "-o",
+            str(out),
+        ]
+    )
     assert code == 0
     assert json.loads((out / "report.json").read_text())["metrics"]["smd"] < 0.005
 
@@ -72,48 +103,76 @@ def test_normals_command_ply_and_pcpnet(sphere_cloud, tmp_path):
     c = read_cloud(tmp_path / "n.ply")
     assert np.percentile(np.degrees(np.arccos(np.abs((c.normals * c.points).sum(1)).clip(0, 1))), 95) < 3
     np.savetxt(tmp_path / "q.pidx", [0, 10, 20], fmt="%d")
-    code, _, _ = invoke(["normals", str(sphere_cloud / "s.ply"), "-o", str(tmp_path / "n.normals"),
-                         "--method", "jet", "--indices", str(tmp_path / "q.pidx")])
+    code, _, _ = invoke(
+        [
+            "normals",
+            str(sphere_cloud / "s.ply"),
+            "-o",
+            str(tmp_path / "n.normals"),
+            "--method",
+            "jet",
+            "--indices",
+            str(tmp_path / "q.pidx"),
+        ]
+    )
     assert code == 0 and np.loadtxt(tmp_path / "n.normals").shape == (3, 3)
 
 
 def test_score_command_json(sphere_cloud):
-    code, out, _ = invoke(["score", str(sphere_cloud / "gt.ply"), "--gt", str(sphere_cloud / "gt.ply"),
-                           "--samples", "5000", "--json"])
+    code, out, _ = invoke(
+        [
+            "score",
+            str(sphere_cloud / "gt.ply"),
+            "--gt",
+            str(sphere_cloud / "gt.ply"),
+            "--samples",
+            "5000",
+            "--json",
+        ]
+    )
     assert code == 0 and json.loads(out)["cd"] < 1e-9
 
 
 def test_run_and_validate_yaml(tmp_path):
     y = tmp_path / "p.yaml"
-    y.write_text("seed: 1\nsteps:\n  - {name: load, type: shape, params: {shape: box, points: 3000}}\n"
-                 "  - {name: normals, type: normals, params: {method: pca, params: {k: 16}}}\n"
-                 "  - {name: orient, type: orient, params: {method: oracle}}\n"
-                 "  - {name: poisson, type: reconstruct, params: {params: {depth: 5}}}\n  - {name: score, type: score}\n")
+    y.write_text(
+        "seed: 1\nsteps:\n  - {name: load, type: shape, params: {shape: box, points: 3000}}\n"
+        "  - {name: normals, type: normals, params: {method: pca, params: {k: 16}}}\n"
+        "  - {name: orient, type: orient, params: {method: oracle}}\n"
+        "  - {name: poisson, type: reconstruct, params: {params: {depth: 5}}}\n"
+        "  - {name: score, type: score}\n"
+    )
     code, out, _ = invoke(["validate", str(y)])
     assert code == 0 and "ok: 5 steps" in out
     code, out, _ = invoke(["run", str(y), "-o", str(tmp_path / "r")])
     assert code == 0 and "smd" in out and (tmp_path / "r" / "mesh.ply").exists()
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["reconstruct", "nope.ply", "-o", "X"], "no such file"),
-    (["reconstruct", "-o", "X"], "exactly one"),
-    (["reconstruct", "--shape", "blob", "-o", "X"], "valid names"),
-    (["reconstruct", "--shape", "box", "--depth", "30", "-o", "X"], "range"),
-    (["reconstruct", "--shape", "box", "--normals", "magic", "-o", "X"], "valid names"),
-    (["normals", "BAD.xyz", "-o", "X.ply"], "numeric"),
-    (["normals", "EMPTY.xyz", "-o", "X.ply"], "empty"),
-    (["normals", "NAN.xyz", "-o", "X.ply"], "NaN"),
-    (["normals", "FEW.xyz", "-o", "X.ply"], "fewer"),
-    (["normals", "LINE.xyz", "-o", "X.ply"], "collinear"),
-    (["normals", "SAME.xyz", "-o", "X.ply"], "equal"),
-    (["normals", "FEW.xyz", "-o", "X.doc"], "output must be"),
-    (["score", "FEW.xyz", "--gt", "FEW.xyz"], "unknown mesh format"),
-    (["score", "FEW.xyz", "--gt", "PC.ply"], "no faces"),
-    (["run", "BADSTEP.yaml"], "valid names"),
-    (["validate", "missing.yaml"], "no such file"),
-    (["reconstruct", "--shape", "box", "--normals", "cmgnet", "--weights", "missing.pt", "-o", "X"], "missing.pt"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["reconstruct", "nope.ply", "-o", "X"], "no such file"),
+        (["reconstruct", "-o", "X"], "exactly one"),
+        (["reconstruct", "--shape", "blob", "-o", "X"], "valid names"),
+        (["reconstruct", "--shape", "box", "--depth", "30", "-o", "X"], "range"),
+        (["reconstruct", "--shape", "box", "--normals", "magic", "-o", "X"], "valid names"),
+        (["normals", "BAD.xyz", "-o", "X.ply"], "numeric"),
+        (["normals", "EMPTY.xyz", "-o", "X.ply"], "empty"),
+        (["normals", "NAN.xyz", "-o", "X.ply"], "NaN"),
+        (["normals", "FEW.xyz", "-o", "X.ply"], "fewer"),
+        (["normals", "LINE.xyz", "-o", "X.ply"], "collinear"),
+        (["normals", "SAME.xyz", "-o", "X.ply"], "equal"),
+        (["normals", "FEW.xyz", "-o", "X.doc"], "output must be"),
+        (["score", "FEW.xyz", "--gt", "FEW.xyz"], "unknown mesh format"),
+        (["score", "FEW.xyz", "--gt", "PC.ply"], "no faces"),
+        (["run", "BADSTEP.yaml"], "valid names"),
+        (["validate", "missing.yaml"], "no such file"),
+        (
+            ["reconstruct", "--shape", "box", "--normals", "cmgnet", "--weights", "missing.pt", "-o", "X"],
+            "missing.pt",
+        ),
+    ],
+)
 def test_bad_input_one_line_exit_2_no_output(tmp_path, monkeypatch, args, needle):
     monkeypatch.chdir(tmp_path)
     r = np.random.default_rng(0)

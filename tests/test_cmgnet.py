@@ -6,18 +6,30 @@ import pytest
 import torch
 
 from cmgpipe.core.errors import ConfigError, InputError
+from cmgpipe.geometry.metrics import unoriented_angles_deg
 from cmgpipe.models.cmgnet.config import PAPER, CMGNetConfig, get_preset
 from cmgpipe.models.cmgnet.inference import predict_cloud
 from cmgpipe.models.cmgnet.loss import cmgnet_loss, sine_loss, true_weights
 from cmgpipe.models.cmgnet.network import CMGNet, count_parameters, quaternion_to_matrix
 from cmgpipe.models.cmgnet.patches import PatchIndex, make_patches, normalize_patches
 from cmgpipe.models.cmgnet.weights import load_weights, save_weights
-from cmgpipe.geometry.metrics import unoriented_angles_deg
 from tests.conftest import run_cli, sphere_points
 
-TINY = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
-                    qstn=(8, 16, 32, 16, 8), lfe_transition=6, lfe_growth=3, phi3=(16, 24), hier_global=(32, 8),
-                    code=8, pos_dim=8, decoder_hidden=12)
+TINY = CMGNetConfig(
+    patch_size=64,
+    knn_small=4,
+    knn_large=8,
+    hier_k=(8, 8, 4, 4),
+    decoder_k=4,
+    qstn=(8, 16, 32, 16, 8),
+    lfe_transition=6,
+    lfe_growth=3,
+    phi3=(16, 24),
+    hier_global=(32, 8),
+    code=8,
+    pos_dim=8,
+    decoder_hidden=12,
+)
 
 
 def tiny(seed=0):
@@ -114,7 +126,7 @@ def test_eval_edge_slices_do_not_change_the_output():
     m = randomise_batchnorm(tiny()).eval()
     x = unit_patches(5, 64)
     with torch.inference_mode():
-        whole = m.set_edge_chunk(10 ** 9)(x)
+        whole = m.set_edge_chunk(10**9)(x)
         direct = m.set_factorized(False)(x)[0]
         m.set_factorized(True)
         for edges in (5, 37):
@@ -141,7 +153,7 @@ def test_batch_size_invariance_in_eval():
     x = unit_patches(12, 64)
     with torch.inference_mode():
         full = m.predict_pca_frame(x)
-        parts = torch.cat([m.predict_pca_frame(x[i:i + 5]) for i in range(0, 12, 5)])
+        parts = torch.cat([m.predict_pca_frame(x[i : i + 5]) for i in range(0, 12, 5)])
     assert (full - parts).abs().max() < 1e-5
 
 
@@ -198,7 +210,7 @@ def test_loss_terms_against_hand_computed_case():
     patch[0, :, 2] = torch.linspace(0, 0.3, 10)  # heights above the tangent plane
     w_true = true_weights(patch, target, 4)
     d = torch.linspace(0, 0.3, 10)[:4] ** 2
-    sigma = max(0.05 ** 2, 0.3 * d.mean().item() + 1e-5)
+    sigma = max(0.05**2, 0.3 * d.mean().item() + 1e-5)
     assert torch.allclose(w_true[0], torch.exp(-d / sigma), atol=1e-6)
     terms = cmgnet_loss(normal, w_true.clone(), rot, -target, patch)  # sign of target must not matter
     assert terms["normal"].item() == pytest.approx(0.1 * np.sin(ang), rel=1e-5)
@@ -240,19 +252,65 @@ def test_cli_normals_with_user_checkpoint(tmp_path):
 
     save_weights(tmp_path / "user.pt", tiny(2), "tiny")
     write_cloud(tmp_path / "s.ply", PointCloud(sphere_points(500)))
-    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "n.ply"), "--method",
-                                 "cmgnet", "--weights", str(tmp_path / "user.pt"), "--device", "cpu"])
+    r = run_cli(
+        [
+            "normals",
+            str(tmp_path / "s.ply"),
+            "-o",
+            str(tmp_path / "n.ply"),
+            "--method",
+            "cmgnet",
+            "--weights",
+            str(tmp_path / "user.pt"),
+            "--device",
+            "cpu",
+        ]
+    )
     assert r.exit_code == 0, r.output
     c = read_cloud(tmp_path / "n.ply")
     assert c.normals.shape == (500, 3) and np.isfinite(c.normals).all()
-    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "m.ply"), "--method",
-                                 "cmgnet", "--weights", str(tmp_path / "nope.pt")])
+    r = run_cli(
+        [
+            "normals",
+            str(tmp_path / "s.ply"),
+            "-o",
+            str(tmp_path / "m.ply"),
+            "--method",
+            "cmgnet",
+            "--weights",
+            str(tmp_path / "nope.pt"),
+        ]
+    )
     assert r.exit_code == 2 and "not found" in r.stderr
-    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "v.ply"), "--method",
-                 "cmgnet", "--weights", str(tmp_path / "user.pt"), "--views", "2"])
+    r = run_cli(
+        [
+            "normals",
+            str(tmp_path / "s.ply"),
+            "-o",
+            str(tmp_path / "v.ply"),
+            "--method",
+            "cmgnet",
+            "--weights",
+            str(tmp_path / "user.pt"),
+            "--views",
+            "2",
+        ]
+    )
     assert r.exit_code == 2 and "strided patch" in r.stderr and not (tmp_path / "v.ply").exists()
-    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "r.ply"), "--method",
-                 "cmgnet", "--weights", str(tmp_path / "user.pt"), "--refine-deg", "-1"])
+    r = run_cli(
+        [
+            "normals",
+            str(tmp_path / "s.ply"),
+            "-o",
+            str(tmp_path / "r.ply"),
+            "--method",
+            "cmgnet",
+            "--weights",
+            str(tmp_path / "user.pt"),
+            "--refine-deg",
+            "-1",
+        ]
+    )
     assert r.exit_code == 2 and "refine-deg" in r.stderr and not (tmp_path / "r.ply").exists()
 
 
@@ -267,8 +325,21 @@ def test_cli_refine_deg_reaches_the_estimator(tmp_path):
     write_cloud(tmp_path / "s.ply", PointCloud(pts))
     out = {}
     for name, extra in (("default", []), ("every", ["--refine-deg", "0"])):
-        r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / f"{name}.ply"), "--method", "cmgnet",
-                     "--weights", str(tmp_path / "s.pt"), "--device", "cpu"] + extra)
+        r = run_cli(
+            [
+                "normals",
+                str(tmp_path / "s.ply"),
+                "-o",
+                str(tmp_path / f"{name}.ply"),
+                "--method",
+                "cmgnet",
+                "--weights",
+                str(tmp_path / "s.pt"),
+                "--device",
+                "cpu",
+            ]
+            + extra
+        )
         assert r.exit_code == 0, r.output
         out[name] = read_cloud(tmp_path / f"{name}.ply").normals
     # metadata's 90°: two views everywhere; --refine-deg 0: all four
@@ -307,7 +378,7 @@ def test_shipped_fast_weights_load_and_predict_sensible_normals():
     q = np.arange(0, 30000, 100)
     n = CMGNetEstimator(device="cpu").estimate(s.cloud.points, q)
     err = unoriented_angles_deg(n, reference_normals(s)[q])
-    assert np.sqrt(np.mean(err ** 2)) < 15
+    assert np.sqrt(np.mean(err**2)) < 15
 
 
 def test_cloud_smaller_than_a_patch_warns_and_still_gives_unit_normals(caplog):
@@ -340,7 +411,9 @@ def test_bf16_keeps_local_feature_extraction_in_float32_on_cpu():
     m = tiny()
     seen = {}
     for name in ("lfe_small", "lfe_large", "phi3"):
-        getattr(m.encoder, name).register_forward_hook(lambda mod, i, o, name=name: seen.__setitem__(name, o.dtype))
+        getattr(m.encoder, name).register_forward_hook(
+            lambda mod, i, o, name=name: seen.__setitem__(name, o.dtype)
+        )
     predict_patches(m, unit_patches(2, 64), batch_size=2, precision="bf16")
     assert seen == {"lfe_small": torch.float32, "lfe_large": torch.float32, "phi3": torch.bfloat16}
 
@@ -393,8 +466,9 @@ def test_two_views_give_the_bisector_of_the_two_single_views():
     pts = sphere_points(3000) * np.array([1.0, 0.6, 0.3], np.float32)
     q = np.arange(0, 3000, 61)
     a, b = _single_view(m, pts, q, 0.0), _single_view(m, pts, q, 0.5)
-    assert np.allclose(predict_cloud(m, pts, q, progress=False), a / np.linalg.norm(a, axis=1, keepdims=True),
-                       atol=1e-5)
+    assert np.allclose(
+        predict_cloud(m, pts, q, progress=False), a / np.linalg.norm(a, axis=1, keepdims=True), atol=1e-5
+    )
     v = predict_cloud(m, pts, q, progress=False, views=2)
     assert np.allclose(np.linalg.norm(v, axis=1), 1, atol=1e-5)
     ab, av, bv = unoriented_angles_deg(a, b), unoriented_angles_deg(a, v), unoriented_angles_deg(b, v)
@@ -469,8 +543,9 @@ def test_estimator_refine_deg_defaults_to_the_weights_metadata(tmp_path):
     pts = sphere_points(2000)
     q = np.arange(0, 2000, 40)
     est = CMGNetEstimator(weights=str(tmp_path / "r.pt"), device="cpu")
-    assert np.allclose(est.estimate(pts, q), predict_cloud(m, pts, q, progress=False, views=4, refine_deg=2.5),
-                       atol=1e-5)
+    assert np.allclose(
+        est.estimate(pts, q), predict_cloud(m, pts, q, progress=False, views=4, refine_deg=2.5), atol=1e-5
+    )
     every = CMGNetEstimator(weights=str(tmp_path / "r.pt"), device="cpu", refine_deg=0.0).estimate(pts, q)
     assert np.allclose(every, predict_cloud(m, pts, q, progress=False, views=4), atol=1e-5)
     with pytest.raises(ConfigError, match="refine_deg"):

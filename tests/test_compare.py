@@ -20,7 +20,10 @@ def small_grid(estimators=("pca:k=12", "jet")):
 
 def test_split_estimators():
     assert split_estimators("pca:k=16,radius=0.1,jet,cmgnet:preset=fast") == [
-        "pca:k=16,radius=0.1", "jet", "cmgnet:preset=fast"]
+        "pca:k=16,radius=0.1",
+        "jet",
+        "cmgnet:preset=fast",
+    ]
 
 
 def test_same_noisy_sample_for_every_estimator(tmp_path):
@@ -79,16 +82,45 @@ def test_tables_schema_and_report_references_every_image(tmp_path):
     assert len(images) >= 5 and all((tmp_path / n).exists() for n in images)
     assert all(f'alt="{n}"' in html for n in images)
     assert len(re.findall(r'src="data:image/png;base64,', html)) == len(images)
-    assert 'src="http' not in html and "src=\"images/" not in html  # self-contained
+    assert 'src="http' not in html and 'src="images/' not in html  # self-contained
 
 
 def test_cli_compare_exit_codes(tmp_path):
-    r = run_cli(["compare", "--shapes", "torus", "--noise", "0.006", "--estimators", "pca:k=16,jet",
-                                 "--points", "3000", "--depth", "5", "-o", str(tmp_path / "c")])
+    r = run_cli(
+        [
+            "compare",
+            "--shapes",
+            "torus",
+            "--noise",
+            "0.006",
+            "--estimators",
+            "pca:k=16,jet",
+            "--points",
+            "3000",
+            "--depth",
+            "5",
+            "-o",
+            str(tmp_path / "c"),
+        ]
+    )
     assert r.exit_code == 0, r.output
     assert (tmp_path / "c" / "report.html").exists()
-    r = run_cli(["compare", "--shapes", "torus", "--noise", "0", "--estimators",
-                                 "cmgnet:weights=nope.pt", "--points", "2000", "--no-downstream", "-o", str(tmp_path / "d")])
+    r = run_cli(
+        [
+            "compare",
+            "--shapes",
+            "torus",
+            "--noise",
+            "0",
+            "--estimators",
+            "cmgnet:weights=nope.pt",
+            "--points",
+            "2000",
+            "--no-downstream",
+            "-o",
+            str(tmp_path / "d"),
+        ]
+    )
     assert r.exit_code == 1 and "1 of 1 cells failed" in r.stderr
     r = run_cli(["compare", "--shapes", "nosuchshape", "-o", str(tmp_path / "e")])
     assert r.exit_code == 2 and "unknown shape" in r.stderr

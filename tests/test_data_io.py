@@ -58,8 +58,18 @@ def test_pts_with_count_header_and_six_columns(tmp_path):
 def test_pcd_organized_with_nans_drops_invalid(tmp_path):
     p = sphere_points(100).astype(np.float64)
     p[::10] = np.nan
-    lines = ["VERSION .7", "FIELDS x y z", "SIZE 4 4 4", "TYPE F F F", "COUNT 1 1 1", "WIDTH 10", "HEIGHT 10",
-             "VIEWPOINT 0 0 0 1 0 0 0", "POINTS 100", "DATA ascii"] + [" ".join(map(str, r)) for r in p]
+    lines = [
+        "VERSION .7",
+        "FIELDS x y z",
+        "SIZE 4 4 4",
+        "TYPE F F F",
+        "COUNT 1 1 1",
+        "WIDTH 10",
+        "HEIGHT 10",
+        "VIEWPOINT 0 0 0 1 0 0 0",
+        "POINTS 100",
+        "DATA ascii",
+    ] + [" ".join(map(str, r)) for r in p]
     f = tmp_path / "o.pcd"
     f.write_text("\n".join(lines) + "\n")
     c = read_cloud(f)
@@ -94,8 +104,13 @@ def test_bad_inputs_raise_one_line(tmp_path):
     (tmp_path / "nan.xyz").write_text("0 0 0\nnan 1 2\n1 1 1\n")
     (tmp_path / "bad.xyz").write_text("a b c\n")
     (tmp_path / "x.foo").write_text("1 2 3\n")
-    for name, msg in [("e.xyz", "empty"), ("nan.xyz", "NaN"), ("bad.xyz", "numeric"), ("x.foo", "unknown"),
-                      ("missing.ply", "no such file")]:
+    for name, msg in [
+        ("e.xyz", "empty"),
+        ("nan.xyz", "NaN"),
+        ("bad.xyz", "numeric"),
+        ("x.foo", "unknown"),
+        ("missing.ply", "no such file"),
+    ]:
         with pytest.raises(InputError, match=msg) as e:
             read_cloud(tmp_path / name)
         assert "\n" not in str(e.value)

@@ -1,11 +1,14 @@
 """End-to-end reconstruct on built-in shapes, and real third-party data when ../shared is present."""
+
 import numpy as np
 import pytest
 
 from cmgpipe.app.recipes import reconstruct_pipeline
 
 
-@pytest.mark.parametrize("shape,noise,smd_max,cnd_max", [("torus", 0.006, 0.004, 30.0), ("fandisk", 0.0, 0.001, 15.0)])
+@pytest.mark.parametrize(
+    "shape,noise,smd_max,cnd_max", [("torus", 0.006, 0.004, 30.0), ("fandisk", 0.0, 0.001, 15.0)]
+)
 def test_reconstruct_builtin_shapes_metric_bounds(shape, noise, smd_max, cnd_max):
     state, rep = reconstruct_pipeline(shape, points=30000, noise=noise, depth=7).run()
     m = rep.metrics
@@ -31,9 +34,13 @@ def test_pcpnet_shape_with_query_indices(shared_data):
     from cmgpipe.core.composition import Pipeline
     from cmgpipe.core.stage import stage_from_config as S
 
-    pipe = Pipeline([("load", S("read", {"path": str(shared_data / "pcpnet/armadillo100k.xyz")})),
-                     ("normals", S("normals", {"method": "pca", "params": {"k": 32}, "queries_only": True})),
-                     ("score", S("score_normals"))])
+    pipe = Pipeline(
+        [
+            ("load", S("read", {"path": str(shared_data / "pcpnet/armadillo100k.xyz")})),
+            ("normals", S("normals", {"method": "pca", "params": {"k": 32}, "queries_only": True})),
+            ("score", S("score_normals")),
+        ]
+    )
     state, rep = pipe.run()
     assert len(state.cloud.query_indices) == 5000
     assert rep.metrics["normal_rmse_deg"] < 20  # clean PCPNet shape, PCA k=32

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 from cmgpipe.core.errors import ConfigError, InputError
+from cmgpipe.geometry.metrics import unoriented_angles_deg
 from cmgpipe.geometry.points import check_points
 from cmgpipe.models.jet import JetEstimator, jet_normals
 from cmgpipe.models.pca import PCAEstimator
-from cmgpipe.geometry.metrics import unoriented_angles_deg
 from tests.conftest import plane_points, sphere_points
 
 

@@ -25,12 +25,22 @@ def test_paired_difference_value_and_standard_error_shrink_with_queries():
 
 def test_evaluate_reports_paired_differences_to_pca():
     est = {"same as pca": PCAEstimator(k=16), "pca k=6": PCAEstimator(k=6)}
-    res = evaluate(["builtin:sphere"], ["builtin:sphere"], est, points=3000, queries=300,
-                   noise_levels=(0.0, 0.01), pca_ks=(16,))
+    res = evaluate(
+        ["builtin:sphere"],
+        ["builtin:sphere"],
+        est,
+        points=3000,
+        queries=300,
+        noise_levels=(0.0, 0.01),
+        pca_ks=(16,),
+    )
     same, small = res["vs_pca"]["same as pca"], res["vs_pca"]["pca k=6"]
     assert same["0.01"]["rmse"] == [0.0, 0.0] and same["0"]["cnd"] == [0.0, 0.0]
     diff, se = small["0.01"]["cnd"]
     assert diff > 3 * se > 0  # fewer neighbours are clearly worse at this noise
-    assert abs(diff - (res["table"]["pca k=6"]["0.01"]["cnd"] - res["table"]["pca (val. k)"]["0.01"]["cnd"])) < 1e-9
+    assert (
+        abs(diff - (res["table"]["pca k=6"]["0.01"]["cnd"] - res["table"]["pca (val. k)"]["0.01"]["cnd"]))
+        < 1e-9
+    )
     md = markdown_table(res)
     assert "estimator − PCA (val. k)" in md and "± " in md

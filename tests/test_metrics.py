@@ -3,9 +3,9 @@ import pytest
 
 from cmgpipe.core.data import Mesh
 from cmgpipe.geometry.closest import closest_on_mesh
-from cmgpipe.geometry.shapes import make_shape
-from cmgpipe.geometry.sampling import sample_mesh
 from cmgpipe.geometry.metrics import normal_metrics, surface_metrics, unoriented_angles_deg
+from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.geometry.shapes import make_shape
 
 
 def test_chamfer_of_mesh_against_itself_is_zero():
@@ -46,8 +46,9 @@ def test_hausdorff_agrees_with_pymeshlab():
     ms.add_mesh(pymeshlab.Mesh(gt.vertices.astype(np.float64), gt.faces.astype(np.int32)))
     h = []
     for a, b in ((0, 1), (1, 0)):
-        r = ms.get_hausdorff_distance(sampledmesh=a, targetmesh=b, samplevert=True, sampleface=True,
-                                      samplenum=200_000)
+        r = ms.get_hausdorff_distance(
+            sampledmesh=a, targetmesh=b, samplevert=True, sampleface=True, samplenum=200_000
+        )
         h.append(r["max"])
     theirs = max(h) / gt.bbox_diagonal()
     assert ours["hausdorff"] == pytest.approx(theirs, rel=0.02)

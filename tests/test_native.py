@@ -1,5 +1,6 @@
 """Native CPU kernels: patch kNN against a NumPy brute force, gather-add-max against PyTorch, and the
 model with and without them."""
+
 import numpy as np
 import pytest
 import torch
@@ -32,8 +33,16 @@ def lib():
     return lib
 
 
-@pytest.mark.parametrize("m,n,k,include_self", [(300, 300, 33, True), (200, 300, 32, False),
-                                                (120, 200, 16, False), (300, 300, 1, True), (50, 60, 59, False)])
+@pytest.mark.parametrize(
+    "m,n,k,include_self",
+    [
+        (300, 300, 33, True),
+        (200, 300, 32, False),
+        (120, 200, 16, False),
+        (300, 300, 1, True),
+        (50, 60, 59, False),
+    ],
+)
 def test_native_matches_brute_force(lib, m, n, k, include_self):
     p = _patches()
     got = PatchNeighbours(torch.from_numpy(p))(m, n, k, include_self).numpy()
@@ -68,7 +77,9 @@ def test_torch_path_agrees_with_native(lib):
     torch.testing.assert_close(a(300, 300, 17, True), b(300, 300, 17, True))
     sa, sb = a(150, 250, 16).sort(-1).values, b(150, 250, 16).sort(-1).values
     torch.testing.assert_close(sa, sb)
-    torch.testing.assert_close(a(300, 300, 9, True), b(300, 300, 9, True))  # diagonal restored after exclusion
+    torch.testing.assert_close(
+        a(300, 300, 9, True), b(300, 300, 9, True)
+    )  # diagonal restored after exclusion
 
 
 def test_nan_points_give_valid_indices(lib):
@@ -150,9 +161,24 @@ def test_model_with_and_without_native_kernels(lib):
     from cmgpipe.models.cmgnet.config import CMGNetConfig
     from cmgpipe.models.cmgnet.network import CMGNet
 
-    cfg = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
-                       qstn=(16, 32, 64, 32, 16), lfe_transition=6, lfe_growth=4, lfe_layers=2, lfe_blocks=2,
-                       phi3=(16, 24), hier_global=(32, 16), code=16, pos_dim=8, decoder_hidden=16, decoder_blocks=2)
+    cfg = CMGNetConfig(
+        patch_size=64,
+        knn_small=4,
+        knn_large=8,
+        hier_k=(8, 8, 4, 4),
+        decoder_k=4,
+        qstn=(16, 32, 64, 32, 16),
+        lfe_transition=6,
+        lfe_growth=4,
+        lfe_layers=2,
+        lfe_blocks=2,
+        phi3=(16, 24),
+        hier_global=(32, 16),
+        code=16,
+        pos_dim=8,
+        decoder_hidden=16,
+        decoder_blocks=2,
+    )
     torch.manual_seed(0)
     m = CMGNet(cfg).eval()
     x = torch.from_numpy(_patches(b=5, n=64, seed=2))
@@ -189,8 +215,17 @@ def test_lfe_branch_native_matches_pytorch(lib, growth, layers):
     from cmgpipe.models.cmgnet.config import CMGNetConfig
     from cmgpipe.models.cmgnet.network import LFEBranch
 
-    cfg = CMGNetConfig(patch_size=64, knn_small=4, knn_large=8, hier_k=(8, 8, 4, 4), decoder_k=4,
-                       lfe_transition=2 * growth, lfe_growth=growth, lfe_layers=layers, lfe_blocks=2)
+    cfg = CMGNetConfig(
+        patch_size=64,
+        knn_small=4,
+        knn_large=8,
+        hier_k=(8, 8, 4, 4),
+        decoder_k=4,
+        lfe_transition=2 * growth,
+        lfe_growth=growth,
+        lfe_layers=layers,
+        lfe_blocks=2,
+    )
     torch.manual_seed(growth)
     branch = LFEBranch(cfg).eval()
     for mod in branch.modules():  # non-trivial folded BatchNorms
@@ -211,7 +246,9 @@ def test_lfe_branch_native_matches_pytorch(lib, growth, layers):
 def test_max_mid_matches_amax(lib, dtype):
     from cmgpipe.models.cmgnet.layers import max_mid
 
-    x = torch.randn(3, 41, 300, generator=torch.Generator().manual_seed(4)).to(dtype)  # 300 > one channel tile
+    x = torch.randn(3, 41, 300, generator=torch.Generator().manual_seed(4)).to(
+        dtype
+    )  # 300 > one channel tile
     with torch.inference_mode():
         got = max_mid(x)
     assert got.dtype == dtype

@@ -3,17 +3,16 @@ import pytest
 
 from cmgpipe.core.data import State
 from cmgpipe.geometry.closest import closest_on_mesh
-from cmgpipe.geometry.shapes import make_shape
+from cmgpipe.geometry.metrics import orientation_error_rate, surface_metrics
 from cmgpipe.geometry.sampling import sample_mesh
-from cmgpipe.models.pca import PCAEstimator
-from cmgpipe.stages.corrupt import Corrupt
+from cmgpipe.geometry.shapes import make_shape
 from cmgpipe.models.denoise import bilateral_filter, laplacian_smooth
-from cmgpipe.stages.load import LoadShape
 from cmgpipe.models.orient import orient_mst, orient_oracle, orient_viewpoint
-from cmgpipe.geometry.metrics import orientation_error_rate
+from cmgpipe.models.pca import PCAEstimator
 from cmgpipe.models.reconstruct import poisson_meshlab, poisson_open3d
+from cmgpipe.stages.corrupt import Corrupt
+from cmgpipe.stages.load import LoadShape
 from cmgpipe.stages.reconstruct import Reconstruct
-from cmgpipe.geometry.metrics import surface_metrics
 from tests.conftest import sphere_points
 
 

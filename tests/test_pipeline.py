@@ -6,9 +6,9 @@ import pytest
 from cmgpipe.core.composition import Pipeline
 from cmgpipe.core.errors import ConfigError
 from cmgpipe.core.registry import ESTIMATORS, STAGES, Registry
+from cmgpipe.core.specs import parse_spec as parse_estimator_spec
 from cmgpipe.core.stage import stage_from_config
 from cmgpipe.stages.load import LoadShape
-from cmgpipe.core.specs import parse_spec as parse_estimator_spec
 from cmgpipe.stages.normals import EstimateNormals
 
 
@@ -35,8 +35,14 @@ def test_every_stage_is_a_frozen_dataclass_with_roundtrip_params(name):
 
 
 def test_pipeline_named_steps_slicing_and_report():
-    pipe = Pipeline([("load", LoadShape("sphere", 3000)), ("normals", EstimateNormals("pca", {"k": 12})),
-                     ("score_normals", stage_from_config("score_normals"))], seed=3)
+    pipe = Pipeline(
+        [
+            ("load", LoadShape("sphere", 3000)),
+            ("normals", EstimateNormals("pca", {"k": 12})),
+            ("score_normals", stage_from_config("score_normals")),
+        ],
+        seed=3,
+    )
     assert pipe["normals"].method == "pca" and len(pipe[:2]) == 2
     state, report = pipe.run()
     assert [s.name for s in report.stages] == ["load", "normals", "score_normals"]
@@ -62,8 +68,17 @@ def test_pipeline_yaml_roundtrip_and_errors():
 
 
 def test_same_seed_same_result_different_seed_differs():
-    run = lambda s: Pipeline([stage_from_config("shape", {"shape": "torus", "points": 200}),  # noqa: E731
-                              stage_from_config("corrupt", {"noise": 0.01})], seed=s).run()[0].cloud.points
+    run = lambda s: (
+        Pipeline(
+            [
+                stage_from_config("shape", {"shape": "torus", "points": 200}),  # noqa: E731
+                stage_from_config("corrupt", {"noise": 0.01}),
+            ],
+            seed=s,
+        )
+        .run()[0]
+        .cloud.points
+    )
     assert np.array_equal(run(1), run(1)) and not np.array_equal(run(1), run(2))
 
 
@@ -75,6 +90,7 @@ def test_estimator_spec_parsing():
 
 
 def test_gt_estimator_reproduces_reference():
-    state, report = Pipeline([LoadShape("fandisk", 2000), EstimateNormals("gt"),
-                              stage_from_config("score_normals")]).run()
+    state, report = Pipeline(
+        [LoadShape("fandisk", 2000), EstimateNormals("gt"), stage_from_config("score_normals")]
+    ).run()
     assert report.metrics["normal_cnd_deg"] < 1e-3

@@ -3,8 +3,8 @@ import pytest
 
 from cmgpipe.core.data import State
 from cmgpipe.core.errors import ConfigError
-from cmgpipe.geometry.shapes import SHAPES, make_shape
 from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.geometry.shapes import SHAPES, make_shape
 from cmgpipe.stages.corrupt import Corrupt, density_mask, gaussian_noise, uniform_outliers
 from cmgpipe.stages.load import LoadShape
 
@@ -30,7 +30,10 @@ def test_genus2_has_genus_two():
 def test_sphere_samples_lie_on_surface_with_radial_normals(rng):
     p, n, _ = sample_mesh(make_shape("sphere"), 5000, rng)
     assert np.abs(np.linalg.norm(p, axis=1) - 1).max() < 2e-3
-    assert np.degrees(np.arccos(np.clip((n * p / np.linalg.norm(p, axis=1, keepdims=True)).sum(1), -1, 1))).max() < 2
+    assert (
+        np.degrees(np.arccos(np.clip((n * p / np.linalg.norm(p, axis=1, keepdims=True)).sum(1), -1, 1))).max()
+        < 2
+    )
 
 
 def test_sampling_is_seeded():

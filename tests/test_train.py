@@ -12,13 +12,21 @@ from tests.test_cmgnet import TINY
 
 
 def clouds():
-    return load_sources(["builtin:box"], points=3000, noise_levels=(0.0, 0.01)), \
-        load_sources(["builtin:sphere"], points=3000, noise_levels=(0.01,))
+    return load_sources(["builtin:box"], points=3000, noise_levels=(0.0, 0.01)), load_sources(
+        ["builtin:sphere"], points=3000, noise_levels=(0.01,)
+    )
 
 
 def config(**kw):
-    base = dict(epochs=2, iters_per_epoch=3, batch_size=8, val_queries=20, seed=1, device="cpu",
-                model_config=TINY.to_dict())
+    base = dict(
+        epochs=2,
+        iters_per_epoch=3,
+        batch_size=8,
+        val_queries=20,
+        seed=1,
+        device="cpu",
+        model_config=TINY.to_dict(),
+    )
     return TrainConfig(**{**base, **kw})
 
 
@@ -77,10 +85,36 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     from tests.conftest import run_cli, sphere_points
 
     run = tmp_path / "run"
-    args = ["train", "--data", "builtin:box", "--val", "builtin:sphere", "--preset", "fast", "--epochs", "1",
-            "--iters-per-epoch", "2", "--batch-size", "4", "--points", "2000", "--noise", "0,0.01",
-            "--val-noise", "0.02", "--val-queries", "10", "--patch-support", "300", "--quiet", "-o", str(run),
-            "--export", str(tmp_path / "w.pt")]
+    args = [
+        "train",
+        "--data",
+        "builtin:box",
+        "--val",
+        "builtin:sphere",
+        "--preset",
+        "fast",
+        "--epochs",
+        "1",
+        "--iters-per-epoch",
+        "2",
+        "--batch-size",
+        "4",
+        "--points",
+        "2000",
+        "--noise",
+        "0,0.01",
+        "--val-noise",
+        "0.02",
+        "--val-queries",
+        "10",
+        "--patch-support",
+        "300",
+        "--quiet",
+        "-o",
+        str(run),
+        "--export",
+        str(tmp_path / "w.pt"),
+    ]
     r = run_cli(args)
     assert r.exit_code == 0, r.output
     assert (run / "checkpoint.pt").exists() and (tmp_path / "w.json").exists()
@@ -94,7 +128,9 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     assert r.exit_code == 2 and "--patch-support -1" in r.stderr
     r = run_cli(["train", "--data", "builtin:box", "--val-noise", "0,-0.1", "-o", str(tmp_path / "bad")])
     assert r.exit_code == 2 and "--val-noise" in r.stderr and not (tmp_path / "bad").exists()
-    r = run_cli(["train", "--quiet", "--resume", str(run), "--export", str(tmp_path / "last.pt"), "--select", "last"])
+    r = run_cli(
+        ["train", "--quiet", "--resume", str(run), "--export", str(tmp_path / "last.pt"), "--select", "last"]
+    )
     assert r.exit_code == 0 and "val_cnd" in r.stdout  # already finished: resumes at the end, exports again
     assert json.loads((tmp_path / "last.json").read_text())["training"]["selected"] == "last"
     r = run_cli(args)
@@ -103,8 +139,20 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     from cmgpipe.core.io import write_cloud
 
     write_cloud(tmp_path / "s.ply", PointCloud(sphere_points(1000)))
-    r = run_cli(["normals", str(tmp_path / "s.ply"), "-o", str(tmp_path / "n.normals"), "--method", "cmgnet",
-                 "--weights", str(tmp_path / "w.pt"), "--seeds", "0.2"])
+    r = run_cli(
+        [
+            "normals",
+            str(tmp_path / "s.ply"),
+            "-o",
+            str(tmp_path / "n.normals"),
+            "--method",
+            "cmgnet",
+            "--weights",
+            str(tmp_path / "w.pt"),
+            "--seeds",
+            "0.2",
+        ]
+    )
     assert r.exit_code == 0, r.output
 
 
@@ -119,7 +167,9 @@ def test_procedural_cad_parts_are_closed_outward_and_seeded():
     again = random_cad_parts(4, seed=5)
     assert all(np.array_equal(a.vertices, b.vertices) for a, b in zip(parts, again))
     for m in parts:
-        o3m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertices), o3d.utility.Vector3iVector(m.faces))
+        o3m = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(m.vertices), o3d.utility.Vector3iVector(m.faces)
+        )
         assert o3m.is_watertight() and not o3m.is_self_intersecting() and o3m.get_volume() > 0
         p, n, _ = sample_mesh(m, 2000, np.random.default_rng(0))
         scene = o3d.t.geometry.RaycastingScene()
@@ -158,8 +208,12 @@ def test_init_starts_from_an_entry_and_resume_keeps_its_record(tmp_path):
 
 def test_phase_jitter_draws_seeded_phases_of_the_same_support(tmp_path):
     train, val = clouds()
-    tr = Trainer(config(phase_jitter=True, model_config={**TINY.to_dict(), "patch_support": 160}), train, val,
-                 tmp_path / "j")
+    tr = Trainer(
+        config(phase_jitter=True, model_config={**TINY.to_dict(), "patch_support": 160}),
+        train,
+        val,
+        tmp_path / "j",
+    )
     draws = []
     for step in range(4):
         tr.step_in_epoch = step

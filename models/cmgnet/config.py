@@ -1,4 +1,5 @@
 """CMG-Net configuration and named presets."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -96,7 +97,13 @@ class CMGNetConfig:
         n = self.point_counts
         if n[3] < max(self.decoder_k, 2):
             raise ConfigError(f"patch_size {self.patch_size} too small for the hierarchy")
-        need = [self.knn_large + 1, self.hier_k[0] + 1, self.hier_k[1] + 1, self.hier_k[2] + 1, self.hier_k[3] + 1]
+        need = [
+            self.knn_large + 1,
+            self.hier_k[0] + 1,
+            self.hier_k[1] + 1,
+            self.hier_k[2] + 1,
+            self.hier_k[3] + 1,
+        ]
         cands = [n[0], n[0], n[1], n[2], n[3]]
         if any(k > c for k, c in zip(need, cands)):
             raise ConfigError("a neighbourhood is larger than its candidate point set")

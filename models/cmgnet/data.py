@@ -9,6 +9,7 @@ Targets:
 PCPNet noisy variants ``NAME_noise_white_S`` are generated when absent with sigma = 0.12·S of the
 bbox diagonal (so S = 1e-2, 5e-2, 1e-1 give the paper's 0.12 %, 0.6 %, 1.2 %) and cached.
 """
+
 from __future__ import annotations
 
 import logging
@@ -55,7 +56,9 @@ class TrainingCloud:
         return self._index
 
 
-def clouds_from_mesh(mesh, name: str, points: int = 100_000, noise_levels=DEFAULT_NOISE, seed: int = 0) -> List[TrainingCloud]:
+def clouds_from_mesh(
+    mesh, name: str, points: int = 100_000, noise_levels=DEFAULT_NOISE, seed: int = 0
+) -> List[TrainingCloud]:
     """Sample ``mesh`` once, then one TrainingCloud per noise level (sigma × GT diagonal)."""
     rng = rng_for(seed, f"train:{name}")
     clean, ann, _ = sample_mesh(mesh, points, rng)
@@ -69,7 +72,9 @@ def clouds_from_mesh(mesh, name: str, points: int = 100_000, noise_levels=DEFAUL
     return out
 
 
-def clouds_from_pcpnet(folder: Path, names: List[str], cache: Optional[Path] = None, seed: int = 0) -> List[TrainingCloud]:
+def clouds_from_pcpnet(
+    folder: Path, names: List[str], cache: Optional[Path] = None, seed: int = 0
+) -> List[TrainingCloud]:
     """PCPNet shapes ``names`` in ``folder`` (noisy variants generated and cached when absent)."""
     out = []
     clean_cache = {}
@@ -94,7 +99,9 @@ def clouds_from_pcpnet(folder: Path, names: List[str], cache: Optional[Path] = N
             pts = read_cloud(cached).points
         else:
             rng = rng_for(seed, f"pcpnet:{name}")
-            pts = (clean.points + rng.normal(0, sigma * bbox_diagonal(clean.points), clean.points.shape)).astype(np.float32)
+            pts = (
+                clean.points + rng.normal(0, sigma * bbox_diagonal(clean.points), clean.points.shape)
+            ).astype(np.float32)
             if cached is not None:
                 cached.parent.mkdir(parents=True, exist_ok=True)
                 np.savetxt(cached, pts, fmt="%.6f")
@@ -103,8 +110,13 @@ def clouds_from_pcpnet(folder: Path, names: List[str], cache: Optional[Path] = N
     return out
 
 
-def load_sources(specs: List[str], points: int = 100_000, noise_levels=DEFAULT_NOISE, cache: Optional[Path] = None,
-                 seed: int = 0) -> List[TrainingCloud]:
+def load_sources(
+    specs: List[str],
+    points: int = 100_000,
+    noise_levels=DEFAULT_NOISE,
+    cache: Optional[Path] = None,
+    seed: int = 0,
+) -> List[TrainingCloud]:
     """Training clouds from source specs:
 
     ``builtin:NAME[,NAME...]`` built-in shapes; ``procedural:cad:COUNT[:SEED]`` random CAD-like
@@ -114,11 +126,11 @@ def load_sources(specs: List[str], points: int = 100_000, noise_levels=DEFAULT_N
     clouds: List[TrainingCloud] = []
     for spec in specs:
         if spec.startswith("builtin:"):
-            for name in filter(None, spec[len("builtin:"):].split(",")):
+            for name in filter(None, spec[len("builtin:") :].split(",")):
                 clouds += clouds_from_mesh(make_shape(name), name, points, noise_levels, seed)
             continue
         if spec.startswith("procedural:"):
-            kind, *args = spec[len("procedural:"):].split(":")
+            kind, *args = spec[len("procedural:") :].split(":")
             try:
                 count, part_seed = int(args[0]), int(args[1]) if len(args) > 1 else 0
             except (IndexError, ValueError):

@@ -1,5 +1,6 @@
 """The ``cmgnet`` normal estimator: shipped or user weights, device, precision and a CPU budget
 mode (network on a fraction of seed points, the rest from their nearest seeds)."""
+
 from __future__ import annotations
 
 import logging
@@ -34,8 +35,9 @@ def choose_seeds(points: np.ndarray, fraction: float, strategy: str, rng: np.ran
     return np.sort(rng.choice(n, size=s, replace=False, p=w / w.sum()))
 
 
-def spread_from_seeds(points: np.ndarray, seeds: np.ndarray, seed_normals: np.ndarray,
-                      query: np.ndarray, k: int = 3) -> np.ndarray:
+def spread_from_seeds(
+    points: np.ndarray, seeds: np.ndarray, seed_normals: np.ndarray, query: np.ndarray, k: int = 3
+) -> np.ndarray:
     """Normals at (Q,) ``query`` interpolated from the k nearest seeds ((S,) indices, (S, 3) normals):
     inverse-square-distance weights, signs aligned to the nearest seed; a query that is a seed
     keeps its own normal."""
@@ -101,7 +103,9 @@ class CMGNetEstimator:
             raise ConfigError("cmgnet: seeds must be a fraction in (0, 1]")
         if self.views is not None and (not isinstance(self.views, int) or self.views < 1):
             raise ConfigError(f"cmgnet: views must be a whole number >= 1, got {self.views!r}")
-        if self.refine_deg is not None and (not isinstance(self.refine_deg, (int, float)) or not self.refine_deg >= 0):
+        if self.refine_deg is not None and (
+            not isinstance(self.refine_deg, (int, float)) or not self.refine_deg >= 0
+        ):
             raise ConfigError(f"cmgnet: refine_deg must be an angle >= 0 degrees, got {self.refine_deg!r}")
 
     def load(self):
@@ -111,8 +115,10 @@ class CMGNetEstimator:
 
         path = self.weights or shipped_weights(self.preset)
         if path is None:
-            raise InputError(f"cmgnet: no trained weights are shipped for preset {self.preset!r}; "
-                             f"train with `cmgpipe train` and pass --weights PATH")
+            raise InputError(
+                f"cmgnet: no trained weights are shipped for preset {self.preset!r}; "
+                f"train with `cmgpipe train` and pass --weights PATH"
+            )
         return MODELS.load(path, str(resolve_device(self.device)))
 
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
@@ -128,9 +134,12 @@ class CMGNetEstimator:
         pts = check_points(points, 3)
         q = np.arange(len(pts)) if query is None else np.asarray(query, np.int64)
         if len(pts) < cfg.neighbours_needed:
-            log.warning("cmgnet: the cloud has %d points, fewer than the %d neighbours a patch spans; patches "
-                        "repeat points and the normals are unreliable (pca suits clouds this small)",
-                        len(pts), cfg.neighbours_needed)
+            log.warning(
+                "cmgnet: the cloud has %d points, fewer than the %d neighbours a patch spans; patches "
+                "repeat points and the normals are unreliable (pca suits clouds this small)",
+                len(pts),
+                cfg.neighbours_needed,
+            )
         progress = sys.stderr.isatty() and log.getEffectiveLevel() <= logging.WARNING
         kw = dict(precision=self.precision, progress=progress, views=views, refine_deg=refine)
         if self.seeds is None or self.seeds >= 1:

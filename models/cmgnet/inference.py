@@ -5,6 +5,7 @@ run in mini-batches under ``torch.inference_mode`` (optionally bf16 autocast on 
 rotated back n_world = n'·Rᵀ·Uᵀ. Peak memory ≈ chunk × patch_size × 3 floats plus one batch of
 activations, independent of the cloud size.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -36,12 +37,14 @@ def _autocast(device: torch.device, precision: str):
 
 
 @torch.inference_mode()
-def predict_patches(model: CMGNet, patches: torch.Tensor, batch_size: int = 256, precision: str = "fp32") -> torch.Tensor:
+def predict_patches(
+    model: CMGNet, patches: torch.Tensor, batch_size: int = 256, precision: str = "fp32"
+) -> torch.Tensor:
     """(Q, N, 3) PCA-frame patches → (Q, 3) float32 normals in the PCA frame."""
     dev = next(model.parameters()).device
     out = []
     for s in range(0, len(patches), batch_size):
-        x = patches[s:s + batch_size].to(dev)
+        x = patches[s : s + batch_size].to(dev)
         with _autocast(dev, precision):
             n = model.predict_pca_frame(x)
         out.append(torch.nn.functional.normalize(n.float(), dim=-1).cpu())
@@ -66,7 +69,9 @@ def disagreement_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.rad2deg(torch.acos(c))
 
 
-def refined_rows(first: torch.Tensor, second: torch.Tensor, views: int, refine_deg: Optional[float]) -> torch.Tensor:
+def refined_rows(
+    first: torch.Tensor, second: torch.Tensor, views: int, refine_deg: Optional[float]
+) -> torch.Tensor:
     """(Q,) bool: the points that get the views past the first two (all of them unless adaptive)."""
     if refine_deg is None or views <= 2:
         return torch.ones(first.shape[0], dtype=torch.bool)
@@ -95,21 +100,34 @@ def _ordered_ranks(cfg, views: int) -> list:
 
 def _check_views(cfg, views: int, refine_deg: Optional[float] = None):
     if views < 1 or (views > 1 and not cfg.has_views):
-        raise ConfigError(f"cmgnet: views={views}: needs views >= 1, and views > 1 needs a strided patch "
-                          f"(patch_support {cfg.patch_support} > patch_size {cfg.patch_size})")
+        raise ConfigError(
+            f"cmgnet: views={views}: needs views >= 1, and views > 1 needs a strided patch "
+            f"(patch_support {cfg.patch_support} > patch_size {cfg.patch_size})"
+        )
     if refine_deg is not None and not refine_deg >= 0:
         raise ConfigError(f"cmgnet: refine_deg must be an angle >= 0 degrees, got {refine_deg!r}")
 
 
-def _view_normals(model: CMGNet, index: PatchIndex, nb: np.ndarray, ranks: np.ndarray, batch_size: int,
-                  precision: str) -> torch.Tensor:
+def _view_normals(
+    model: CMGNet, index: PatchIndex, nb: np.ndarray, ranks: np.ndarray, batch_size: int, precision: str
+) -> torch.Tensor:
     """(Q, K) neighbour lists, nearest first → (Q, 3) world-frame normals of the patches at ``ranks``."""
     patches, u = normalize_patches(torch.from_numpy(select_ranks(index.points, nb, ranks)))
-    return (predict_patches(model, patches, batch_size, precision).unsqueeze(1) @ u.transpose(1, 2)).squeeze(1)
+    return (predict_patches(model, patches, batch_size, precision).unsqueeze(1) @ u.transpose(1, 2)).squeeze(
+        1
+    )
 
 
-def predict_views(model: CMGNet, points: np.ndarray, query: np.ndarray, views: int, batch_size: int = 256,
-                  chunk: int = 8192, precision: str = "fp32", index: Optional[PatchIndex] = None) -> torch.Tensor:
+def predict_views(
+    model: CMGNet,
+    points: np.ndarray,
+    query: np.ndarray,
+    views: int,
+    batch_size: int = 256,
+    chunk: int = 8192,
+    precision: str = "fp32",
+    index: Optional[PatchIndex] = None,
+) -> torch.Tensor:
     """(N, 3) points, (Q,) query indices → (V, Q, 3) float32 world-frame normals of every view, in
     ``view_order`` (unnormalised signs; ``combine_views`` sums them as ``predict_cloud`` does)."""
     cfg = model.cfg
@@ -120,16 +138,25 @@ def predict_views(model: CMGNet, points: np.ndarray, query: np.ndarray, views: i
     q = np.asarray(query, np.int64)
     out = torch.empty((views, len(q), 3))
     for s in range(0, len(q), chunk):
-        nb = index.neighbors(q[s:s + chunk], cfg.neighbours_needed)
+        nb = index.neighbors(q[s : s + chunk], cfg.neighbours_needed)
         for v, ranks in enumerate(rank_sets):
-            out[v, s:s + len(nb)] = _view_normals(model, index, nb, ranks, batch_size, precision)
+            out[v, s : s + len(nb)] = _view_normals(model, index, nb, ranks, batch_size, precision)
     return out
 
 
-def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray] = None, batch_size: int = 256,
-                  chunk: int = 8192, precision: str = "fp32", progress: bool = True,
-                  index: Optional[PatchIndex] = None, views: int = 1,
-                  refine_deg: Optional[float] = None, stats: Optional[dict] = None) -> np.ndarray:
+def predict_cloud(
+    model: CMGNet,
+    points: np.ndarray,
+    query: Optional[np.ndarray] = None,
+    batch_size: int = 256,
+    chunk: int = 8192,
+    precision: str = "fp32",
+    progress: bool = True,
+    index: Optional[PatchIndex] = None,
+    views: int = 1,
+    refine_deg: Optional[float] = None,
+    stats: Optional[dict] = None,
+) -> np.ndarray:
     """(N, 3) points → (Q, 3) float32 unoriented unit normals at ``query`` (all points when None).
 
     ``views`` > 1 (strided patches only): a test-time ensemble. Each query's patch is subsampled
@@ -152,8 +179,14 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
     rank_sets = _ordered_ranks(cfg, views)
     adaptive = refine_deg is not None and views > 2
     out = np.empty((len(q), 3), np.float32)
-    bar = tqdm(total=len(q) * min(views, 2), unit="patch", desc="cmgnet", disable=not progress, leave=False,
-               mininterval=1.0)
+    bar = tqdm(
+        total=len(q) * min(views, 2),
+        unit="patch",
+        desc="cmgnet",
+        disable=not progress,
+        leave=False,
+        mininterval=1.0,
+    )
     refined = 0
 
     def run(nb, ranks):
@@ -161,7 +194,7 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
         return _view_normals(model, index, nb, ranks, batch_size, precision)
 
     for s in range(0, len(q), chunk):
-        sel = q[s:s + chunk]
+        sel = q[s : s + chunk]
         nb = index.neighbors(sel, cfg.neighbours_needed)  # every view's ranks lie below this
         first = run(nb, rank_sets[0])
         second = run(nb, rank_sets[1]) if views > 1 else first
@@ -174,11 +207,17 @@ def predict_cloud(model: CMGNet, points: np.ndarray, query: Optional[np.ndarray]
                 sub = add_aligned(sub, run(nb_sub, ranks))
             acc[rows] = sub
             refined += len(rows)
-        out[s:s + len(sel)] = acc.numpy()
+        out[s : s + len(sel)] = acc.numpy()
     bar.close()
     if stats is not None:
         stats["passes"] = 2 + (views - 2) * refined / max(len(q), 1) if views > 2 else float(views)
     if adaptive:
-        log.info("cmgnet: %d of %d points (%.1f%%) got all %d views (first two views disagreed by >= %g°)",
-                 refined, len(q), 100.0 * refined / max(len(q), 1), views, refine_deg)
+        log.info(
+            "cmgnet: %d of %d points (%.1f%%) got all %d views (first two views disagreed by >= %g°)",
+            refined,
+            len(q),
+            100.0 * refined / max(len(q), 1),
+            views,
+            refine_deg,
+        )
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)

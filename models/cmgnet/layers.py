@@ -5,6 +5,7 @@ are the same arithmetic on 1×1 kernels). In eval mode the BatchNorm is folded i
 weights, so inference runs GEMM + ReLU only. Narrow per-edge layers may hold their tensors
 channels-first (C, ...) and apply the same weights from the left (``Dense.finish(channels_first=True)``).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -62,7 +63,9 @@ class Dense(nn.Module):
         key = None
         if not torch.is_grad_enabled():
             srcs = (lin.weight, lin.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
-            key = tuple((t.data_ptr(), t._version) for t in srcs if t is not None) + (torch.is_inference_mode_enabled(),)
+            key = tuple((t.data_ptr(), t._version) for t in srcs if t is not None) + (
+                torch.is_inference_mode_enabled(),
+            )
             if self._fold_cache is not None and self._fold_cache[0] == key:
                 return self._fold_cache[1]
         s = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
@@ -124,7 +127,9 @@ def fused_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) 
     makes two extra passes over the output (copying the bias into it, then the ReLU): on 10k–150k
     rows the fused call measured 1.2–2.5× (fp32) and 2–3× (bf16) faster. Inference only (no autograd)."""
     dt = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
-    return torch.ops.mkldnn._linear_pointwise(x.to(dt), w.to(dt), b.to(dt), "relu" if relu else "none", [], "")
+    return torch.ops.mkldnn._linear_pointwise(
+        x.to(dt), w.to(dt), b.to(dt), "relu" if relu else "none", [], ""
+    )
 
 
 EDGE_CHUNK = 32768
@@ -165,13 +170,24 @@ def max_neighbour_distance(f: torch.Tensor, nb: torch.Tensor, m: int, native: bo
     b, nh, c = f.shape
     f, nb = f.contiguous(), nb.contiguous()
     out = torch.empty(nb.shape[0])
-    lib.cmg_max_dist(f.data_ptr(), int(f.dtype == torch.bfloat16), c, nb.data_ptr(), nb.shape[0], nb.shape[1], m, nh,
-                     torch.get_num_threads(), out.data_ptr())
+    lib.cmg_max_dist(
+        f.data_ptr(),
+        int(f.dtype == torch.bfloat16),
+        c,
+        nb.data_ptr(),
+        nb.shape[0],
+        nb.shape[1],
+        m,
+        nh,
+        torch.get_num_threads(),
+        out.data_ptr(),
+    )
     return out
 
 
-def scaled_offsets(flat: torch.Tensor, nh: int, nb: torch.Tensor, m: int, eps: float, first: int = 0,
-                   native: bool = True) -> torch.Tensor:
+def scaled_offsets(
+    flat: torch.Tensor, nh: int, nb: torch.Tensor, m: int, eps: float, first: int = 0, native: bool = True
+) -> torch.Tensor:
     """flat (B·N_h, 3) float32 contiguous positions, N_h = ``nh`` per patch; nb (R, k) flat rows of
     them (``flat_neighbours``) for centres first … first+R−1 (centre r is point r mod m of patch
     r div m) → (R, k, 3) float32 d_ij = (p_j − p_i) / (max_j ‖p_j − p_i‖ + eps), in one native
@@ -183,8 +199,18 @@ def scaled_offsets(flat: torch.Tensor, nh: int, nb: torch.Tensor, m: int, eps: f
         return d / (d.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True) + eps)
     nb = nb.contiguous()
     out = torch.empty(*nb.shape, 3)
-    lib.cmg_scaled_offsets(flat.data_ptr(), nb.data_ptr(), first, nb.shape[0], nb.shape[1], m, nh, float(eps),
-                           torch.get_num_threads(), out.data_ptr())
+    lib.cmg_scaled_offsets(
+        flat.data_ptr(),
+        nb.data_ptr(),
+        first,
+        nb.shape[0],
+        nb.shape[1],
+        m,
+        nh,
+        float(eps),
+        torch.get_num_threads(),
+        out.data_ptr(),
+    )
     return out
 
 
@@ -196,7 +222,9 @@ def max_mid(x: torch.Tensor, native: bool = True) -> torch.Tensor:
         return x.amax(dim=1)
     x = x.contiguous()
     out = torch.empty(x.shape[0], x.shape[2], dtype=x.dtype)
-    lib.cmg_max_mid(x.data_ptr(), int(x.dtype == torch.bfloat16), *x.shape, out.data_ptr(), torch.get_num_threads())
+    lib.cmg_max_mid(
+        x.data_ptr(), int(x.dtype == torch.bfloat16), *x.shape, out.data_ptr(), torch.get_num_threads()
+    )
     return out
 
 
@@ -208,7 +236,7 @@ def max_over_points(fn, x: torch.Tensor, step: int, native: bool = True) -> torc
         return max_mid(fn(x), native)
     out = max_mid(fn(x[:, :step]), native)
     for s in range(step, n, step):
-        out = torch.maximum(out, max_mid(fn(x[:, s:s + step]), native))
+        out = torch.maximum(out, max_mid(fn(x[:, s : s + step]), native))
     return out
 
 
@@ -223,7 +251,9 @@ def rows_at(x: torch.Tensor, ii: torch.Tensor) -> torch.Tensor:
     return x.index_select(0, ii.reshape(-1)).view(*ii.shape, x.shape[-1])
 
 
-def affine_relu(x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, native: bool = True) -> torch.Tensor:
+def affine_relu(
+    x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, native: bool = True
+) -> torch.Tensor:
     """ReLU(x·scale + shift) (an eval BatchNorm, then ReLU) in the dtype the next GEMM wants: the CPU
     autocast dtype when autocast is on, else x's dtype. x (..., C), scale (C,); shift (C,), or
     (R, C) for x (R, k, C): a per-centre shift broadcast over k.
@@ -238,13 +268,24 @@ def affine_relu(x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, nativ
     x = x.contiguous()
     s, t = scale.float().contiguous(), shift.float().contiguous()
     out = torch.empty(x.shape, dtype=out_dtype)
-    lib.cmg_affine_relu(x.data_ptr(), int(x.dtype == torch.bfloat16), s.data_ptr(), t.data_ptr(),
-                        x.shape[1] if per_centre else 0, x.numel() // x.shape[-1], x.shape[-1], out.data_ptr(),
-                        int(out_dtype == torch.bfloat16), torch.get_num_threads())
+    lib.cmg_affine_relu(
+        x.data_ptr(),
+        int(x.dtype == torch.bfloat16),
+        s.data_ptr(),
+        t.data_ptr(),
+        x.shape[1] if per_centre else 0,
+        x.numel() // x.shape[-1],
+        x.shape[-1],
+        out.data_ptr(),
+        int(out_dtype == torch.bfloat16),
+        torch.get_num_threads(),
+    )
     return out
 
 
-def gather_add_max(q: torch.Tensor, nb, d: torch.Tensor, w: torch.Tensor, native: bool = True) -> torch.Tensor:
+def gather_add_max(
+    q: torch.Tensor, nb, d: torch.Tensor, w: torch.Tensor, native: bool = True
+) -> torch.Tensor:
     """(R, C) in q's dtype: max over j of q[row(r, j)] + d[r, j]·wᵀ, with q (L, C), d (R, k, 3),
     w (C, 3); row(r, j) = nb[r, j] for nb (R, k) int64, or r·k + j when nb is None (q holds R·k
     per-edge rows; overwritten on the PyTorch path).
@@ -260,9 +301,18 @@ def gather_add_max(q: torch.Tensor, nb, d: torch.Tensor, w: torch.Tensor, native
     wt = w.float().t().contiguous()  # (3, C)
     nb = nb.contiguous() if nb is not None else None
     top = torch.empty(r, q.shape[-1], dtype=torch.float32)
-    lib.cmg_gather_add_max(q.data_ptr(), int(q.dtype == torch.bfloat16), q.shape[-1],
-                           nb.data_ptr() if nb is not None else None, d.data_ptr(), wt.data_ptr(), r, k,
-                           torch.get_num_threads(), top.data_ptr())
+    lib.cmg_gather_add_max(
+        q.data_ptr(),
+        int(q.dtype == torch.bfloat16),
+        q.shape[-1],
+        nb.data_ptr() if nb is not None else None,
+        d.data_ptr(),
+        wt.data_ptr(),
+        r,
+        k,
+        torch.get_num_threads(),
+        top.data_ptr(),
+    )
     return top.to(q.dtype)
 
 

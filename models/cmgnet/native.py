@@ -15,6 +15,7 @@ Python threads instead, PyTorch's OpenMP workers, still spinning after the previ
 second core: on the 2-core dev machine two Python threads ran the fast preset's kNN in 17.5 ms,
 one thread in 9.1 ms.)
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -34,12 +35,18 @@ SOURCE = Path(__file__).with_name("native_kernels.c")
 # In order of preference. 512-bit autovectorisation made gather-add-max, max over points and
 # affine-ReLU 20-45 % faster on AVX-512; without -fopenmp the kernels run on one thread; without
 # -march=native they get the baseline ISA (4 lanes).
-FLAG_SETS = (["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp"], ["-O3", "-march=native", "-fopenmp"],
-             ["-O3", "-fopenmp"], ["-O3", "-march=native"], ["-O3"])
+FLAG_SETS = (
+    ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp"],
+    ["-O3", "-march=native", "-fopenmp"],
+    ["-O3", "-fopenmp"],
+    ["-O3", "-march=native"],
+    ["-O3"],
+)
 
 
 def cache_dirs() -> list:
-    """Where the built library may live: ``$CMGPIPE_CACHE``, else ``~/.cache/cmgpipe``, then a per-user temp folder."""
+    """Where the built library may live: ``$CMGPIPE_CACHE``, else ``~/.cache/cmgpipe``, then a per-user
+    temp folder."""
     if os.environ.get("CMGPIPE_CACHE"):
         return [Path(os.environ["CMGPIPE_CACHE"])]
     user = os.getuid() if hasattr(os, "getuid") else os.environ.get("USERNAME", "user")
@@ -51,8 +58,12 @@ def _compile(cc: str, flags: list, target: Path) -> bool:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
     try:
-        res = subprocess.run([cc, *flags, "-shared", "-fPIC", "-o", tmp, str(SOURCE)],
-                             capture_output=True, text=True, timeout=120)
+        res = subprocess.run(
+            [cc, *flags, "-shared", "-fPIC", "-o", tmp, str(SOURCE)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         if res.returncode != 0:
             log.debug("native kernels: %s %s failed: %s", cc, " ".join(flags), res.stderr.strip()[:300])
             return False
@@ -71,24 +82,84 @@ def _load(path: Path):
 
     lib = ctypes.CDLL(str(path))
     i64 = ctypes.c_int64
-    lib.cmg_knn.argtypes = [ctypes.c_void_p, i64, i64, i64, i64, i64, ctypes.c_int, ctypes.c_int, ctypes.c_void_p]
+    lib.cmg_knn.argtypes = [
+        ctypes.c_void_p,
+        i64,
+        i64,
+        i64,
+        i64,
+        i64,
+        ctypes.c_int,
+        ctypes.c_int,
+        ctypes.c_void_p,
+    ]
     lib.cmg_knn.restype = None
-    lib.cmg_gather_add_max.argtypes = [ctypes.c_void_p, ctypes.c_int, i64, ctypes.c_void_p, ctypes.c_void_p,
-                                       ctypes.c_void_p, i64, i64, ctypes.c_int, ctypes.c_void_p]
+    lib.cmg_gather_add_max.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_int,
+        i64,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        i64,
+        i64,
+        ctypes.c_int,
+        ctypes.c_void_p,
+    ]
     lib.cmg_gather_add_max.restype = None
-    lib.cmg_affine_relu.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, i64, i64, i64,
-                                    ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
+    lib.cmg_affine_relu.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_int,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        i64,
+        i64,
+        i64,
+        ctypes.c_void_p,
+        ctypes.c_int,
+        ctypes.c_int,
+    ]
     lib.cmg_affine_relu.restype = None
-    lib.cmg_edge_block.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, i64, i64, i64,
-                                   i64, ctypes.c_int, ctypes.c_void_p]
+    lib.cmg_edge_block.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        i64,
+        i64,
+        i64,
+        i64,
+        ctypes.c_int,
+        ctypes.c_void_p,
+    ]
     lib.cmg_edge_block.restype = None
     lib.cmg_max_mid.argtypes = [ctypes.c_void_p, ctypes.c_int, i64, i64, i64, ctypes.c_void_p, ctypes.c_int]
     lib.cmg_max_mid.restype = None
-    lib.cmg_max_dist.argtypes = [ctypes.c_void_p, ctypes.c_int, i64, ctypes.c_void_p, i64, i64, i64, i64, ctypes.c_int,
-                                 ctypes.c_void_p]
+    lib.cmg_max_dist.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_int,
+        i64,
+        ctypes.c_void_p,
+        i64,
+        i64,
+        i64,
+        i64,
+        ctypes.c_int,
+        ctypes.c_void_p,
+    ]
     lib.cmg_max_dist.restype = None
-    lib.cmg_scaled_offsets.argtypes = [ctypes.c_void_p, ctypes.c_void_p, i64, i64, i64, i64, i64, ctypes.c_float,
-                                       ctypes.c_int, ctypes.c_void_p]
+    lib.cmg_scaled_offsets.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        i64,
+        i64,
+        i64,
+        i64,
+        i64,
+        ctypes.c_float,
+        ctypes.c_int,
+        ctypes.c_void_p,
+    ]
     lib.cmg_scaled_offsets.restype = None
     lib.cmg_edge_block_max_g.restype = lib.cmg_edge_block_max_layers.restype = ctypes.c_int
     lib.cmg_knn_max_k.restype = lib.cmg_knn_max_n.restype = ctypes.c_int

@@ -7,6 +7,7 @@ C compiler, it builds the (B, N, N) squared distances once and uses ``topk``. Bo
 may order exactly tied neighbours differently. Paper preset, batch 16, 2 cores (the four queries
 of one forward): PyTorch about 60 ms, native about 10 ms (``benchmarks/native_speed.py``).
 """
+
 from __future__ import annotations
 
 import torch
@@ -58,7 +59,9 @@ class PatchNeighbours:
 
     def __call__(self, m: int, n: int, k: int, include_self: bool = False) -> torch.Tensor:
         if not (0 < m <= n <= self.p.shape[1] and 0 < k <= n - (0 if include_self else 1)):
-            raise ValueError(f"kNN query m={m}, n={n}, k={k} does not fit patches of {self.p.shape[1]} points")
+            raise ValueError(
+                f"kNN query m={m}, n={n}, k={k} does not fit patches of {self.p.shape[1]} points"
+            )
         if self.lib is not None and k <= self.lib.cmg_knn_max_k():
             if self._pt is None:
                 self._pt = self.p.detach().float().transpose(1, 2).contiguous()

@@ -7,6 +7,7 @@ Parts (paper names): QSTN → two-scale Local Feature Extraction (LFE) fused by 
 Fusion (AFF) → four-stage Hierarchical Geometric Information Fusion (odd stages geometric, even
 stages semantic local features) → Position Feature Fusion (PFF) → Weighted Normal Prediction (WNP).
 """
+
 from __future__ import annotations
 
 from typing import Tuple
@@ -40,11 +41,20 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """q (B, 4) = (w, x, y, z), any non-zero scale → (B, 3, 3) rotation (s = 2/|q|² normalises)."""
     w, x, y, z = q.unbind(-1)
     s = 2.0 / (q * q).sum(-1).clamp_min(1e-12)
-    return torch.stack([
-        1 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y),
-        s * (x * y + w * z), 1 - s * (x * x + z * z), s * (y * z - w * x),
-        s * (x * z - w * y), s * (y * z + w * x), 1 - s * (x * x + y * y),
-    ], dim=-1).view(-1, 3, 3)
+    return torch.stack(
+        [
+            1 - s * (y * y + z * z),
+            s * (x * y - w * z),
+            s * (x * z + w * y),
+            s * (x * y + w * z),
+            1 - s * (x * x + z * z),
+            s * (y * z - w * x),
+            s * (x * z - w * y),
+            s * (y * z + w * x),
+            1 - s * (x * x + y * y),
+        ],
+        dim=-1,
+    ).view(-1, 3, 3)
 
 
 class QSTN(nn.Module):
@@ -133,7 +143,7 @@ class EdgeBlock(nn.Module):
             proj = w @ torch.cat([pos.reshape(bn, 3).t(), h_cf])  # (G, B·N)
             centre0 = b[:, None] - proj
         else:
-            w1, w2, w3 = w[:, :t], w[:, t:2 * t], w[:, 2 * t:]
+            w1, w2, w3 = w[:, :t], w[:, t : 2 * t], w[:, 2 * t :]
             proj, centre0 = (w2 + w3) @ h_cf, torch.addmm(b[:, None], w1 - w3, h_cf)
         specs = []  # per dense layer: (layer, weight columns per input, per-point term, is last)
         for i, layer in enumerate(self.mlp[1:], start=1):
@@ -166,10 +176,15 @@ class EdgeBlock(nn.Module):
         """Whether ``cmg_edge_block`` computes this block: equal widths within its limits, ReLU on
         every layer but the last, the last without BN or ReLU (how __init__ builds it)."""
         g = {layer.linear.out_features for layer in self.mlp}
-        return (len(g) == 1 and g.pop() <= lib.cmg_edge_block_max_g()
-                and len(self.mlp) <= lib.cmg_edge_block_max_layers()
-                and all(layer.relu for layer in self.mlp[:-1])
-                and not self.mlp[-1].relu and self.mlp[-1].bn is None and self.transition.relu)
+        return (
+            len(g) == 1
+            and g.pop() <= lib.cmg_edge_block_max_g()
+            and len(self.mlp) <= lib.cmg_edge_block_max_layers()
+            and all(layer.relu for layer in self.mlp[:-1])
+            and not self.mlp[-1].relu
+            and self.mlp[-1].bn is None
+            and self.transition.relu
+        )
 
     def forward_native_cf(self, lib, x_cf, pos_cf, nb_all):
         """Eval with the native kernel, channels-first throughout: x_cf (C_in, B·N), pos_cf (3, B·N),
@@ -180,24 +195,34 @@ class EdgeBlock(nn.Module):
         wt, bt = self.transition.weight_bias()
         t = wt.shape[0]
         out = torch.empty(nl * g + t, bn)
-        h_cf = torch.addmm(bt[:, None], wt, x_cf, out=out[nl * g:]).relu_()  # (T, B·N)
+        h_cf = torch.addmm(bt[:, None], wt, x_cf, out=out[nl * g :]).relu_()  # (T, B·N)
         centre = torch.empty(nl, g, bn)
         w, b = self.mlp[0].weight_bias()
         if self.first:  # W[p_j − p_i, h_j − h_i] + b = g_j + (b − g_i)
             proj = torch.addmm(torch.mm(w[:, 3:], h_cf), w[:, :3], pos_cf)
             torch.sub(b[:, None], proj, out=centre[0])
         else:
-            proj = torch.mm(w[:, t:2 * t] + w[:, 2 * t:], h_cf)
-            torch.addmm(b[:, None], w[:, :t] - w[:, 2 * t:], h_cf, out=centre[0])
+            proj = torch.mm(w[:, t : 2 * t] + w[:, 2 * t :], h_cf)
+            torch.addmm(b[:, None], w[:, :t] - w[:, 2 * t :], h_cf, out=centre[0])
         packed = []
         for i, layer in enumerate(self.mlp[1:], start=1):
             w, b = layer.weight_bias()
-            packed.append(w[:, :i * g].reshape(-1))  # columns a_{i−1}, …, a_0
-            torch.addmm(b[:, None], w[:, i * g:], h_cf, out=centre[i])
+            packed.append(w[:, : i * g].reshape(-1))  # columns a_{i−1}, …, a_0
+            torch.addmm(b[:, None], w[:, i * g :], h_cf, out=centre[i])
         w_all = torch.cat(packed).contiguous() if packed else torch.zeros(1)
         nb_all, proj = nb_all.contiguous(), proj.contiguous()
-        lib.cmg_edge_block(proj.data_ptr(), centre.data_ptr(), w_all.data_ptr(), nb_all.data_ptr(), bn, g, nl,
-                           nb_all.shape[1], torch.get_num_threads(), out.data_ptr())
+        lib.cmg_edge_block(
+            proj.data_ptr(),
+            centre.data_ptr(),
+            w_all.data_ptr(),
+            nb_all.data_ptr(),
+            bn,
+            g,
+            nl,
+            nb_all.shape[1],
+            torch.get_num_threads(),
+            out.data_ptr(),
+        )
         return out
 
 
@@ -207,8 +232,9 @@ class LFEBranch(nn.Module):
     def __init__(self, cfg: CMGNetConfig):
         super().__init__()
         t, g, n = cfg.lfe_transition, cfg.lfe_growth, cfg.lfe_layers
-        self.blocks = nn.ModuleList([EdgeBlock(3 if b == 0 else cfg.lfe_out, t, g, n, first=b == 0)
-                                     for b in range(cfg.lfe_blocks)])
+        self.blocks = nn.ModuleList(
+            [EdgeBlock(3 if b == 0 else cfg.lfe_out, t, g, n, first=b == 0) for b in range(cfg.lfe_blocks)]
+        )
 
     native = True  # channels-first blocks on the native kernel in eval where it loads (CMGNet.set_native)
 
@@ -251,7 +277,9 @@ class HierarchicalStage(nn.Module):
     [p_i, d̂_ij, Δ̂f_ij]; both normalised per centre by their largest neighbour length (+eps).
     """
 
-    def __init__(self, c: int, c_global_in: int, c_global: int, geometric: bool, has_previous: bool, eps: float):
+    def __init__(
+        self, c: int, c_global_in: int, c_global: int, geometric: bool, has_previous: bool, eps: float
+    ):
         super().__init__()
         self.geometric, self.has_previous, self.eps = geometric, has_previous, eps
         self.global_conv = Dense(c, c_global_in)
@@ -296,8 +324,8 @@ class HierarchicalStage(nn.Module):
         cg = g.shape[-1]
         per_patch = F.linear(g, w[:, :cg], b).float()  # (B, C)
         if self.has_previous:
-            per_patch = per_patch + F.linear(g_prev, w[:, cg:2 * cg]).float()
-        pre = F.linear(local, w[:, (2 if self.has_previous else 1) * cg:])  # (B, m, C)
+            per_patch = per_patch + F.linear(g_prev, w[:, cg : 2 * cg]).float()
+        pre = F.linear(local, w[:, (2 if self.has_previous else 1) * cg :])  # (B, m, C)
         return affine_relu(pre, torch.ones_like(per_patch[0]), per_patch, self.native)
 
     def _local_direct(self, f, pos, idx, m):
@@ -354,7 +382,9 @@ class HierarchicalStage(nn.Module):
         if not self.geometric:
             q = F.linear(f, w[:, 6:])
             r = max_neighbour_distance(f, nb_all, m, self.native)
-            r = (r + self.eps if r is not None else self._feature_radius(f, idx, m)).reshape(-1, 1)  # (B·m, 1)
+            r = (r + self.eps if r is not None else self._feature_radius(f, idx, m)).reshape(
+                -1, 1
+            )  # (B·m, 1)
             centre = centre - q[:, :m].reshape(-1, c) / r
             q = q.reshape(-1, c)
 
@@ -414,8 +444,12 @@ class Encoder(nn.Module):
         self.aff = AFF(cfg.lfe_out, cfg.aff_reduction)
         self.phi3 = nn.Sequential(Dense(cfg.lfe_out, cfg.phi3[0]), Dense(cfg.phi3[0], cfg.phi3[1]))
         c, (cgi, cg) = cfg.phi3[1], cfg.hier_global
-        self.stages = nn.ModuleList([HierarchicalStage(c, cgi, cg, geometric=h % 2 == 0, has_previous=h > 0,
-                                                       eps=cfg.eps) for h in range(4)])
+        self.stages = nn.ModuleList(
+            [
+                HierarchicalStage(c, cgi, cg, geometric=h % 2 == 0, has_previous=h > 0, eps=cfg.eps)
+                for h in range(4)
+            ]
+        )
         self.head_res = Dense(c, c)
         self.head_code = Dense(c, cfg.code)
 
@@ -427,7 +461,7 @@ class Encoder(nn.Module):
         knn = PatchNeighbours(p, native=self.native)  # on the input: kNN is rotation-invariant
         k_all = max(cfg.knn_small, cfg.knn_large, cfg.decoder_k - 1, cfg.hier_k[0])
         full = knn(counts[0], counts[0], k_all + 1, include_self=True)  # ranks 0…k_all, one query
-        idx_s, idx_l = full[..., 1:cfg.knn_small + 1], full[..., 1:cfg.knn_large + 1]
+        idx_s, idx_l = full[..., 1 : cfg.knn_small + 1], full[..., 1 : cfg.knn_large + 1]
         r = self.qstn(p)
         with float32_on_cpu(p):  # see float32_on_cpu: the LFE's 6–36-channel edge layers lose in bf16
             pr = p.float() @ r.float()
@@ -436,12 +470,12 @@ class Encoder(nn.Module):
         g = None
         for h, stage in enumerate(self.stages):
             if h == 0:  # candidates = the whole patch: the first stage's neighbours are ranks 1…k of ``full``
-                idx = full[:, :counts[1], 1:cfg.hier_k[0] + 1]
+                idx = full[:, : counts[1], 1 : cfg.hier_k[0] + 1]
             else:
                 idx = knn(counts[h + 1], counts[h], cfg.hier_k[h])
             f, g = stage(f, pr, idx, counts[h + 1], g)
         f = self.head_res(f) + f
-        return self.head_code(f), r, pr, full[:, :counts[3], :cfg.decoder_k]
+        return self.head_code(f), r, pr, full[:, : counts[3], : cfg.decoder_k]
 
 
 class PFF(nn.Module):
@@ -453,9 +487,20 @@ class PFF(nn.Module):
         h, c_in = cfg.decoder_hidden, 3 + cfg.pos_dim + cfg.code
         self.pos = nn.Sequential(nn.Linear(3, cfg.pos_dim), nn.ReLU(), nn.Linear(cfg.pos_dim, cfg.pos_dim))
         self.inp = nn.Linear(c_in, h)
-        self.blocks = nn.ModuleList([nn.ModuleDict({"bn1": ChannelBN(h), "fc1": nn.Linear(h, h), "bn2": ChannelBN(h),
-                                                    "fc2": nn.Linear(h, h), "cond": nn.Linear(c_in, h)})
-                                     for _ in range(cfg.decoder_blocks)])
+        self.blocks = nn.ModuleList(
+            [
+                nn.ModuleDict(
+                    {
+                        "bn1": ChannelBN(h),
+                        "fc1": nn.Linear(h, h),
+                        "bn2": ChannelBN(h),
+                        "fc2": nn.Linear(h, h),
+                        "cond": nn.Linear(c_in, h),
+                    }
+                )
+                for _ in range(cfg.decoder_blocks)
+            ]
+        )
         self.out_bn = ChannelBN(h)
         self.out = nn.Linear(h, h)
 
@@ -475,7 +520,9 @@ class PFF(nn.Module):
             w_pf = torch.cat([lin.weight[:, :npf] for lin in lins])
             w_code = torch.cat([lin.weight[:, npf:] for lin in lins])
             bias = torch.cat([lin.bias for lin in lins])
-            allx = (F.linear(pf, w_pf) + F.linear(code, w_code, bias).unsqueeze(2)).split(self.inp.out_features, -1)
+            allx = (F.linear(pf, w_pf) + F.linear(code, w_code, bias).unsqueeze(2)).split(
+                self.inp.out_features, -1
+            )
             net, conds = allx[0], allx[1:]
         else:
             xi = torch.cat([pf, code.unsqueeze(2).expand(-1, -1, idx.shape[2], -1)], dim=-1)
@@ -500,8 +547,15 @@ class PFF(nn.Module):
         layers = []  # per block: bn1 (scale, shift), fc1 with bn2 folded, fc2, the block's position weights
         for b, lin in zip(self.blocks, lins[1:]):
             s2, t2 = _bn_affine(b["bn2"])
-            layers.append((_bn_affine(b["bn1"]), b["fc1"].weight * s2[:, None], b["fc1"].bias * s2 + t2,
-                           b["fc2"].weight, lin.weight[:, :npf]))
+            layers.append(
+                (
+                    _bn_affine(b["bn1"]),
+                    b["fc1"].weight * s2[:, None],
+                    b["fc1"].bias * s2 + t2,
+                    b["fc2"].weight,
+                    lin.weight[:, :npf],
+                )
+            )
         s_out, t_out = _bn_affine(self.out_bn)
         nb_all = flat_neighbours(idx, pr.shape[1])
         pr_flat, centres = pr.reshape(-1, 3), pr[:, :m].reshape(-1, 3)
@@ -509,17 +563,22 @@ class PFF(nn.Module):
         def pooled(sl):
             delta = rows_at(pr_flat, nb_all[sl]) - centres[sl].unsqueeze(1)  # (R, k, 3)
             pos_f = self.pos(delta)
-            pf = torch.cat([delta.to(pos_f.dtype), pos_f], dim=-1)  # in the GEMM dtype: cast once, not per GEMM
+            pf = torch.cat(
+                [delta.to(pos_f.dtype), pos_f], dim=-1
+            )  # in the GEMM dtype: cast once, not per GEMM
             # the stream without its per-point terms; their running sum ``held`` (R, H) enters as a
             # per-centre shift of each affine-ReLU: relu((net + held)·s + t) = relu(net·s + held·s + t)
             net = F.linear(pf, self.inp.weight[:, :npf])
             held = per_point[0][sl].float()
             for ((s1, t1), w1, b1, w2, w_pf), pp in zip(layers, per_point[1:]):
-                y = linear_relu(affine_relu(net, s1, torch.addcmul(t1, held, s1), self.native), w1, b1, relu=True)
+                y = linear_relu(
+                    affine_relu(net, s1, torch.addcmul(t1, held, s1), self.native), w1, b1, relu=True
+                )
                 net = _addmm_(_addmm_(net, y, w2), pf, w_pf)
                 held = held + pp[sl]
-            return F.linear(affine_relu(net, s_out, torch.addcmul(t_out, held, s_out), self.native),
-                            self.out.weight).amax(dim=1)
+            return F.linear(
+                affine_relu(net, s_out, torch.addcmul(t_out, held, s_out), self.native), self.out.weight
+            ).amax(dim=1)
 
         return in_chunks(pooled, bsz * m, max(1, self.edge_chunk // k)).view(bsz, m, -1) + self.out.bias
 

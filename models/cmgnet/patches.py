@@ -1,5 +1,6 @@
 """Patch extraction for CMG-Net: nearest-first, centred on the query, scaled to the unit ball,
 rotated into the PCA frame (spec §1). Batched: one KD-tree query for a whole chunk of queries."""
+
 from __future__ import annotations
 
 from typing import Tuple

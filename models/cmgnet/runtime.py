@@ -10,6 +10,7 @@ peak heap (about one batch of activations) until it exits.
 
 Set ``CMGPIPE_NO_MALLOC_TUNING=1`` to leave the allocator alone. No effect outside glibc.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -35,8 +36,14 @@ def tune_allocator() -> bool:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         mallopt = libc.mallopt
-        ok = all(mallopt(p, v) == 1 for p, v in ((M_MMAP_THRESHOLD, MMAP_THRESHOLD),
-                                                   (M_TRIM_THRESHOLD, TRIM_THRESHOLD), (M_TOP_PAD, TOP_PAD)))
+        ok = all(
+            mallopt(p, v) == 1
+            for p, v in (
+                (M_MMAP_THRESHOLD, MMAP_THRESHOLD),
+                (M_TRIM_THRESHOLD, TRIM_THRESHOLD),
+                (M_TOP_PAD, TOP_PAD),
+            )
+        )
     except (OSError, AttributeError):
         ok = False
     log.debug("malloc tuning %s", "on" if ok else "unavailable")

@@ -1,5 +1,6 @@
 """CMG-Net training: the spec's loss, Adam and warm-up + cosine schedule, validation CND each epoch,
 CSV log, checkpoints every few minutes, exact resume, export to a weights entry."""
+
 from __future__ import annotations
 
 import csv
@@ -94,16 +95,29 @@ class Trainer:
         digest = sha256(Path(path))
         log.info("initialised from %s (sha256 %s)", path, digest[:12])
         t = meta.get("training", {})
-        return {"path": str(path), "sha256": digest, "samples_seen": t.get("samples_seen"),
-                "command": t.get("command"), "recipe": t.get("recipe"), "init": t.get("init")}
+        return {
+            "path": str(path),
+            "sha256": digest,
+            "samples_seen": t.get("samples_seen"),
+            "command": t.get("command"),
+            "recipe": t.get("recipe"),
+            "init": t.get("init"),
+        }
 
     # --- state ---
     def state_dict(self) -> dict:
-        return {"model": self.model.state_dict(), "opt": self.opt.state_dict(), "epoch": self.epoch,
-                "step_in_epoch": self.step_in_epoch, "samples_seen": self.samples_seen,
-                "best_val": self.best_val, "history": json.dumps(self.history),
-                "train_config": json.dumps(asdict(self.cfg)), "torch_rng": self.torch_rng,
-                "init_meta": json.dumps(self.init_meta)}
+        return {
+            "model": self.model.state_dict(),
+            "opt": self.opt.state_dict(),
+            "epoch": self.epoch,
+            "step_in_epoch": self.step_in_epoch,
+            "samples_seen": self.samples_seen,
+            "best_val": self.best_val,
+            "history": json.dumps(self.history),
+            "train_config": json.dumps(asdict(self.cfg)),
+            "torch_rng": self.torch_rng,
+            "init_meta": json.dumps(self.init_meta),
+        }
 
     def save(self):
         with atomic_path(self.ckpt) as tmp:
@@ -175,8 +189,13 @@ class Trainer:
             writer.writeheader()
         last_ckpt = time.time()
         total_steps = cfg.epochs * cfg.iters_per_epoch
-        bar = tqdm(total=total_steps, initial=self.epoch * cfg.iters_per_epoch + self.step_in_epoch,
-                   disable=not progress, unit="it", desc="train")
+        bar = tqdm(
+            total=total_steps,
+            initial=self.epoch * cfg.iters_per_epoch + self.step_in_epoch,
+            disable=not progress,
+            unit="it",
+            desc="train",
+        )
         self.model.train()
         while self.epoch < cfg.epochs:
             for g in self.opt.param_groups:
@@ -185,7 +204,7 @@ class Trainer:
             n_steps = len(draw) // cfg.batch_size
             while self.step_in_epoch < n_steps:
                 t0 = time.perf_counter()
-                sl = draw[self.step_in_epoch * cfg.batch_size:(self.step_in_epoch + 1) * cfg.batch_size]
+                sl = draw[self.step_in_epoch * cfg.batch_size : (self.step_in_epoch + 1) * cfg.batch_size]
                 p, t, _ = self.sampler.patches(sl, self._batch_ranks(), cfg.target)
                 p, t = p.to(self.device), t.to(self.device)
                 n, w, r = self.model(p)
@@ -196,9 +215,14 @@ class Trainer:
                 self.step_in_epoch += 1
                 self.samples_seen += len(sl)
                 sps = len(sl) / (time.perf_counter() - t0)
-                row = {"epoch": self.epoch, "step": self.step_in_epoch, "lr": self.opt.param_groups[0]["lr"],
-                       "loss": float(terms["total"].detach()), "samples_per_s": sps,
-                       **{k: float(v.detach()) for k, v in terms.items() if k != "total"}}
+                row = {
+                    "epoch": self.epoch,
+                    "step": self.step_in_epoch,
+                    "lr": self.opt.param_groups[0]["lr"],
+                    "loss": float(terms["total"].detach()),
+                    "samples_per_s": sps,
+                    **{k: float(v.detach()) for k, v in terms.items() if k != "total"},
+                }
                 if self.step_in_epoch % 10 == 0:
                     writer.writerow(row)
                     fh.flush()
@@ -225,18 +249,31 @@ class Trainer:
         fh.close()
         return self.history[-1] if self.history else {}
 
-    def export(self, path: Path, meta: Optional[dict] = None, use_best: bool = True, half: bool = False,
-               command: Optional[str] = None) -> dict:
+    def export(
+        self,
+        path: Path,
+        meta: Optional[dict] = None,
+        use_best: bool = True,
+        half: bool = False,
+        command: Optional[str] = None,
+    ) -> dict:
         """Write a weights entry (best validation state by default) with its training record
         (``command``: the command line that started the run, when known)."""
         best = self.run_dir / "best.pt"
         if use_best and best.exists():
             self.model.load_state_dict(torch.load(best, map_location=self.device, weights_only=True))
-        info = {"training": {"recipe": asdict(self.cfg), "samples_seen": self.samples_seen,
-                             "epochs_done": self.epoch, "train_clouds": [c.name for c in self.train_clouds],
-                             "val_clouds": [c.name for c in self.val_clouds], "history": self.history,
-                             **({"init": self.init_meta} if self.init_meta else {}),
-                             **({"command": command} if command else {}),
-                             "selected": "best validation CND" if use_best and best.exists() else "last"},
-                **(meta or {})}
+        info = {
+            "training": {
+                "recipe": asdict(self.cfg),
+                "samples_seen": self.samples_seen,
+                "epochs_done": self.epoch,
+                "train_clouds": [c.name for c in self.train_clouds],
+                "val_clouds": [c.name for c in self.val_clouds],
+                "history": self.history,
+                **({"init": self.init_meta} if self.init_meta else {}),
+                **({"command": command} if command else {}),
+                "selected": "best validation CND" if use_best and best.exists() else "last",
+            },
+            **(meta or {}),
+        }
         return save_weights(path, self.model.cpu(), self.cfg.preset, info, half=half)

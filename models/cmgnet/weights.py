@@ -4,6 +4,7 @@
 preset, the full config, patch size, training data and recipe, metrics, num_params and the
 sha256 of the ``.pt`` file. A mismatch between metadata and the built model is a clear error.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -49,15 +50,24 @@ def default_refine_deg(meta: dict) -> Optional[float]:
 
 
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
-    """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns the metadata."""
+    """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns
+    the metadata."""
     path = Path(path).with_suffix(".pt")
-    sd = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().clone()
-          for k, v in model.state_dict().items()}
+    sd = {
+        k: (v.half() if half and v.is_floating_point() else v).detach().cpu().clone()
+        for k, v in model.state_dict().items()
+    }
     with atomic_path(path) as tmp:
         torch.save(sd, tmp)
-    info = {"preset": preset, "config": model.cfg.to_dict(), "patch_size": model.cfg.patch_size,
-            "num_params": count_parameters(model), "storage": "float16" if half else "float32",
-            **(meta or {}), "sha256": sha256(path)}
+    info = {
+        "preset": preset,
+        "config": model.cfg.to_dict(),
+        "patch_size": model.cfg.patch_size,
+        "num_params": count_parameters(model),
+        "storage": "float16" if half else "float32",
+        **(meta or {}),
+        "sha256": sha256(path),
+    }
     write_text(path.with_suffix(".json"), json.dumps(info, indent=2))
     return info
 
@@ -80,14 +90,18 @@ def load_weights(path, device: str = "cpu", digest: Optional[str] = None) -> Tup
     cfg = CMGNetConfig.from_dict(meta.get("config", {}))
     model = CMGNet(cfg)
     if meta.get("num_params") not in (None, count_parameters(model)):
-        raise InputError(f"{path}: metadata says {meta['num_params']} parameters, the config builds "
-                         f"{count_parameters(model)}")
+        raise InputError(
+            f"{path}: metadata says {meta['num_params']} parameters, the config builds "
+            f"{count_parameters(model)}"
+        )
     try:
         sd = torch.load(path, map_location="cpu", weights_only=True)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
     except (RuntimeError, KeyError, EOFError, ValueError) as e:
-        raise InputError(f"{path}: state_dict does not match the {meta.get('preset', '?')} model "
-                         f"({str(e).splitlines()[0]})") from None
+        raise InputError(
+            f"{path}: state_dict does not match the {meta.get('preset', '?')} model "
+            f"({str(e).splitlines()[0]})"
+        ) from None
     return model.to(device).eval(), meta
 
 

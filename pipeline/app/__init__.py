@@ -1,1 +1,2 @@
-"""The application: the CLI, recipes, compare with its plots and report, training and evaluation front ends."""
+"""The application: the CLI, recipes, compare with its plots and report, training and evaluation
+front ends."""

@@ -2,6 +2,7 @@
 
 Errors a user can fix print one line (``error: ...``) and exit with status 2.
 """
+
 from __future__ import annotations
 
 import functools
@@ -27,20 +28,39 @@ CMGNET_KEYS = ("weights", "preset", "precision", "seeds", "views", "refine_deg")
 def estimator_options(f):
     """The estimator spec with --k/--opt, and CMG-Net's options (used only with ``cmgnet``), passed on as
     ``estimator`` (name) and ``estimator_params`` (dict)."""
-    @click.option("--normals", "--method", "spec", type=SpecType(ESTIMATORS), default="pca", show_default=True,
-                  help="Normal estimator and its parameters, e.g. pca:k=64, jet, cmgnet:views=1, gt.")
+
+    @click.option(
+        "--normals",
+        "--method",
+        "spec",
+        type=SpecType(ESTIMATORS),
+        default="pca",
+        show_default=True,
+        help="Normal estimator and its parameters, e.g. pca:k=64, jet, cmgnet:views=1, gt.",
+    )
     @click.option("--k", type=click.IntRange(min=1), help="Neighbourhood size for pca / jet.")
     @click.option("--opt", "opts", multiple=True, metavar="KEY=VALUE", help="Extra estimator parameter.")
-    @click.option("--weights", type=click.Path(dir_okay=False), help="CMG-Net weights file (default: shipped).")
+    @click.option(
+        "--weights", type=click.Path(dir_okay=False), help="CMG-Net weights file (default: shipped)."
+    )
     @click.option("--preset", help="CMG-Net preset of the shipped weights (fast | paper).")
     @click.option("--precision", type=click.Choice(["fp32", "bf16"]), help="CMG-Net arithmetic on CPU.")
-    @click.option("--seeds", type=click.FloatRange(min=0, max=1, min_open=True),
-                  help="CMG-Net budget mode: run the network on this fraction of points.")
-    @click.option("--views", type=click.IntRange(min=1),
-                  help="CMG-Net test-time views per point (default: the weights' own; 1 is fastest).")
-    @click.option("--refine-deg", type=click.FloatRange(min=0),
-                  help="CMG-Net adaptive views: all views only where the first two disagree by at least this "
-                       "(default: the weights' own; 0: every view everywhere).")
+    @click.option(
+        "--seeds",
+        type=click.FloatRange(min=0, max=1, min_open=True),
+        help="CMG-Net budget mode: run the network on this fraction of points.",
+    )
+    @click.option(
+        "--views",
+        type=click.IntRange(min=1),
+        help="CMG-Net test-time views per point (default: the weights' own; 1 is fastest).",
+    )
+    @click.option(
+        "--refine-deg",
+        type=click.FloatRange(min=0),
+        help="CMG-Net adaptive views: all views only where the first two disagree by at least this "
+        "(default: the weights' own; 0: every view everywhere).",
+    )
     @functools.wraps(f)
     def wrapper(*args, spec, k, opts, **kw):
         name, params = spec
@@ -51,9 +71,12 @@ def estimator_options(f):
         if name == "cmgnet":
             params.update({key: v for key, v in cmgnet.items() if v is not None})
         elif any(v is not None for v in cmgnet.values()):
-            raise CmgpipeError(f"--{next(k for k, v in cmgnet.items() if v is not None).replace('_', '-')} "
-                               f"applies to --normals cmgnet only")
+            raise CmgpipeError(
+                f"--{next(k for k, v in cmgnet.items() if v is not None).replace('_', '-')} "
+                f"applies to --normals cmgnet only"
+            )
         return f(*args, estimator=name, estimator_params=params, **kw)
+
     return wrapper
 
 
@@ -72,8 +95,9 @@ def _write_outputs(out_dir: Path, state, report) -> None:
     write_text(out_dir / "report.json", report.to_json())
 
 
-@click.group(cls=SharedGroup, context_settings={"help_option_names": ["-h", "--help"]},
-             invoke_without_command=False)
+@click.group(
+    cls=SharedGroup, context_settings={"help_option_names": ["-h", "--help"]}, invoke_without_command=False
+)
 @click.version_option(package_name="cmgpipe")
 def cli(**shared):
     """cmgpipe: point-cloud normals (PCA, jet, CMG-Net), normal-guided denoising, Poisson
@@ -89,38 +113,93 @@ def cli(**shared):
 @cli.command()
 @click.argument("input", required=False, type=click.Path(dir_okay=False))
 @click.option("--shape", help="Built-in shape instead of INPUT (see `cmgpipe shapes`).")
-@click.option("--points", type=click.IntRange(min=1), default=100_000, show_default=True,
-              help="Points sampled from a shape or mesh.")
-@click.option("--noise", type=click.FloatRange(min=0), default=0.0, show_default=True,
-              help="Gaussian sigma, fraction of the diagonal.")
+@click.option(
+    "--points",
+    type=click.IntRange(min=1),
+    default=100_000,
+    show_default=True,
+    help="Points sampled from a shape or mesh.",
+)
+@click.option(
+    "--noise",
+    type=click.FloatRange(min=0),
+    default=0.0,
+    show_default=True,
+    help="Gaussian sigma, fraction of the diagonal.",
+)
 @click.option("--density", type=click.Choice(["stripes", "gradient"]), help="PCPNet-style density variation.")
-@click.option("--outliers", type=click.FloatRange(min=0), default=0.0,
-              help="Uniform outliers, fraction of the point count.")
+@click.option(
+    "--outliers",
+    type=click.FloatRange(min=0),
+    default=0.0,
+    help="Uniform outliers, fraction of the point count.",
+)
 @click.option("--gt", type=click.Path(dir_okay=False), help="Ground-truth mesh for scoring a scan.")
 @estimator_options
-@click.option("--orient", type=RegistryChoice(ORIENTERS), default="auto", show_default=True,
-              help="auto: viewpoint if the scan has a sensor origin (PCD VIEWPOINT), else mst.")
-@click.option("--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising.")
+@click.option(
+    "--orient",
+    type=RegistryChoice(ORIENTERS),
+    default="auto",
+    show_default=True,
+    help="auto: viewpoint if the scan has a sensor origin (PCD VIEWPOINT), else mst.",
+)
+@click.option(
+    "--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising."
+)
 @click.option("--reconstructor", type=RegistryChoice(RECONSTRUCTORS), default="open3d", show_default=True)
-@click.option("--depth", type=click.IntRange(1, 12), default=8, show_default=True, help="Poisson octree depth.")
-@click.option("--trim", "trim_quantile", type=click.FloatRange(0, 1, max_open=True),
-              help="Remove Poisson vertices below this density quantile (open3d).")
+@click.option(
+    "--depth", type=click.IntRange(1, 12), help="Poisson octree depth (default 8)."
+)
+@click.option(
+    "--trim",
+    "trim_quantile",
+    type=click.FloatRange(0, 1, max_open=True),
+    help="Remove Poisson vertices below this density quantile (open3d).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as one JSON object.")
-@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
-def reconstruct(input, shape, points, noise, density, outliers, gt, estimator, estimator_params, orient, denoise,
-                reconstructor, depth, trim_quantile, as_json, out_dir):
+@click.option(
+    "-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder."
+)
+def reconstruct(
+    input,
+    shape,
+    points,
+    noise,
+    density,
+    outliers,
+    gt,
+    estimator,
+    estimator_params,
+    orient,
+    denoise,
+    reconstructor,
+    depth,
+    trim_quantile,
+    as_json,
+    out_dir,
+):
     """Load → normals → orient → denoise → Poisson → score; writes OUT/mesh.ply, points.ply, report.json."""
     o = _opts()
     if (input is None) == (shape is None):
         raise CmgpipeError("give exactly one of INPUT or --shape NAME")
     if shape is not None and shape not in SHAPES:
         raise CmgpipeError(f"unknown shape {shape!r}; valid names: {', '.join(SHAPES)}")
-    rparams = {"depth": depth, **({"trim_quantile": trim_quantile} if trim_quantile else {})}
-    pipe = recipes.reconstruct_pipeline(input or shape, points=points, gt=gt, noise=noise, density=density,
-                                        outliers=outliers, estimator=estimator, estimator_params=estimator_params,
-                                        orient=orient, denoise=denoise,
-                                        reconstructor=reconstructor, reconstructor_params=rparams,
-                                        seed=o.seed_or(0))
+    rparams = {k: v for k, v in (("depth", depth), ("trim_quantile", trim_quantile)) if v is not None}
+    pipe = recipes.reconstruct_pipeline(
+        input or shape,
+        points=points,
+        gt=gt,
+        noise=noise,
+        density=density,
+        outliers=outliers,
+        estimator=estimator,
+        estimator_params=estimator_params,
+        orient=orient,
+        denoise=denoise,
+        reconstructor=reconstructor,
+        reconstructor_params=rparams,
+        seed=o.seed_or(0),
+    )
     state, report = pipe.run(progress=o.progress, device=o.device)
     _write_outputs(Path(out_dir), state, report)
     if as_json:
@@ -132,8 +211,14 @@ def reconstruct(input, shape, points, noise, density, outliers, gt, estimator, e
 
 @cli.command()
 @click.argument("input", type=click.Path(dir_okay=False))
-@click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
-              help="Output: .ply/.pcd/.xyz (points with normals) or .normals (one row per query point).")
+@click.option(
+    "-o",
+    "--out",
+    "out_path",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Output: .ply/.pcd/.xyz (points with normals) or .normals (one row per query point).",
+)
 @estimator_options
 @click.option("--indices", type=click.Path(dir_okay=False), help="PCPNet .pidx: estimate only these points.")
 @click.option("--orient", type=RegistryChoice(ORIENTERS), default="none", show_default=True)
@@ -145,7 +230,9 @@ def normals(input, out_path, estimator, estimator_params, indices, orient):
     out = Path(out_path)
     if out.suffix.lower() not in (".ply", ".pcd", ".xyz", ".normals"):
         raise CmgpipeError(f"{out}: output must be .ply, .pcd, .xyz or .normals")
-    pipe = recipes.normals_pipeline(input, estimator, estimator_params, orient, indices=indices, seed=o.seed_or(0))
+    pipe = recipes.normals_pipeline(
+        input, estimator, estimator_params, orient, indices=indices, seed=o.seed_or(0)
+    )
     state, report = pipe.run(progress=o.progress, device=o.device)
     c = state.cloud
     if out.suffix.lower() == ".normals":
@@ -159,10 +246,16 @@ def normals(input, out_path, estimator, estimator_params, indices, orient):
 @cli.command()
 @click.argument("input", type=click.Path(dir_okay=False))
 @click.option("--gt", required=True, type=click.Path(dir_okay=False), help="Ground-truth mesh.")
-@click.option("--samples", type=click.IntRange(min=1), default=100_000, show_default=True,
-              help="Samples per surface.")
-@click.option("--tau", type=click.FloatRange(min=0, min_open=True), default=0.01, show_default=True,
-              help="F-score threshold, fraction of diagonal.")
+@click.option(
+    "--samples", type=click.IntRange(min=1), default=100_000, show_default=True, help="Samples per surface."
+)
+@click.option(
+    "--tau",
+    type=click.FloatRange(min=0, min_open=True),
+    default=0.01,
+    show_default=True,
+    help="F-score threshold, fraction of diagonal.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def score(input, gt, samples, tau, as_json):
     """Score a reconstructed mesh or a cloud INPUT against the GT mesh (CD, SMD, Hausdorff, F-score)."""
@@ -184,9 +277,13 @@ def methods():
     """List every registered method of every family (built-in and plug-in)."""
     from cmgpipe.core.registry import DENOISERS, STAGES
 
-    for title, reg in (("normal estimators (--normals)", ESTIMATORS), ("orienters (--orient)", ORIENTERS),
-                       ("denoisers", DENOISERS), ("reconstructors (--reconstructor)", RECONSTRUCTORS),
-                       ("stages (pipeline YAML 'type')", STAGES)):
+    for title, reg in (
+        ("normal estimators (--normals)", ESTIMATORS),
+        ("orienters (--orient)", ORIENTERS),
+        ("denoisers", DENOISERS),
+        ("reconstructors (--reconstructor)", RECONSTRUCTORS),
+        ("stages (pipeline YAML 'type')", STAGES),
+    ):
         click.echo(f"{title}:")
         click.echo("\n".join("  " + line for line in reg.describe().splitlines()))
 
@@ -202,7 +299,9 @@ def _load_pipeline(path):
 
 @cli.command()
 @click.argument("pipeline_file", type=click.Path(dir_okay=False))
-@click.option("-o", "--out", "out_dir", type=click.Path(file_okay=False), help="Write outputs and report here.")
+@click.option(
+    "-o", "--out", "out_dir", type=click.Path(file_okay=False), help="Write outputs and report here."
+)
 def run(pipeline_file, out_dir):
     """Run a pipeline described in YAML (steps: [{name, type, params}], seed)."""
     o = _opts()
@@ -227,11 +326,21 @@ def validate(pipeline_file):
 
 
 @cli.command()
-@click.option("--shapes", required=True, help="Comma-separated built-in names, mesh files/folders, PCPNet list files.")
-@click.option("--noise", default="0,0.00125,0.006,0.012", show_default=True,
-              help="Noise levels (fractions of diagonal).")
-@click.option("--estimators", default="pca:k=16,pca:k=64,jet", show_default=True,
-              help="Comma-separated estimator specs, e.g. pca:k=16,jet,cmgnet:preset=fast,gt.")
+@click.option(
+    "--shapes", required=True, help="Comma-separated built-in names, mesh files/folders, PCPNet list files."
+)
+@click.option(
+    "--noise",
+    default="0,0.00125,0.006,0.012",
+    show_default=True,
+    help="Noise levels (fractions of diagonal).",
+)
+@click.option(
+    "--estimators",
+    default="pca:k=16,pca:k=64,jet",
+    show_default=True,
+    help="Comma-separated estimator specs, e.g. pca:k=16,jet,cmgnet:preset=fast,gt.",
+)
 @click.option("--density", default="none", show_default=True, help="Density variants: none,stripes,gradient.")
 @click.option("--outliers", default="0", show_default=True, help="Outlier fractions, comma-separated.")
 @click.option("--orient", type=RegistryChoice(ORIENTERS), default="oracle", show_default=True)
@@ -239,19 +348,47 @@ def validate(pipeline_file):
 @click.option("--reconstructor", type=RegistryChoice(RECONSTRUCTORS), default="open3d", show_default=True)
 @click.option("--depth", type=click.IntRange(1, 12), default=8, show_default=True)
 @click.option("--points", type=click.IntRange(min=1), default=20_000, show_default=True)
-@click.option("--downstream/--no-downstream", default=True, show_default=True, help="Reconstruct and score surfaces.")
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Cells in parallel processes.")
+@click.option(
+    "--downstream/--no-downstream", default=True, show_default=True, help="Reconstruct and score surfaces."
+)
+@click.option(
+    "--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Cells in parallel processes."
+)
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False))
-def compare(shapes, noise, estimators, density, outliers, orient, denoise, reconstructor, depth, points, downstream,
-            jobs, out_dir):
+def compare(
+    shapes,
+    noise,
+    estimators,
+    density,
+    outliers,
+    orient,
+    denoise,
+    reconstructor,
+    depth,
+    points,
+    downstream,
+    jobs,
+    out_dir,
+):
     """Compare normal estimators on normal accuracy and downstream reconstruction (resumable)."""
     from cmgpipe.app.compare import Grid, run_grid, write_tables
     from cmgpipe.app.plots import make_plots, write_html
 
     o = _opts()
-    grid = Grid.from_options(shapes=shapes, noise=noise, estimators=estimators, density=density,
-                             outliers=outliers, orient=orient, denoise=denoise, reconstructor=reconstructor,
-                             depth=depth, points=points, seed=o.seed_or(0), downstream=downstream)
+    grid = Grid.from_options(
+        shapes=shapes,
+        noise=noise,
+        estimators=estimators,
+        density=density,
+        outliers=outliers,
+        orient=orient,
+        denoise=denoise,
+        reconstructor=reconstructor,
+        depth=depth,
+        points=points,
+        seed=o.seed_or(0),
+        downstream=downstream,
+    )
     rows = run_grid(grid.cells(), out_dir, jobs=jobs, progress=o.progress)
     write_tables(rows, out_dir)
     write_html(rows, make_plots(rows, out_dir), out_dir)
@@ -261,7 +398,9 @@ def compare(shapes, noise, estimators, density, outliers, orient, denoise, recon
         click.echo(f"wrote {out_dir}/results.csv, results.json, summary.md, report.html")
     if bad:
         for r in bad:
-            click.echo(f"failed: {r['shape_name']} noise {r['noise']:g} {r['estimator']}: {r['error']}", err=True)
+            click.echo(
+                f"failed: {r['shape_name']} noise {r['noise']:g} {r['estimator']}: {r['error']}", err=True
+            )
         click.echo(f"error: {len(bad)} of {len(rows)} cells failed", err=True)
         sys.exit(1)
 

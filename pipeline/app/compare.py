@@ -5,6 +5,7 @@ same seeded noisy sample of a shape. Each finished cell is stored under ``OUT/ce
 (key = hash of its configuration and inputs), so a rerun skips it; a failing cell records its
 error and the run goes on. Outputs: results.csv / results.json, summary.md, plots, report.html.
 """
+
 from __future__ import annotations
 
 import csv
@@ -27,7 +28,7 @@ from cmgpipe.core.composition import Pipeline
 from cmgpipe.core.errors import CmgpipeError, ConfigError
 from cmgpipe.core.io import MESH_READERS, atomic_path, suffixes, write_mesh, write_text
 from cmgpipe.core.metric_table import METRICS, by_family
-from cmgpipe.core.registry import ESTIMATORS, ORIENTERS, RECONSTRUCTORS
+from cmgpipe.core.registry import ESTIMATORS, ORIENTERS, RECONSTRUCTORS, parameter_names
 from cmgpipe.core.report import package_versions
 from cmgpipe.core.specs import number_list, parse_spec, split_specs
 from cmgpipe.geometry.closest import closest_on_mesh
@@ -38,8 +39,21 @@ log = logging.getLogger(__name__)
 PGP_CURVE = list(range(0, 31))
 NORMAL_KEYS = tuple(by_family("normals"))
 SURFACE_KEYS = ("cd", "smd", "hausdorff", "fscore", "orientation_error_rate")
-TABLE_METRICS = ("normal_cnd_deg", "normal_rmse_deg", "pgp_auc", "smd", "cd", "hausdorff", "fscore",
-                 "normals_seconds")
+TABLE_METRICS = (
+    "normal_cnd_deg",
+    "normal_rmse_deg",
+    "pgp_auc",
+    "smd",
+    "cd",
+    "hausdorff",
+    "fscore",
+    "normals_seconds",
+)
+
+
+def depth_params(reconstructor: str, depth: int) -> dict:
+    """``{"depth": depth}`` for the reconstructors that take a depth, else nothing."""
+    return {"depth": depth} if "depth" in parameter_names(RECONSTRUCTORS.get(reconstructor)) else {}
 
 
 @dataclass(frozen=True)
@@ -78,12 +92,17 @@ class Cell:
     def pipeline(self) -> Pipeline:
         """The cell's run, from the same recipes as ``cmgpipe reconstruct``."""
         name, params = parse_spec(self.estimator)
-        steps = (recipes.load_steps(self.shape, self.points, noise=self.noise, density=self.density,
-                                    outliers=self.outliers)
-                 + recipes.normal_steps(name, params, self.orient))
+        steps = recipes.load_steps(
+            self.shape, self.points, noise=self.noise, density=self.density, outliers=self.outliers
+        ) + recipes.normal_steps(name, params, self.orient)
         if self.downstream:
-            steps += recipes.surface_steps(self.denoise, None, self.reconstructor,
-                                           {"depth": self.depth}, samples=max(20_000, self.points))
+            steps += recipes.surface_steps(
+                self.denoise,
+                None,
+                self.reconstructor,
+                depth_params(self.reconstructor, self.depth),
+                samples=max(20_000, self.points),
+            )
         return Pipeline(steps, seed=self.seed)
 
 
@@ -105,7 +124,9 @@ def expand_shapes(specs: List[str]) -> List[str]:
         elif p.exists():
             out.append(str(p))
         else:
-            raise CmgpipeError(f"unknown shape {spec!r}: not a built-in ({', '.join(SHAPES)}) nor an existing path")
+            raise CmgpipeError(
+                f"unknown shape {spec!r}: not a built-in ({', '.join(SHAPES)}) nor an existing path"
+            )
     return out
 
 
@@ -133,33 +154,67 @@ class Grid:
         for e in self.estimators:  # fail early on a bad estimator spec
             ESTIMATORS.build(*parse_spec(e))
         ORIENTERS.build(self.orient)
-        RECONSTRUCTORS.build(self.reconstructor, {"depth": self.depth})
+        RECONSTRUCTORS.build(self.reconstructor, depth_params(self.reconstructor, self.depth))
         bad = [d for d in self.densities if d not in (None, "stripes", "gradient")]
         if bad:
             raise ConfigError(f"compare: unknown density {bad[0]!r}; valid: none, stripes, gradient")
 
     @classmethod
-    def from_options(cls, shapes: str, noise: str, estimators: str, density: str = "none", outliers: str = "0",
-                     orient: str = "oracle", denoise: str = "off", **kw) -> "Grid":
+    def from_options(
+        cls,
+        shapes: str,
+        noise: str,
+        estimators: str,
+        density: str = "none",
+        outliers: str = "0",
+        orient: str = "oracle",
+        denoise: str = "off",
+        **kw,
+    ) -> "Grid":
         """The grid from the CLI's comma-separated option strings."""
-        return cls(shapes=tuple(expand_shapes([s.strip() for s in shapes.split(",") if s.strip()])),
-                   noises=tuple(number_list(noise, "--noise", minimum=0)),
-                   estimators=tuple(split_specs(estimators)),
-                   densities=tuple(None if d.strip() in ("none", "") else d.strip() for d in density.split(",")),
-                   outliers=tuple(number_list(outliers, "--outliers", minimum=0)), orient=orient,
-                   denoise=tuple({"off": [False], "on": [True], "both": [False, True]}[denoise]), **kw)
+        return cls(
+            shapes=tuple(expand_shapes([s.strip() for s in shapes.split(",") if s.strip()])),
+            noises=tuple(number_list(noise, "--noise", minimum=0)),
+            estimators=tuple(split_specs(estimators)),
+            densities=tuple(None if d.strip() in ("none", "") else d.strip() for d in density.split(",")),
+            outliers=tuple(number_list(outliers, "--outliers", minimum=0)),
+            orient=orient,
+            denoise=tuple({"off": [False], "on": [True], "both": [False, True]}[denoise]),
+            **kw,
+        )
 
     def cells(self) -> List[Cell]:
-        return [Cell(s, float(n), d, float(o), e, self.orient, bool(dn), self.reconstructor, int(self.depth),
-                     int(self.points), int(self.seed), self.downstream)
-                for s, n, d, o, e, dn in itertools.product(self.shapes, self.noises, self.densities, self.outliers,
-                                                           self.estimators, self.denoise)]
+        return [
+            Cell(
+                s,
+                float(n),
+                d,
+                float(o),
+                e,
+                self.orient,
+                bool(dn),
+                self.reconstructor,
+                int(self.depth),
+                int(self.points),
+                int(self.seed),
+                self.downstream,
+            )
+            for s, n, d, o, e, dn in itertools.product(
+                self.shapes, self.noises, self.densities, self.outliers, self.estimators, self.denoise
+            )
+        ]
 
 
 def run_cell(cell: Cell, out_dir: str) -> dict:
     """Run one cell; returns its result row (status ok or error). Writes mesh and arrays for plots."""
     out = Path(out_dir)
-    row = {"key": cell.key, **dataclasses.asdict(cell), "shape_name": cell.shape_name, "status": "ok", "error": ""}
+    row = {
+        "key": cell.key,
+        **dataclasses.asdict(cell),
+        "shape_name": cell.shape_name,
+        "status": "ok",
+        "error": "",
+    }
     t0 = time.perf_counter()
     try:
         state, rep = cell.pipeline().run()
@@ -180,8 +235,10 @@ def run_cell(cell: Cell, out_dir: str) -> dict:
         rng = np.random.default_rng(0)
         n = len(arrays["points"])
         keep = rng.choice(n, size=min(20_000, n), replace=False)
-        np.savez_compressed(out / "cells" / f"{cell.key}.npz",
-                            **{k: (v[keep] if k in ("points", "angle_err") else v) for k, v in arrays.items()})
+        np.savez_compressed(
+            out / "cells" / f"{cell.key}.npz",
+            **{k: (v[keep] if k in ("points", "angle_err") else v) for k, v in arrays.items()},
+        )
     except Exception as e:  # a failing cell is recorded, not fatal
         row["status"] = "error"
         row["error"] = f"{type(e).__name__}: {e}".splitlines()[0]
@@ -231,9 +288,27 @@ def run_grid(cells: List[Cell], out_dir, jobs: int = 1, progress: bool = True) -
     return [rows[c.key] for c in cells]
 
 
-CSV_COLUMNS = ["key", "shape", "shape_name", "noise", "density", "outliers", "estimator", "orient", "denoise",
-               "reconstructor", "depth", "points", "seed", "status", "error", *NORMAL_KEYS, *SURFACE_KEYS,
-               "normals_seconds", "total_seconds"]
+CSV_COLUMNS = [
+    "key",
+    "shape",
+    "shape_name",
+    "noise",
+    "density",
+    "outliers",
+    "estimator",
+    "orient",
+    "denoise",
+    "reconstructor",
+    "depth",
+    "points",
+    "seed",
+    "status",
+    "error",
+    *NORMAL_KEYS,
+    *SURFACE_KEYS,
+    "normals_seconds",
+    "total_seconds",
+]
 
 
 def write_tables(rows: List[dict], out_dir) -> None:
@@ -264,7 +339,9 @@ def paper_table(rows: List[dict], metric: str) -> str:
     lines = [head, "|" + "---|" * (len(noises) + 2)]
     for e in ests:
         vals = [_mean([r.get(metric) for r in ok if r["estimator"] == e and r["noise"] == n]) for n in noises]
-        lines.append(f"| {e} | " + " | ".join(fmt.format(v) for v in vals) + f" | {fmt.format(_mean(vals))} |")
+        lines.append(
+            f"| {e} | " + " | ".join(fmt.format(v) for v in vals) + f" | {fmt.format(_mean(vals))} |"
+        )
     return "\n".join(lines)
 
 
@@ -273,15 +350,27 @@ def summary_markdown(rows: List[dict]) -> str:
     bad = [r for r in rows if r["status"] != "ok"]
     shapes = sorted({r["shape_name"] for r in rows})
     orient = sorted({r["orient"] for r in rows})
-    parts = [f"# Normal estimator comparison\n\n{len(ok)} cells ok, {len(bad)} failed. Shapes: {', '.join(shapes)}. "
-             f"Orientation: {', '.join(orient)} (oracle = sign from ground truth, so downstream numbers compare the "
-             "estimators' directions, not their orientation). Values are means over shapes.\n"]
+    parts = [
+        f"# Normal estimator comparison\n\n{len(ok)} cells ok, {len(bad)} failed. "
+        f"Shapes: {', '.join(shapes)}. "
+        f"Orientation: {', '.join(orient)} (oracle = sign from ground truth, so downstream numbers "
+        "compare the "
+        "estimators' directions, not their orientation). Values are means over shapes.\n"
+    ]
     for metric in TABLE_METRICS:
         if any(metric in r for r in ok):
             m = METRICS[metric]
-            parts.append(f"## {metric}: {m.label}\n\n{m.definition}" + (f" ({m.unit}; {m.better} is better)."
-                         if m.unit else f" ({m.better} is better).") + "\n\n" + paper_table(rows, metric) + "\n")
+            parts.append(
+                f"## {metric}: {m.label}\n\n{m.definition}"
+                + (f" ({m.unit}; {m.better} is better)." if m.unit else f" ({m.better} is better).")
+                + "\n\n"
+                + paper_table(rows, metric)
+                + "\n"
+            )
     if bad:
-        parts.append("## Failed cells\n\n" + "\n".join(f"- {r['shape_name']} σ={r['noise']:g} {r['estimator']}: {r['error']}"
-                                                      for r in bad) + "\n")
+        parts.append(
+            "## Failed cells\n\n"
+            + "\n".join(f"- {r['shape_name']} σ={r['noise']:g} {r['estimator']}: {r['error']}" for r in bad)
+            + "\n"
+        )
     return "\n".join(parts)

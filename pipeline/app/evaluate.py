@@ -5,6 +5,7 @@ Each test shape is sampled to ``points`` points (exact normals), corrupted at ea
 angle, then the plain mean over shapes (spec §9.2). PCA's k is chosen per noise level on the
 validation shapes, from ``pca_ks``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -26,31 +27,38 @@ def query_indices(cloud: TrainingCloud, n: int, seed: int) -> np.ndarray:
     return np.sort(rng.choice(len(cloud.points), size=min(n, len(cloud.points)), replace=False))
 
 
-def angles_per_cloud(est, clouds: Sequence[TrainingCloud], queries: int,
-                     seed: int = 0) -> Dict[float, List[Tuple[np.ndarray, np.ndarray]]]:
+def angles_per_cloud(
+    est, clouds: Sequence[TrainingCloud], queries: int, seed: int = 0
+) -> Dict[float, List[Tuple[np.ndarray, np.ndarray]]]:
     """{noise: [(annotated-normal angles (Q,), CND angles (Q,)) per cloud, in ``clouds`` order]}, degrees."""
     per: Dict[float, List[Tuple[np.ndarray, np.ndarray]]] = {}
     for c in clouds:
         q = query_indices(c, queries, seed)
         n = est.estimate(c.points, q)
-        per.setdefault(c.noise, []).append((unoriented_angles_deg(n, c.annotated[q]),
-                                            unoriented_angles_deg(n, c.cnd[q])))
+        per.setdefault(c.noise, []).append(
+            (unoriented_angles_deg(n, c.annotated[q]), unoriented_angles_deg(n, c.cnd[q]))
+        )
     return dict(sorted(per.items()))
 
 
 def summarise(per: Dict[float, List[Tuple[np.ndarray, np.ndarray]]]) -> Dict[float, Dict[str, float]]:
     """Per noise level: RMS angle per cloud, then the plain mean over clouds ("rmse", "cnd")."""
-    return {s: {"rmse": float(np.mean([rms(a) for a, _ in v])), "cnd": float(np.mean([rms(c) for _, c in v]))}
-            for s, v in per.items()}
+    return {
+        s: {"rmse": float(np.mean([rms(a) for a, _ in v])), "cnd": float(np.mean([rms(c) for _, c in v]))}
+        for s, v in per.items()
+    }
 
 
-def score_estimator(est, clouds: Sequence[TrainingCloud], queries: int, seed: int = 0) -> Dict[float, Dict[str, float]]:
+def score_estimator(
+    est, clouds: Sequence[TrainingCloud], queries: int, seed: int = 0
+) -> Dict[float, Dict[str, float]]:
     """{noise: {"rmse": mean over shapes, "cnd": mean over shapes}} for one estimator."""
     return summarise(angles_per_cloud(est, clouds, queries, seed))
 
 
-def paired_difference(a: Sequence[np.ndarray], b: Sequence[np.ndarray], resamples: int = 1000,
-                      seed: int = 0) -> Tuple[float, float]:
+def paired_difference(
+    a: Sequence[np.ndarray], b: Sequence[np.ndarray], resamples: int = 1000, seed: int = 0
+) -> Tuple[float, float]:
     """Mean-over-clouds RMS angle of ``a`` minus that of ``b`` (per-cloud angle arrays at the same
     query points) and its bootstrap standard error: query points resampled with replacement within
     each cloud, the same draw for both (paired). Captures query sampling, not the noise draw."""
@@ -65,9 +73,16 @@ def paired_difference(a: Sequence[np.ndarray], b: Sequence[np.ndarray], resample
     return diff, float(np.std(boots / len(a), ddof=1))
 
 
-def evaluate(test_specs: List[str], val_specs: List[str], estimators: Dict[str, object], points: int = 100_000,
-             queries: int = 2000, noise_levels=(0.0, 0.00125, 0.006, 0.012), pca_ks=(16, 32, 64, 128, 256),
-             seed: int = 0) -> dict:
+def evaluate(
+    test_specs: List[str],
+    val_specs: List[str],
+    estimators: Dict[str, object],
+    points: int = 100_000,
+    queries: int = 2000,
+    noise_levels=(0.0, 0.00125, 0.006, 0.012),
+    pca_ks=(16, 32, 64, 128, 256),
+    seed: int = 0,
+) -> dict:
     """Run the table. ``estimators``: name → estimator object (PCA with validated k is added)."""
     test = load_sources(test_specs, points, noise_levels, seed=seed + TEST_SEED)
     val = load_sources(val_specs, points, noise_levels, seed=seed + VAL_SEED) if val_specs else test
@@ -82,21 +97,31 @@ def evaluate(test_specs: List[str], val_specs: List[str], estimators: Dict[str, 
         log.info("evaluating %s", name)
         per = angles_per_cloud(est, test, queries, seed)
         table[name] = summarise(per)
-        vs_pca[name] = {f"{s:g}": {m: list(paired_difference([x[j] for x in per[s]], [x[j] for x in pca_angles[s]]))
-                                   for j, m in enumerate(("rmse", "cnd"))} for s in noise_levels}
-    return {"table": {e: {f"{s:g}": v for s, v in row.items()} for e, row in table.items()},
-            "pca_best_k": {f"{s:g}": k for s, k in best_k.items()},
-            "vs_pca": vs_pca,
-            "test_clouds": sorted({c.name.split("@")[0] for c in test}),
-            "val_clouds": sorted({c.name.split("@")[0] for c in val}),
-            "points": points, "queries_per_cloud": queries}
+        vs_pca[name] = {
+            f"{s:g}": {
+                m: list(paired_difference([x[j] for x in per[s]], [x[j] for x in pca_angles[s]]))
+                for j, m in enumerate(("rmse", "cnd"))
+            }
+            for s in noise_levels
+        }
+    return {
+        "table": {e: {f"{s:g}": v for s, v in row.items()} for e, row in table.items()},
+        "pca_best_k": {f"{s:g}": k for s, k in best_k.items()},
+        "vs_pca": vs_pca,
+        "test_clouds": sorted({c.name.split("@")[0] for c in test}),
+        "val_clouds": sorted({c.name.split("@")[0] for c in val}),
+        "points": points,
+        "queries_per_cloud": queries,
+    }
 
 
 def markdown_table(result: dict) -> str:
     """Rows: estimators; columns: noise levels × (RMSE, CND), plus the mean."""
     table = result["table"]
     noises = list(next(iter(table.values())).keys())
-    head = "| estimator | " + " | ".join(f"σ={n} RMSE | σ={n} CND" for n in noises) + " | mean RMSE | mean CND |"
+    head = (
+        "| estimator | " + " | ".join(f"σ={n} RMSE | σ={n} CND" for n in noises) + " | mean RMSE | mean CND |"
+    )
     lines = [head, "|" + "---|" * (2 * len(noises) + 3)]
     for e, row in table.items():
         vals = []

@@ -4,6 +4,7 @@
 every command it holds (``cmgpipe --seed 1 reconstruct …`` and ``cmgpipe reconstruct … --seed 1`` both
 work; the command's own value wins). The command body finds them merged in ``ctx.obj`` (a ``RunOptions``).
 """
+
 from __future__ import annotations
 
 import functools
@@ -44,14 +45,27 @@ SHARED = ("seed", "device", "log_level", "quiet")
 def shared_options():
     """Fresh click options (one set per command); None means "not given here"."""
     return [
-        click.Option(["--seed"], type=click.IntRange(min=0), default=None,
-                     help="Seed for every random choice (default 0; train: 2022)."),
-        click.Option(["--device"], type=click.Choice(["auto", "cpu", "cuda"]), default=None,
-                     help="Torch device for learned estimators (default auto: CUDA when present)."),
-        click.Option(["-v", "--log-level", "log_level"], default=None,
-                     type=click.Choice(["debug", "info", "warning", "error"], case_sensitive=False),
-                     help="Logging level (default warning)."),
-        click.Option(["--quiet"], is_flag=True, default=None, help="Only errors: no table, no progress, no warnings."),
+        click.Option(
+            ["--seed"],
+            type=click.IntRange(min=0),
+            default=None,
+            help="Seed for every random choice (default 0; train: 2022).",
+        ),
+        click.Option(
+            ["--device"],
+            type=click.Choice(["auto", "cpu", "cuda"]),
+            default=None,
+            help="Torch device for learned estimators (default auto: CUDA when present).",
+        ),
+        click.Option(
+            ["-v", "--log-level", "log_level"],
+            default=None,
+            type=click.Choice(["debug", "info", "warning", "error"], case_sensitive=False),
+            help="Logging level (default warning).",
+        ),
+        click.Option(
+            ["--quiet"], is_flag=True, default=None, help="Only errors: no table, no progress, no warnings."
+        ),
     ]
 
 
@@ -65,7 +79,9 @@ def apply_runtime(opts: RunOptions) -> None:
     from cmgpipe.models.cmgnet.runtime import tune_allocator
 
     level = logging.ERROR if opts.quiet else getattr(logging, opts.log_level.upper(), logging.WARNING)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True)
+    logging.basicConfig(
+        level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True
+    )
     if opts.quiet:
         warnings.simplefilter("ignore")
     tune_allocator()
@@ -93,6 +109,7 @@ def _with_shared(callback):
         ctx.obj = opts
         apply_runtime(opts)
         return callback(*args, **kw)
+
     return inner
 
 

@@ -2,6 +2,7 @@
 
 Figures are plain ``matplotlib.figure.Figure`` objects rendered straight to PNG: no pyplot, no
 process-wide backend choice."""
+
 from __future__ import annotations
 
 import base64
@@ -41,8 +42,12 @@ def pgp_curves(rows, out: Path) -> List[str]:
             curves = [r["pgp_curve"] for r in ok if r["noise"] == noise and r["estimator"] == est]
             if curves:
                 ax.plot(PGP_CURVE, np.mean(curves, axis=0), label=est)
-        ax.set(xlabel="angle threshold (deg)", ylabel="PGP (fraction below)", title=f"PGP, noise {noise:g}",
-               ylim=(0, 1))
+        ax.set(
+            xlabel="angle threshold (deg)",
+            ylabel="PGP (fraction below)",
+            title=f"PGP, noise {noise:g}",
+            ylim=(0, 1),
+        )
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         names.append(_save(fig, out / f"pgp_noise_{noise:g}.png"))
@@ -57,11 +62,18 @@ def metrics_vs_noise(rows, out: Path) -> str:
     noises = sorted({r["noise"] for r in ok})
     for ax, k in zip(axes[0], keys):
         for est in dict.fromkeys(r["estimator"] for r in ok):
-            ys = [np.nanmean([r.get(k, np.nan) for r in ok if r["estimator"] == est and r["noise"] == n] or [np.nan])
-                  for n in noises]
+            ys = [
+                np.nanmean(
+                    [r.get(k, np.nan) for r in ok if r["estimator"] == est and r["noise"] == n] or [np.nan]
+                )
+                for n in noises
+            ]
             ax.plot(noises, ys, marker="o", label=est)
-        ax.set(xlabel="noise (fraction of diagonal)", title=METRICS[k].label,
-               ylabel=f"{k} ({METRICS[k].unit})" if METRICS[k].unit else k)
+        ax.set(
+            xlabel="noise (fraction of diagonal)",
+            title=METRICS[k].label,
+            ylabel=f"{k} ({METRICS[k].unit})" if METRICS[k].unit else k,
+        )
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     return _save(fig, out / "metrics_vs_noise.png")
@@ -77,14 +89,19 @@ def pareto(rows, out: Path) -> str:
         x, y = np.mean([r["normals_seconds"] for r in rs]), np.mean([r["normal_cnd_deg"] for r in rs])
         ax.scatter([x], [y], s=40)
         ax.annotate(est, (x, y), fontsize=8, xytext=(4, 4), textcoords="offset points")
-    ax.set(xscale="log", xlabel="normals seconds (mean per cloud)", ylabel="CND (deg, mean)",
-           title="accuracy vs time (lower left is better)")
+    ax.set(
+        xscale="log",
+        xlabel="normals seconds (mean per cloud)",
+        ylabel="CND (deg, mean)",
+        title="accuracy vs time (lower left is better)",
+    )
     ax.grid(alpha=0.3, which="both")
     return _save(fig, out / "pareto.png")
 
 
 def _view(pts, azim=35.0, elev=25.0):
-    """(N, 3) → screen (N, 2) and depth (N,) of an orthographic oblique view (azimuth about z, then elevation)."""
+    """(N, 3) → screen (N, 2) and depth (N,) of an orthographic oblique view (azimuth about z, then
+    elevation)."""
     a, e = np.radians(azim), np.radians(elev)
     rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     rx = np.array([[1, 0, 0], [0, np.cos(e), -np.sin(e)], [0, np.sin(e), np.cos(e)]])
@@ -135,8 +152,12 @@ def make_plots(rows, out_dir) -> Dict[str, List[str]]:
     (out / "images").mkdir(parents=True, exist_ok=True)
     if not any(r["status"] == "ok" for r in rows):
         return {"pgp": [], "noise": [], "pareto": [], "errors": []}
-    return {"pgp": pgp_curves(rows, out), "noise": [metrics_vs_noise(rows, out)], "pareto": [pareto(rows, out)],
-            "errors": error_images(rows, out)}
+    return {
+        "pgp": pgp_curves(rows, out),
+        "noise": [metrics_vs_noise(rows, out)],
+        "pareto": [pareto(rows, out)],
+        "errors": error_images(rows, out),
+    }
 
 
 def _md_table_to_html(md: str) -> str:
@@ -155,30 +176,45 @@ def write_html(rows, plots: Dict[str, List[str]], out_dir) -> Path:
 
     def img(name):
         data = base64.b64encode((out / name).read_bytes()).decode()
-        return f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(name)}</figcaption></figure>'
+        return (
+            f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{html.escape(name)}</figcaption></figure>"
+        )
 
     sections = []
     for metric in TABLE_METRICS:
         if any(metric in r for r in ok):
             m = METRICS[metric]
             unit = f"; unit {m.unit}" if m.unit else ""
-            sections.append(f"<h3>{html.escape(m.label)} ({metric})</h3><p>{html.escape(m.definition)} "
-                            f"({html.escape(m.better)} is better{html.escape(unit)}).</p>"
-                            + _md_table_to_html(paper_table(rows, metric)))
+            sections.append(
+                f"<h3>{html.escape(m.label)} ({metric})</h3><p>{html.escape(m.definition)} "
+                f"({html.escape(m.better)} is better{html.escape(unit)}).</p>"
+                + _md_table_to_html(paper_table(rows, metric))
+            )
     orient = ", ".join(sorted({r["orient"] for r in rows}))
+    failed = ""
+    if bad:
+        items = "".join(
+            f"<li>{html.escape(r['shape_name'])} {r['noise']:g} {html.escape(r['estimator'])}: "
+            f"{html.escape(r['error'])}</li>"
+            for r in bad
+        )
+        failed = f"<h2>Failed cells</h2><ul>{items}</ul>"
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>cmgpipe compare</title>
-<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}
+<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto}}
+table{{border-collapse:collapse;margin:1em 0}}
 td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}figure{{display:inline-block;margin:6px}}
 img{{max-width:560px}}</style></head><body>
 <h1>Normal estimators: accuracy and downstream quality</h1>
 <p>{len(ok)} cells ok, {len(bad)} failed. Orientation: {html.escape(orient)} (oracle: sign from ground truth).
-Angles are unoriented, in degrees; lengths are fractions of the GT bounding-box diagonal. Values are means over shapes.</p>
-<h2>Tables</h2>{''.join(sections)}
-<h2>PGP curves</h2>{''.join(img(n) for n in plots['pgp'])}
-<h2>Metrics against noise</h2>{''.join(img(n) for n in plots['noise'])}
-<h2>Accuracy against time</h2>{''.join(img(n) for n in plots['pareto'])}
-<h2>Per-point errors</h2>{''.join(img(n) for n in plots['errors'])}
-{"<h2>Failed cells</h2><ul>" + "".join(f"<li>{html.escape(r['shape_name'])} {r['noise']:g} {html.escape(r['estimator'])}: {html.escape(r['error'])}</li>" for r in bad) + "</ul>" if bad else ""}
+Angles are unoriented, in degrees; lengths are fractions of the GT bounding-box diagonal.
+Values are means over shapes.</p>
+<h2>Tables</h2>{"".join(sections)}
+<h2>PGP curves</h2>{"".join(img(n) for n in plots["pgp"])}
+<h2>Metrics against noise</h2>{"".join(img(n) for n in plots["noise"])}
+<h2>Accuracy against time</h2>{"".join(img(n) for n in plots["pareto"])}
+<h2>Per-point errors</h2>{"".join(img(n) for n in plots["errors"])}
+{failed}
 </body></html>"""
     write_text(out / "report.html", doc)
     return out / "report.html"

@@ -1,7 +1,8 @@
 """Ready-made runs: every command and every ``compare`` cell is built from these step lists.
 
-    load → [corrupt] → normals → orient → score_normals → [denoise] → reconstruct → score
+load → [corrupt] → normals → orient → score_normals → [denoise] → reconstruct → score
 """
+
 from __future__ import annotations
 
 import logging
@@ -17,8 +18,15 @@ from cmgpipe.geometry.shapes import SHAPES
 log = logging.getLogger(__name__)
 
 
-def load_steps(source: str, points: int = 100_000, gt: Optional[str] = None, indices: Optional[str] = None,
-               noise: float = 0.0, density: Optional[str] = None, outliers: float = 0.0) -> List[Step]:
+def load_steps(
+    source: str,
+    points: int = 100_000,
+    gt: Optional[str] = None,
+    indices: Optional[str] = None,
+    noise: float = 0.0,
+    density: Optional[str] = None,
+    outliers: float = 0.0,
+) -> List[Step]:
     """Load a built-in shape (``source`` names one) or a file, then corrupt it when asked.
 
     A PCPNet noisy shape (``NAME_noise_white_S.xyz``) is corrupted already: no noise is added to it."""
@@ -28,20 +36,34 @@ def load_steps(source: str, points: int = 100_000, gt: Optional[str] = None, ind
         steps = [("load", S("read", {"path": str(source), "gt": gt, "points": points, "indices": indices}))]
         if not is_mesh_file(source) and pcpnet.split_noisy(Path(source).stem):
             if noise or density or outliers:
-                log.warning("%s is a PCPNet noisy shape: it is used as it is, without the corruption asked for",
-                            source)
+                log.warning(
+                    "%s is a PCPNet noisy shape: it is used as it is, without the corruption asked for",
+                    source,
+                )
             return steps
     if noise or density or outliers:
         steps.append(("corrupt", S("corrupt", {"noise": noise, "density": density, "outliers": outliers})))
     return steps
 
 
-def normal_steps(estimator: str = "pca", estimator_params: Optional[dict] = None, orient: str = "auto",
-                 orient_params: Optional[dict] = None, queries_only: bool = False,
-                 score: bool = True) -> List[Step]:
+def normal_steps(
+    estimator: str = "pca",
+    estimator_params: Optional[dict] = None,
+    orient: str = "auto",
+    orient_params: Optional[dict] = None,
+    queries_only: bool = False,
+    score: bool = True,
+) -> List[Step]:
     """Estimate normals, orient them (``orient`` "none" skips it), score them against ground truth."""
-    steps = [("normals", S("normals", {"method": estimator, "params": dict(estimator_params or {}),
-                                       "queries_only": queries_only}))]
+    steps = [
+        (
+            "normals",
+            S(
+                "normals",
+                {"method": estimator, "params": dict(estimator_params or {}), "queries_only": queries_only},
+            ),
+        )
+    ]
     if orient != "none" or orient_params:
         steps.append(("orient", S("orient", {"method": orient, "params": dict(orient_params or {})})))
     if score:
@@ -49,48 +71,89 @@ def normal_steps(estimator: str = "pca", estimator_params: Optional[dict] = None
     return steps
 
 
-def surface_steps(denoise: Union[bool, str, None] = True, denoise_params: Optional[dict] = None,
-                  reconstructor: str = "open3d", reconstructor_params: Optional[dict] = None,
-                  samples: int = 100_000, tau: float = 0.01) -> List[Step]:
+def surface_steps(
+    denoise: Union[bool, str, None] = True,
+    denoise_params: Optional[dict] = None,
+    reconstructor: str = "open3d",
+    reconstructor_params: Optional[dict] = None,
+    samples: int = 100_000,
+    tau: float = 0.01,
+) -> List[Step]:
     """Denoise (a denoiser's name, True for bilateral, False/None to skip), reconstruct, score the
     surface against the GT mesh."""
     steps = []
     if denoise:
         method = "bilateral" if denoise is True else denoise
         steps.append(("denoise", S("denoise", {"method": method, "params": dict(denoise_params or {})})))
-    steps.append(("reconstruct", S("reconstruct", {"method": reconstructor,
-                                                   "params": dict(reconstructor_params or {})})))
+    steps.append(
+        (
+            "reconstruct",
+            S("reconstruct", {"method": reconstructor, "params": dict(reconstructor_params or {})}),
+        )
+    )
     steps.append(("score", S("score", {"samples": samples, "tau": tau})))
     return steps
 
 
-def reconstruct_pipeline(source: str, points: int = 100_000, gt: Optional[str] = None, noise: float = 0.0,
-                         density: Optional[str] = None, outliers: float = 0.0, estimator: str = "pca",
-                         estimator_params: Optional[dict] = None, orient: str = "auto",
-                         orient_params: Optional[dict] = None, denoise: Union[bool, str, None] = True,
-                         denoise_params: Optional[dict] = None, reconstructor: str = "open3d",
-                         reconstructor_params: Optional[dict] = None, depth: Optional[int] = None,
-                         samples: int = 100_000, tau: float = 0.01, seed: int = 0) -> Pipeline:
+def reconstruct_pipeline(
+    source: str,
+    points: int = 100_000,
+    gt: Optional[str] = None,
+    noise: float = 0.0,
+    density: Optional[str] = None,
+    outliers: float = 0.0,
+    estimator: str = "pca",
+    estimator_params: Optional[dict] = None,
+    orient: str = "auto",
+    orient_params: Optional[dict] = None,
+    denoise: Union[bool, str, None] = True,
+    denoise_params: Optional[dict] = None,
+    reconstructor: str = "open3d",
+    reconstructor_params: Optional[dict] = None,
+    depth: Optional[int] = None,
+    samples: int = 100_000,
+    tau: float = 0.01,
+    seed: int = 0,
+) -> Pipeline:
     """The whole chain of ``cmgpipe reconstruct``: load → [corrupt] → normals → orient → score_normals
     → [denoise] → reconstruct → score. ``source``: a built-in shape's name or a file; ``depth`` is
     shorthand for the reconstructor's ``depth`` parameter."""
     rparams = {**(reconstructor_params or {}), **({"depth": depth} if depth is not None else {})}
-    return Pipeline(load_steps(source, points, gt, None, noise, density, outliers)
-                    + normal_steps(estimator, estimator_params, orient, orient_params)
-                    + surface_steps(denoise, denoise_params, reconstructor, rparams, samples, tau),
-                    seed=seed)
+    return Pipeline(
+        load_steps(source, points, gt, None, noise, density, outliers)
+        + normal_steps(estimator, estimator_params, orient, orient_params)
+        + surface_steps(denoise, denoise_params, reconstructor, rparams, samples, tau),
+        seed=seed,
+    )
 
 
-def normals_pipeline(source: str, estimator: str = "pca", estimator_params: Optional[dict] = None,
-                     orient: str = "none", orient_params: Optional[dict] = None, indices: Optional[str] = None,
-                     seed: int = 0) -> Pipeline:
+def normals_pipeline(
+    source: str,
+    estimator: str = "pca",
+    estimator_params: Optional[dict] = None,
+    orient: str = "none",
+    orient_params: Optional[dict] = None,
+    indices: Optional[str] = None,
+    seed: int = 0,
+) -> Pipeline:
     """``cmgpipe normals``: load → normals (at the query points when ``indices`` is given) → [orient]."""
-    return Pipeline(load_steps(source, indices=indices)
-                    + normal_steps(estimator, estimator_params, orient, orient_params,
-                                   queries_only=indices is not None, score=False), seed=seed)
+    return Pipeline(
+        load_steps(source, indices=indices)
+        + normal_steps(
+            estimator, estimator_params, orient, orient_params, queries_only=indices is not None, score=False
+        ),
+        seed=seed,
+    )
 
 
-def score_pipeline(result: str, gt: str, samples: int = 100_000, tau: float = 0.01, seed: int = 0) -> Pipeline:
+def score_pipeline(
+    result: str, gt: str, samples: int = 100_000, tau: float = 0.01, seed: int = 0
+) -> Pipeline:
     """``cmgpipe score``: read a finished mesh or cloud and its GT mesh → surface metrics."""
-    return Pipeline([("load", S("read_result", {"path": str(result), "gt": str(gt)})),
-                     ("score", S("score", {"samples": samples, "tau": tau}))], seed=seed)
+    return Pipeline(
+        [
+            ("load", S("read_result", {"path": str(result), "gt": str(gt)})),
+            ("score", S("score", {"samples": samples, "tau": tau})),
+        ],
+        seed=seed,
+    )

@@ -2,6 +2,7 @@
 
 Torch and the training modules are imported when the command runs, so that ``cmgpipe --help`` stays fast.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -20,39 +21,96 @@ DEFAULT_SEED = 2022
 
 
 @click.command()
-@click.option("--data", "data", multiple=True,
-              help="Training source: builtin:NAME[,NAME], procedural:cad:COUNT[:SEED], a mesh file or folder, "
-                   "a PCPNet list .txt or .xyz.")
-@click.option("--val", "val", multiple=True, help="Validation source (held-out shapes), same forms as --data.")
+@click.option(
+    "--data",
+    "data",
+    multiple=True,
+    help="Training source: builtin:NAME[,NAME], procedural:cad:COUNT[:SEED], a mesh file or folder, "
+    "a PCPNet list .txt or .xyz.",
+)
+@click.option(
+    "--val", "val", multiple=True, help="Validation source (held-out shapes), same forms as --data."
+)
 @click.option("--preset", type=click.Choice(["paper", "fast"]), default="fast", show_default=True)
 @click.option("--epochs", type=int, default=20, show_default=True)
 @click.option("--iters-per-epoch", type=int, default=200, show_default=True)
 @click.option("--batch-size", type=int, default=64, show_default=True)
 @click.option("--lr", type=float, default=5e-4, show_default=True)
-@click.option("--target", type=click.Choice(["cnd", "annotated"]), default="cnd", show_default=True,
-              help="cnd: normal of the nearest clean surface point (paper); annotated: the ablation.")
+@click.option(
+    "--target",
+    type=click.Choice(["cnd", "annotated"]),
+    default="cnd",
+    show_default=True,
+    help="cnd: normal of the nearest clean surface point (paper); annotated: the ablation.",
+)
 @click.option("--points", type=int, default=100_000, show_default=True, help="Points sampled per mesh.")
 @click.option("--noise", default="0,0.00125,0.006,0.012", show_default=True, help="Noise levels for meshes.")
-@click.option("--val-noise", default="0,0.00125,0.006,0.012", show_default=True,
-              help="Noise levels of the validation clouds (PCPNet protocol by default, whatever --noise is).")
+@click.option(
+    "--val-noise",
+    default="0,0.00125,0.006,0.012",
+    show_default=True,
+    help="Noise levels of the validation clouds (PCPNet protocol by default, whatever --noise is).",
+)
 @click.option("--val-queries", type=int, default=400, show_default=True)
 @click.option("--checkpoint-minutes", type=float, default=5.0, show_default=True)
 @click.option("--threads", type=int, default=0, help="torch threads (0: torch's default).")
 @click.option("-o", "--out", "run_dir", type=click.Path(file_okay=False), help="Run folder (new run).")
-@click.option("--resume", "resume_dir", type=click.Path(file_okay=False), help="Resume the run in this folder.")
-@click.option("--export", "export_path", type=click.Path(dir_okay=False), help="Weights file to write at the end.")
-@click.option("--init", "init", type=click.Path(dir_okay=False),
-              help="Start from this weights entry (fine-tuning; same preset).")
-@click.option("--patch-support", type=int, default=None,
-              help="Neighbour ranks a patch spans (overrides the preset's; 0: dense N nearest).")
-@click.option("--phase-jitter", is_flag=True,
-              help="Draw each batch's strided patch at a random phase (what test-time views average over).")
-@click.option("--select", "select", type=click.Choice(["best", "last"]), default="best", show_default=True,
-              help="Which state --export writes: best validation CND, or the last step.")
+@click.option(
+    "--resume", "resume_dir", type=click.Path(file_okay=False), help="Resume the run in this folder."
+)
+@click.option(
+    "--export", "export_path", type=click.Path(dir_okay=False), help="Weights file to write at the end."
+)
+@click.option(
+    "--init",
+    "init",
+    type=click.Path(dir_okay=False),
+    help="Start from this weights entry (fine-tuning; same preset).",
+)
+@click.option(
+    "--patch-support",
+    type=int,
+    default=None,
+    help="Neighbour ranks a patch spans (overrides the preset's; 0: dense N nearest).",
+)
+@click.option(
+    "--phase-jitter",
+    is_flag=True,
+    help="Draw each batch's strided patch at a random phase (what test-time views average over).",
+)
+@click.option(
+    "--select",
+    "select",
+    type=click.Choice(["best", "last"]),
+    default="best",
+    show_default=True,
+    help="Which state --export writes: best validation CND, or the last step.",
+)
 @click.option("--half", is_flag=True, help="Store exported weights as float16.")
-def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, points, noise, val_noise, val_queries,
-          checkpoint_minutes, threads, run_dir, resume_dir, export_path, init, patch_support, phase_jitter, select,
-          half):
+def train(
+    data,
+    val,
+    preset,
+    epochs,
+    iters_per_epoch,
+    batch_size,
+    lr,
+    target,
+    points,
+    noise,
+    val_noise,
+    val_queries,
+    checkpoint_minutes,
+    threads,
+    run_dir,
+    resume_dir,
+    export_path,
+    init,
+    patch_support,
+    phase_jitter,
+    select,
+    half,
+):
     """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
     import torch
 
@@ -62,7 +120,9 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
 
     o = click.get_current_context().obj
     if o.log_level is None and not o.quiet:  # training reports its epochs at INFO unless told otherwise
-        logging.basicConfig(level=logging.INFO, force=True, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        logging.basicConfig(
+            level=logging.INFO, force=True, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+        )
     seed, device = o.seed_or(DEFAULT_SEED), o.device
     if bool(run_dir) == bool(resume_dir):
         raise CmgpipeError("give exactly one of -o RUN_DIR (new run) or --resume RUN_DIR")
@@ -87,13 +147,32 @@ def train(data, val, preset, epochs, iters_per_epoch, batch_size, lr, target, po
             if patch_support < 0:
                 raise CmgpipeError(f"--patch-support {patch_support}: must be >= 0")
             model_config = dataclasses.replace(get_preset(preset), patch_support=patch_support).to_dict()
-        cfg = TrainConfig(preset=preset, epochs=epochs, iters_per_epoch=iters_per_epoch, batch_size=batch_size,
-                          lr=lr, target=target, seed=seed, device=device, checkpoint_minutes=checkpoint_minutes,
-                          val_queries=val_queries, threads=threads, data=list(data), val_data=list(val),
-                          init=init, model_config=model_config, phase_jitter=phase_jitter)
+        cfg = TrainConfig(
+            preset=preset,
+            epochs=epochs,
+            iters_per_epoch=iters_per_epoch,
+            batch_size=batch_size,
+            lr=lr,
+            target=target,
+            seed=seed,
+            device=device,
+            checkpoint_minutes=checkpoint_minutes,
+            val_queries=val_queries,
+            threads=threads,
+            data=list(data),
+            val_data=list(val),
+            init=init,
+            model_config=model_config,
+            phase_jitter=phase_jitter,
+        )
         command = _command_line(click.get_current_context())
-        saved = {"train": dataclasses.asdict(cfg), "noise": noise_levels, "val_noise": val_levels,
-                 "points": points, "command": command}
+        saved = {
+            "train": dataclasses.asdict(cfg),
+            "noise": noise_levels,
+            "val_noise": val_levels,
+            "points": points,
+            "command": command,
+        }
     cache = folder / "data_cache"
     train_clouds = load_sources(cfg.data, points, noise_levels, cache, cfg.seed)
     val_clouds = load_sources(cfg.val_data, points, val_levels, cache, cfg.seed + 1) if cfg.val_data else []
@@ -129,7 +208,6 @@ def _command_line(ctx: click.Context) -> str:
         if p.is_flag:
             parts.append(flag)
             continue
-        for v in (value if p.multiple else [value]):
+        for v in value if p.multiple else [value]:
             parts += [flag, str(v)]
     return shlex.join(parts)
-

@@ -1,4 +1,5 @@
 """Pipelines of named stages (scikit-learn style) and their data form (PDAL style: YAML or a dict)."""
+
 from __future__ import annotations
 
 import logging
@@ -52,8 +53,9 @@ class Pipeline:
     def named_steps(self) -> Dict[str, Stage]:
         return dict(self.steps)
 
-    def run(self, state: Optional[State] = None, progress: bool = False,
-            device: Optional[str] = None) -> Tuple[State, Report]:
+    def run(
+        self, state: Optional[State] = None, progress: bool = False, device: Optional[str] = None
+    ) -> Tuple[State, Report]:
         """Apply every stage in order → (final state, report). ``progress``: a bar over stages;
         ``device``: the torch device for learned providers not given one (default: the state's)."""
         from tqdm.auto import tqdm
@@ -63,7 +65,7 @@ class Pipeline:
             state = state.replace(seed=self.seed)
         if device is not None and state.device != device:
             state = state.replace(device=device)
-        report = Report(seed=self.seed)
+        report = Report(seed=self.seed, device=state.device)
         bar = tqdm(self.steps, unit="stage", disable=not progress, leave=False)
         for name, stage in bar:
             bar.set_description(name)
@@ -78,9 +80,12 @@ class Pipeline:
 
     # --- pipelines as data (PDAL) ---
     def to_config(self) -> dict:
-        return {"seed": self.seed,
-                "steps": [{"name": n, "type": s.type_name, "params": jsonable(s.get_params())}
-                          for n, s in self.steps]}
+        return {
+            "seed": self.seed,
+            "steps": [
+                {"name": n, "type": s.type_name, "params": jsonable(s.get_params())} for n, s in self.steps
+            ],
+        }
 
     @classmethod
     def from_config(cls, config: dict) -> "Pipeline":

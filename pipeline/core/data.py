@@ -4,6 +4,7 @@
 current cloud, the reconstruction, the ground truth and the metrics so far (PDAL's PointView).
 All containers are frozen dataclasses: stages return new objects via ``replace``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -84,9 +85,14 @@ class PointCloud:
             remap[idx] = np.arange(len(idx))
             mapped = remap[self.indices]
             new_indices = mapped[mapped >= 0]
-        return dataclasses.replace(self, points=self.points[idx], normals=pick(self.normals),
-                                   colors=pick(self.colors), gt_normals=pick(self.gt_normals),
-                                   indices=new_indices)
+        return dataclasses.replace(
+            self,
+            points=self.points[idx],
+            normals=pick(self.normals),
+            colors=pick(self.colors),
+            gt_normals=pick(self.gt_normals),
+            indices=new_indices,
+        )
 
     def bbox_diagonal(self) -> float:
         """Length of the axis-aligned bounding-box diagonal (float)."""
@@ -95,9 +101,12 @@ class PointCloud:
     @classmethod
     def from_open3d(cls, pc, **meta) -> "PointCloud":
         """An ``open3d.geometry.PointCloud`` (points, and normals and colours when it has them)."""
-        return cls(np.asarray(pc.points, np.float32),
-                   normals=np.asarray(pc.normals, np.float32) if pc.has_normals() else None,
-                   colors=np.asarray(pc.colors, np.float32) if pc.has_colors() else None, meta=dict(meta))
+        return cls(
+            np.asarray(pc.points, np.float32),
+            normals=np.asarray(pc.normals, np.float32) if pc.has_normals() else None,
+            colors=np.asarray(pc.colors, np.float32) if pc.has_colors() else None,
+            meta=dict(meta),
+        )
 
     def to_open3d(self):
         import open3d as o3d
@@ -154,8 +163,10 @@ class Mesh:
     def to_open3d(self):
         import open3d as o3d
 
-        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(self.vertices.astype(np.float64)),
-                                      o3d.utility.Vector3iVector(self.faces.astype(np.int32)))
+        m = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(self.vertices.astype(np.float64)),
+            o3d.utility.Vector3iVector(self.faces.astype(np.int32)),
+        )
         m.compute_vertex_normals()
         return m
 

@@ -10,6 +10,7 @@ format through the entry-point groups ``cmgpipe.cloud_readers``, ``cmgpipe.mesh_
 reader returns a dict of arrays (``points`` and optionally ``normals``, ``colors``, ``gt_normals``,
 ``indices``, ``origin``, ``meta``); ``read_cloud`` checks it and builds the PointCloud.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -114,9 +115,15 @@ def read_cloud(path: os.PathLike) -> PointCloud:
         normals = normals / np.maximum(ln, 1e-12)
         if not np.isfinite(normals).all():
             normals = None
-    return PointCloud(pts, normals=normals, colors=raw.get("colors"), gt_normals=raw.get("gt_normals"),
-                      indices=raw.get("indices"), origin=raw.get("origin"),
-                      meta={"source": str(path), **raw.get("meta", {})})
+    return PointCloud(
+        pts,
+        normals=normals,
+        colors=raw.get("colors"),
+        gt_normals=raw.get("gt_normals"),
+        indices=raw.get("indices"),
+        origin=raw.get("origin"),
+        meta={"source": str(path), **raw.get("meta", {})},
+    )
 
 
 @CLOUD_READERS.register("xyz")
@@ -152,9 +159,12 @@ def read_open3d_cloud(path: Path) -> dict:
     pts = np.asarray(pc.points)
     if len(pts) == 0 and suf == ".ply":
         raise InputError(f"{path}: no vertices could be read (not a PLY point cloud?)")
-    out = {"points": pts, "meta": {},
-           "normals": np.asarray(pc.normals) if pc.has_normals() else None,
-           "colors": np.asarray(pc.colors) if pc.has_colors() else None}
+    out = {
+        "points": pts,
+        "meta": {},
+        "normals": np.asarray(pc.normals) if pc.has_normals() else None,
+        "colors": np.asarray(pc.colors) if pc.has_colors() else None,
+    }
     if suf == ".pcd":
         out["origin"] = _pcd_viewpoint(path)
         good = np.isfinite(pts).all(axis=1)
@@ -193,7 +203,9 @@ def read_las(path: Path) -> dict:
     try:
         las = laspy.read(str(path))
     except Exception as e:  # laspy raises many types; report one line
-        raise InputError(f"{path}: cannot read LAS/LAZ ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        raise InputError(
+            f"{path}: cannot read LAS/LAZ ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+        ) from None
     pts = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)  # scaled coordinates
     colors = None
     if {"red", "green", "blue"} <= set(las.point_format.dimension_names):
@@ -261,12 +273,15 @@ def is_mesh_file(path: os.PathLike) -> bool:
 
 
 def write_cloud(path: os.PathLike, cloud: PointCloud) -> None:
-    """Write a cloud by suffix: ``.ply``/``.pcd`` with normals and colours, or ``.xyz``/``.txt``/``.pts`` text."""
+    """Write a cloud by suffix: ``.ply``/``.pcd`` with normals and colours, or ``.xyz``/``.txt``/``.pts``
+    text."""
     path = Path(path)
     suf = path.suffix.lower()
     if suf not in suffixes(CLOUD_WRITERS):
-        raise InputError(f"{path}: cannot write point clouds as {suf or '(none)'}; "
-                         f"use one of {', '.join(suffixes(CLOUD_WRITERS))}")
+        raise InputError(
+            f"{path}: cannot write point clouds as {suf or '(none)'}; "
+            f"use one of {', '.join(suffixes(CLOUD_WRITERS))}"
+        )
     with atomic_path(path) as tmp:
         CLOUD_WRITERS.get(suf[1:])(tmp, cloud)
 
@@ -299,8 +314,10 @@ def write_mesh(path: os.PathLike, mesh: Mesh) -> None:
     path = Path(path)
     suf = path.suffix.lower()
     if suf not in suffixes(MESH_WRITERS):
-        raise InputError(f"{path}: cannot write meshes as {suf or '(none)'}; "
-                         f"use one of {', '.join(suffixes(MESH_WRITERS))}")
+        raise InputError(
+            f"{path}: cannot write meshes as {suf or '(none)'}; "
+            f"use one of {', '.join(suffixes(MESH_WRITERS))}"
+        )
     with atomic_path(path) as tmp:
         MESH_WRITERS.get(suf[1:])(tmp, mesh)
 

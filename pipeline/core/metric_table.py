@@ -3,6 +3,7 @@
 Reports, the CLI's tables, ``compare``'s CSV and summaries, and the plots all read it; a metric
 that is not here is not shown anywhere.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -28,33 +29,127 @@ class Metric:
         return self.fmt.format(value)
 
 
-METRICS: Dict[str, Metric] = {m.name: m for m in (
-    Metric("cd", "Chamfer distance", "mean squared nearest distance recon→GT plus GT→recon (paper Eq. 1), "
-           "distances divided by the GT bbox diagonal", "diag²", "lower", "{:.4g}", "surface", True),
-    Metric("smd", "surface mean distance", "0.5 * (mean distance recon→GT surface + mean distance GT→recon "
-           "surface) / GT diagonal", "diag", "lower", "{:.5g}", "surface", True),
-    Metric("hausdorff", "Hausdorff distance", "max of both one-sided maximum distances / GT diagonal", "diag",
-           "lower", "{:.4g}", "surface", True),
-    Metric("fscore", "F-score", "harmonic mean of precision (recon samples within tau of GT) and recall (GT "
-           "samples within tau of recon), tau = fscore_tau of the GT diagonal", "", "higher", "{:.4f}", "surface",
-           True),
-    Metric("precision", "precision", "fraction of recon samples within tau of the GT surface", "", "higher",
-           "{:.4f}", "surface"),
-    Metric("recall", "recall", "fraction of GT samples within tau of the reconstruction", "", "higher", "{:.4f}",
-           "surface"),
-    Metric("fscore_tau", "F-score tau", "the F-score threshold tau", "diag", "", "{:g}", "surface"),
-    Metric("normal_rmse_deg", "normal RMSE", "RMS unoriented angle to the annotated normals of the query points",
-           "deg", "lower", "{:.2f}", "normals", True),
-    Metric("normal_cnd_deg", "normal CND", "RMS unoriented angle to the normal of the closest clean-surface point "
-           "(Chamfer normal distance)", "deg", "lower", "{:.2f}", "normals", True),
-    *(Metric(f"pgp{a}", f"PGP({a}°)", f"fraction of query points with unoriented CND angle error below {a} degrees",
-             "", "higher", "{:.3f}", "normals") for a in (5, 10, 15, 20, 25, 30)),
-    Metric("pgp_auc", "PGP AUC", "area under the PGP curve over 0..30 degrees, normalised to [0, 1]", "", "higher",
-           "{:.3f}", "normals", True),
-    Metric("orientation_error_rate", "orientation errors", "fraction of oriented normals pointing against the "
-           "ground-truth normal", "", "lower", "{:.4g}", "orientation", True),
-    Metric("normals_seconds", "normals time", "seconds of the normals stage", "s", "lower", "{:.2f}", "time"),
-)}
+METRICS: Dict[str, Metric] = {
+    m.name: m
+    for m in (
+        Metric(
+            "cd",
+            "Chamfer distance",
+            "mean squared nearest distance recon→GT plus GT→recon (paper Eq. 1), "
+            "distances divided by the GT bbox diagonal",
+            "diag²",
+            "lower",
+            "{:.4g}",
+            "surface",
+            True,
+        ),
+        Metric(
+            "smd",
+            "surface mean distance",
+            "0.5 * (mean distance recon→GT surface + mean distance GT→recon surface) / GT diagonal",
+            "diag",
+            "lower",
+            "{:.5g}",
+            "surface",
+            True,
+        ),
+        Metric(
+            "hausdorff",
+            "Hausdorff distance",
+            "max of both one-sided maximum distances / GT diagonal",
+            "diag",
+            "lower",
+            "{:.4g}",
+            "surface",
+            True,
+        ),
+        Metric(
+            "fscore",
+            "F-score",
+            "harmonic mean of precision (recon samples within tau of GT) and recall (GT "
+            "samples within tau of recon), tau = fscore_tau of the GT diagonal",
+            "",
+            "higher",
+            "{:.4f}",
+            "surface",
+            True,
+        ),
+        Metric(
+            "precision",
+            "precision",
+            "fraction of recon samples within tau of the GT surface",
+            "",
+            "higher",
+            "{:.4f}",
+            "surface",
+        ),
+        Metric(
+            "recall",
+            "recall",
+            "fraction of GT samples within tau of the reconstruction",
+            "",
+            "higher",
+            "{:.4f}",
+            "surface",
+        ),
+        Metric("fscore_tau", "F-score tau", "the F-score threshold tau", "diag", "", "{:g}", "surface"),
+        Metric(
+            "normal_rmse_deg",
+            "normal RMSE",
+            "RMS unoriented angle to the annotated normals of the query points",
+            "deg",
+            "lower",
+            "{:.2f}",
+            "normals",
+            True,
+        ),
+        Metric(
+            "normal_cnd_deg",
+            "normal CND",
+            "RMS unoriented angle to the normal of the closest clean-surface point (Chamfer normal distance)",
+            "deg",
+            "lower",
+            "{:.2f}",
+            "normals",
+            True,
+        ),
+        *(
+            Metric(
+                f"pgp{a}",
+                f"PGP({a}°)",
+                f"fraction of query points with unoriented CND angle error below {a} degrees",
+                "",
+                "higher",
+                "{:.3f}",
+                "normals",
+            )
+            for a in (5, 10, 15, 20, 25, 30)
+        ),
+        Metric(
+            "pgp_auc",
+            "PGP AUC",
+            "area under the PGP curve over 0..30 degrees, normalised to [0, 1]",
+            "",
+            "higher",
+            "{:.3f}",
+            "normals",
+            True,
+        ),
+        Metric(
+            "orientation_error_rate",
+            "orientation errors",
+            "fraction of oriented normals pointing against the ground-truth normal",
+            "",
+            "lower",
+            "{:.4g}",
+            "orientation",
+            True,
+        ),
+        Metric(
+            "normals_seconds", "normals time", "seconds of the normals stage", "s", "lower", "{:.2f}", "time"
+        ),
+    )
+}
 
 
 def headline(names: Optional[Iterable[str]] = None) -> List[Metric]:

@@ -5,6 +5,7 @@ A shape ``NAME`` is ``NAME.xyz`` (points) with ``NAME.normals`` (annotated norma
 ``1.00e-02``, ``5.00e-02``, ``1.00e-01`` (σ = 0.12 %, 0.6 %, 1.2 % of the bbox diagonal); a list file
 ``lists/SET.txt`` names one shape per line, relative to the folder above ``lists/``.
 """
+
 from __future__ import annotations
 
 import re

@@ -9,6 +9,7 @@ package adds its own in the same way. Registering a name twice is an error; an u
 Providers are frozen dataclasses whose fields are their parameters; :func:`Registry.build` checks the
 names and simple types of the parameters, then the provider's own ``__post_init__`` checks values.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,11 +40,13 @@ class Registry:
 
     def register(self, name: str):
         """Class decorator: ``@REGISTRY.register("name")``."""
+
         def deco(obj):
             if name in self._items and self._items[name] is not obj:
                 raise ValueError(f"{self.kind} {name!r} is already registered by {self._items[name]!r}")
             self._items[name] = obj
             return obj
+
         return deco
 
     def _load(self) -> None:
@@ -124,7 +127,8 @@ def _hint_name(hint: Any) -> str:
     if typing.get_origin(hint) is typing.Union and len(args) == 1:
         return f"{_hint_name(args[0])} or null"
     return {int: "a whole number", float: "a finite number", bool: "true or false", str: "a string"}.get(
-        hint, getattr(hint, "__name__", str(hint)))
+        hint, getattr(hint, "__name__", str(hint))
+    )
 
 
 def build_checked(cls, params: dict, what: str):
@@ -133,7 +137,9 @@ def build_checked(cls, params: dict, what: str):
         names = parameter_names(cls)
         unknown = sorted(set(params) - set(names))
         if unknown:
-            raise ConfigError(f"{what} has no parameter(s) {', '.join(unknown)}; valid: {', '.join(names) or 'none'}")
+            raise ConfigError(
+                f"{what} has no parameter(s) {', '.join(unknown)}; valid: {', '.join(names) or 'none'}"
+            )
         try:
             hints = typing.get_type_hints(cls)
         except Exception:  # annotations that do not resolve: leave the checks to the provider

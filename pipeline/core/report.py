@@ -1,5 +1,6 @@
 """The record of one run (PDAL-style): every stage with its parameters, seconds and summary, the
 metrics with their definitions, the seed and the package versions."""
+
 from __future__ import annotations
 
 import json
@@ -40,6 +41,7 @@ class Report:
     stages: List[StageRecord] = field(default_factory=list)
     metrics: Dict[str, float] = field(default_factory=dict)
     seed: int = 0
+    device: str = "auto"
     versions: Dict[str, str] = field(default_factory=package_versions)
     definitions: Dict[str, str] = field(default_factory=definitions)
 

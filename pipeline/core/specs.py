@@ -1,4 +1,5 @@
 """Parsers for the short specs users type: ``pca:k=16``, ``key=value`` pairs, number lists."""
+
 from __future__ import annotations
 
 import math

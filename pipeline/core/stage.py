@@ -5,6 +5,7 @@ constructor) and ``apply(state) -> state`` does the work, usually by calling a p
 the families (estimators, orienters, denoisers, reconstructors) or a pure array function.
 ``summary(state)`` gives a one-line description of the result for the report.
 """
+
 from __future__ import annotations
 
 import dataclasses

@@ -1,1 +1,2 @@
-"""Pure array functions: points checks, kNN and PCA of neighbourhoods, mesh sampling, built-in shapes, closest points, metrics."""
+"""Pure array functions: point checks, kNN and PCA of neighbourhoods, mesh sampling, built-in shapes,
+closest points and metrics."""

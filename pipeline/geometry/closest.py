@@ -4,6 +4,7 @@ With a GT mesh: the closest point of the surface (Open3D RaycastingScene), its f
 (outward for a consistently oriented mesh) and the exact distance. Without a mesh but with a
 clean annotated cloud (PCPNet): the nearest clean point and its annotated normal (the paper's CND).
 """
+
 from __future__ import annotations
 
 from typing import Optional, Tuple

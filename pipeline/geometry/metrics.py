@@ -14,6 +14,7 @@ Normals (unoriented angle θ = arccos|<n, n_ref>| in degrees, over the query poi
     normal_cnd_deg  = sqrt(mean θ²) against the normal of the closest clean-surface point (CND)
     pgp5..pgp30     = fraction with θ_CND < α (strict), pgp_auc = ∫₀³⁰ PGP(α) dα / 30
 """
+
 from __future__ import annotations
 
 from typing import Dict, Optional, Union
@@ -45,11 +46,16 @@ def rms(x: np.ndarray) -> float:
 
 def pgp_curve(angles: np.ndarray, thresholds) -> np.ndarray:
     """Fraction of ``angles`` strictly below each threshold (degrees)."""
-    return np.array([np.mean(angles < t) for t in thresholds]) if len(angles) else np.full(len(thresholds), np.nan)
+    return (
+        np.array([np.mean(angles < t) for t in thresholds])
+        if len(angles)
+        else np.full(len(thresholds), np.nan)
+    )
 
 
-def normal_metrics(normals: np.ndarray, annotated: Optional[np.ndarray] = None,
-                   cnd_reference: Optional[np.ndarray] = None) -> Dict[str, float]:
+def normal_metrics(
+    normals: np.ndarray, annotated: Optional[np.ndarray] = None, cnd_reference: Optional[np.ndarray] = None
+) -> Dict[str, float]:
     """Normal accuracy of (Q, 3) ``normals`` against (Q, 3) annotated and/or CND references."""
     out: Dict[str, float] = {}
     if annotated is not None:
@@ -75,8 +81,14 @@ def distances_to(target: Union[Mesh, np.ndarray], points: np.ndarray, scene=None
     return cKDTree(target).query(points, k=1, workers=-1)[0]
 
 
-def surface_metrics(recon: Union[Mesh, np.ndarray], gt: Mesh, samples: int = 100_000, tau: float = 0.01,
-                    seed: int = 0, gt_scene=None) -> Dict[str, float]:
+def surface_metrics(
+    recon: Union[Mesh, np.ndarray],
+    gt: Mesh,
+    samples: int = 100_000,
+    tau: float = 0.01,
+    seed: int = 0,
+    gt_scene=None,
+) -> Dict[str, float]:
     """CD, SMD, Hausdorff and F-score of a reconstruction (mesh or (N, 3) cloud) against a GT mesh.
 
     See the module docstring for the definitions; all values are in units of the GT diagonal.
@@ -85,13 +97,15 @@ def surface_metrics(recon: Union[Mesh, np.ndarray], gt: Mesh, samples: int = 100
         raise InputError("ground truth mesh has no faces")
     rng = rng_for(seed, "score")
     diag = gt.bbox_diagonal()
-    rec_pts = sample_mesh(recon, samples, rng)[0] if isinstance(recon, Mesh) else np.asarray(recon, np.float32)
+    rec_pts = (
+        sample_mesh(recon, samples, rng)[0] if isinstance(recon, Mesh) else np.asarray(recon, np.float32)
+    )
     gt_pts = sample_mesh(gt, samples, rng)[0]
     d_rg = distances_to(gt, rec_pts, gt_scene) / diag
     d_gr = distances_to(recon, gt_pts) / diag
     p, r = float(np.mean(d_rg < tau)), float(np.mean(d_gr < tau))
     return {
-        "cd": float(np.mean(d_rg ** 2) + np.mean(d_gr ** 2)),
+        "cd": float(np.mean(d_rg**2) + np.mean(d_gr**2)),
         "smd": float(0.5 * (d_rg.mean() + d_gr.mean())),
         "hausdorff": float(max(d_rg.max(), d_gr.max())),
         "fscore": 2 * p * r / (p + r) if p + r > 0 else 0.0,

@@ -1,4 +1,5 @@
 """Neighbourhoods: k nearest neighbours (Open3D's KD-tree) and PCA normals of neighbourhoods."""
+
 from __future__ import annotations
 
 import numpy as np

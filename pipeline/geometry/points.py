@@ -1,4 +1,5 @@
 """Point-array checks and vector helpers shared by every layer above."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -5,6 +5,7 @@ straight or bulged into smooth arcs (convex or concave), with an optional taper 
 so dihedral angles other than 90°) and an optional chamfer on the top rim; randomly rotated.
 Everything is seeded: the same seed gives the same part.
 """
+
 from __future__ import annotations
 
 from typing import List, Tuple
@@ -65,7 +66,10 @@ def random_cad_part(rng: np.random.Generator, name: str = "cad") -> Mesh:
     rings = [(0.0, 1.0)]
     if rng.random() < 0.5:  # chamfered top rim
         c = rng.uniform(0.05, 0.2) * height
-        rings += [(height - c, 1.0 - (1.0 - taper) * (height - c) / height), (height, taper - rng.uniform(0.05, 0.15))]
+        rings += [
+            (height - c, 1.0 - (1.0 - taper) * (height - c) / height),
+            (height, taper - rng.uniform(0.05, 0.15)),
+        ]
     else:
         rings += [(height, taper)]
     v, f = _rings_mesh(profile, rings)

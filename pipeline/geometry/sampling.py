@@ -1,4 +1,5 @@
 """Area-uniform sampling of triangle meshes with exact normals."""
+
 from __future__ import annotations
 
 from typing import Tuple

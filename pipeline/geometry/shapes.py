@@ -3,6 +3,7 @@
 Every builder returns a ``Mesh`` in its natural units; lengths given by users are fractions
 of the mesh's bbox diagonal, so the scale does not matter.
 """
+
 from __future__ import annotations
 
 from typing import Callable, Dict, Tuple
@@ -15,12 +16,48 @@ from cmgpipe.core.errors import ConfigError
 
 def _icosphere(subdivisions: int = 5) -> Tuple[np.ndarray, np.ndarray]:
     """(V, 3) unit-sphere vertices and (F, 3) faces: an icosahedron, midpoint-subdivided."""
-    t = (1 + 5 ** 0.5) / 2
-    v = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
-                  [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
-    f = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-                  [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-                  [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]])
+    t = (1 + 5**0.5) / 2
+    v = np.array(
+        [
+            [-1, t, 0],
+            [1, t, 0],
+            [-1, -t, 0],
+            [1, -t, 0],
+            [0, -1, t],
+            [0, 1, t],
+            [0, -1, -t],
+            [0, 1, -t],
+            [t, 0, -1],
+            [t, 0, 1],
+            [-t, 0, -1],
+            [-t, 0, 1],
+        ],
+        float,
+    )
+    f = np.array(
+        [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ]
+    )
     for _ in range(subdivisions):
         edges = np.sort(np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
         uniq, inv = np.unique(edges, axis=0, return_inverse=True)
@@ -40,8 +77,9 @@ def sphere() -> Mesh:
 def torus() -> Mesh:
     import open3d as o3d
 
-    m = o3d.geometry.TriangleMesh.create_torus(torus_radius=1.0, tube_radius=0.35,
-                                               radial_resolution=160, tubular_resolution=64)
+    m = o3d.geometry.TriangleMesh.create_torus(
+        torus_radius=1.0, tube_radius=0.35, radial_resolution=160, tubular_resolution=64
+    )
     return Mesh.from_open3d(m, shape="torus")
 
 
@@ -78,8 +116,12 @@ def fandisk() -> Mesh:
     """CAD part: extruded profile with a smooth bump, creases, a chamfer and 90° edges."""
     arc_t = np.linspace(0.0, np.pi, 96)
     cx, half = 0.2, 0.6
-    arc = np.c_[cx + half * np.cos(arc_t), 0.7 + 0.3 * np.sin(arc_t)]  # smooth elliptic bump, (0.8,0.7)→(-0.4,0.7)
-    profile = np.vstack([[[-1.0, 0.0], [1.0, 0.0], [1.0, 0.5], [0.8, 0.7]], arc[1:-1], [[-0.4, 0.7], [-1.0, 0.7]]])
+    arc = np.c_[
+        cx + half * np.cos(arc_t), 0.7 + 0.3 * np.sin(arc_t)
+    ]  # smooth elliptic bump, (0.8,0.7)→(-0.4,0.7)
+    profile = np.vstack(
+        [[[-1.0, 0.0], [1.0, 0.0], [1.0, 0.5], [0.8, 0.7]], arc[1:-1], [[-0.4, 0.7], [-1.0, 0.7]]]
+    )
     v, f = _extrude(profile, np.array([0.0, 0.35]), -0.6, 0.6)
     return Mesh(v, f, meta={"shape": "fandisk"})
 
@@ -108,8 +150,16 @@ def genus2() -> Mesh:
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
-    ms.create_implicit_surface(voxelsize=0.025, minx=-1.6, miny=-1.0, minz=-0.5, maxx=1.6, maxy=1.0, maxz=0.5,
-                               expr="((x*x+y*y)^2 - 1.5*x*x + y*y)^2 + 4*z*z - 0.12")
+    ms.create_implicit_surface(
+        voxelsize=0.025,
+        minx=-1.6,
+        miny=-1.0,
+        minz=-0.5,
+        maxx=1.6,
+        maxy=1.0,
+        maxz=0.5,
+        expr="((x*x+y*y)^2 - 1.5*x*x + y*y)^2 + 4*z*z - 0.12",
+    )
     ms.meshing_remove_duplicate_vertices()
     m = ms.current_mesh()
     return Mesh(m.vertex_matrix(), m.face_matrix(), meta={"shape": "genus2"})
@@ -120,7 +170,10 @@ SHAPES: Dict[str, Tuple[Callable[[], Mesh], str]] = {
     "torus": (torus, "torus R=1, r=0.35: smooth, two curvature signs"),
     "box": (box, "2 x 1.4 x 1 box: planar faces and 90-degree sharp edges"),
     "cylinder": (cylinder, "capped cylinder r=0.6, h=2: smooth side, sharp circular rims"),
-    "fandisk": (fandisk, "fandisk-like CAD part: extruded profile with a smooth bump, creases, a chamfer and sharp edges"),
+    "fandisk": (
+        fandisk,
+        "fandisk-like CAD part: extruded profile with a smooth bump, creases, a chamfer and sharp edges",
+    ),
     "star": (star, "smooth star: sphere with six rounded spikes (high curvature)"),
     "sheet": (sheet, "open height-field sheet z = 0.15 sin(pi x) cos(1.5 pi y): boundary, no inside"),
     "genus2": (genus2, "genus-2 double torus (implicit surface, marching cubes)"),
