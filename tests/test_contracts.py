@@ -54,8 +54,9 @@ def test_orienter_contract(name, torus):
     out = orienter.orient(pts, flipped, viewpoint=None if name != "viewpoint" else np.zeros(3), **kw)
     assert out.shape == pts.shape and out.dtype == np.float32
     assert np.allclose(np.abs((out * flipped).sum(1)), 1, atol=1e-5)  # only signs change
-    assert np.array_equal(out, orienter.orient(pts, flipped, viewpoint=None if name != "viewpoint" else np.zeros(3),
-                                               **kw))
+    assert np.array_equal(
+        out, orienter.orient(pts, flipped, viewpoint=None if name != "viewpoint" else np.zeros(3), **kw)
+    )
     if name in ("mst", "auto", "oracle"):  # these must fix random flips on a clean closed surface
         agree = np.mean((out * nrm).sum(1) > 0)
         assert max(agree, 1 - agree) > 0.99
@@ -82,8 +83,9 @@ def test_reconstructor_contract(name):
     assert np.median(np.abs(r - 1)) < 0.02
 
 
-@pytest.mark.parametrize("family", [ESTIMATORS, ORIENTERS, DENOISERS, RECONSTRUCTORS, STAGES],
-                         ids=lambda r: r.kind)
+@pytest.mark.parametrize(
+    "family", [ESTIMATORS, ORIENTERS, DENOISERS, RECONSTRUCTORS, STAGES], ids=lambda r: r.kind
+)
 def test_every_provider_is_a_frozen_dataclass_with_a_docstring(family):
     for name in family.names():
         cls = family.get(name)
@@ -91,17 +93,20 @@ def test_every_provider_is_a_frozen_dataclass_with_a_docstring(family):
         assert (cls.__doc__ or "").strip() and not cls.__doc__.startswith(cls.__name__ + "("), name
 
 
-@pytest.mark.parametrize("family,name,params,needle", [
-    (ESTIMATORS, "pca", {"k": "abc"}, "k must be a whole number"),
-    (ESTIMATORS, "pca", {"radius": float("nan")}, "finite number"),
-    (ESTIMATORS, "pca", {"kk": 3}, "no parameter"),
-    (ESTIMATORS, "jet", {"k": 2}, "needs k"),
-    (ORIENTERS, "viewpoint", {"viewpoint": [1, 2]}, "three finite"),
-    (DENOISERS, "bilateral", {"iterations": True}, "whole number"),
-    (RECONSTRUCTORS, "open3d", {"depth": 0}, "out of range"),
-    (RECONSTRUCTORS, "meshlab", {"trim_quantile": 0.1}, "no parameter"),
-    (ESTIMATORS, "nosuch", {}, "valid names: cmgnet, gt, jet, pca"),
-])
+@pytest.mark.parametrize(
+    "family,name,params,needle",
+    [
+        (ESTIMATORS, "pca", {"k": "abc"}, "k must be a whole number"),
+        (ESTIMATORS, "pca", {"radius": float("nan")}, "finite number"),
+        (ESTIMATORS, "pca", {"kk": 3}, "no parameter"),
+        (ESTIMATORS, "jet", {"k": 2}, "needs k"),
+        (ORIENTERS, "viewpoint", {"viewpoint": [1, 2]}, "three finite"),
+        (DENOISERS, "bilateral", {"iterations": True}, "whole number"),
+        (RECONSTRUCTORS, "open3d", {"depth": 0}, "out of range"),
+        (RECONSTRUCTORS, "meshlab", {"trim_quantile": 0.1}, "no parameter"),
+        (ESTIMATORS, "nosuch", {}, "valid names: cmgnet, gt, jet, pca"),
+    ],
+)
 def test_bad_parameters_are_config_errors(family, name, params, needle):
     with pytest.raises(ConfigError, match=needle):
         family.build(name, params)

@@ -14,15 +14,29 @@ BIN = Path(sys.executable).parent
 
 
 def _run(args, cwd, env=None, timeout=600):
-    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, **(env or {})})
+    return subprocess.run(
+        args, cwd=cwd, capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})}
+    )
 
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
     out = tmp_path_factory.mktemp("wheel")
-    r = _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(out),
-              str(ROOT)], cwd=out)
+    r = _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(out),
+            str(ROOT),
+        ],
+        cwd=out,
+    )
     if r.returncode != 0:
         pytest.skip(f"cannot build a wheel here: {r.stderr.strip().splitlines()[-1:]}")
     return next(out.glob("cmgpipe-*.whl"))
@@ -43,32 +57,56 @@ def test_wheel_holds_only_the_cmgpipe_package(wheel):
     top = {n.split("/")[0] for n in names}
     assert {t for t in top if not t.endswith(".dist-info")} == {"cmgpipe"}
     assert len([t for t in top if t.endswith(".dist-info")]) == 1
-    for inner in ("cmgpipe/stages/load.py", "cmgpipe/models/cmgnet/network.py", "cmgpipe/core/registry.py",
-                  "cmgpipe/models/cmgnet/weights/cmgnet_fast.pt", "cmgpipe/models/cmgnet/native_kernels.c"):
+    for inner in (
+        "cmgpipe/stages/load.py",
+        "cmgpipe/models/cmgnet/network.py",
+        "cmgpipe/core/registry.py",
+        "cmgpipe/models/cmgnet/weights/cmgnet_fast.pt",
+        "cmgpipe/models/cmgnet/native_kernels.c",
+    ):
         assert inner in names
     meta = [n for n in names if n.endswith("entry_points.txt")]
     text = zipfile.ZipFile(wheel).read(meta[0]).decode()
-    assert "[cmgpipe.estimators]" in text and "cmgnet = cmgpipe.models.cmgnet.estimator:CMGNetEstimator" in text
+    assert (
+        "[cmgpipe.estimators]" in text and "cmgnet = cmgpipe.models.cmgnet.estimator:CMGNetEstimator" in text
+    )
 
 
 def test_non_editable_install_works_from_a_user_folder(wheel, user_folder, tmp_path_factory):
     site = tmp_path_factory.mktemp("site")
-    r = _run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--target", str(site),
-              str(wheel)], cwd=user_folder)
+    r = _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-index",
+            "--target",
+            str(site),
+            str(wheel),
+        ],
+        cwd=user_folder,
+    )
     assert r.returncode == 0, r.stderr
-    code = ("import cmgpipe, numpy as np; from cmgpipe.models.pca import PCAEstimator; "
-            "from cmgpipe.app.cli import main; assert cmgpipe.__file__.startswith(%r), cmgpipe.__file__; "
-            "p = np.random.default_rng(0).normal(size=(500, 3)); p /= np.linalg.norm(p, axis=1, keepdims=True); "
-            "n = PCAEstimator(k=12).estimate(p); assert abs(abs((n * p).sum(1)).mean() - 1) < 0.01; "
-            "main(['methods'])") % str(site)
+    code = (
+        "import cmgpipe, numpy as np; from cmgpipe.models.pca import PCAEstimator; "
+        "from cmgpipe.app.cli import main; assert cmgpipe.__file__.startswith(%r), cmgpipe.__file__; "
+        "p = np.random.default_rng(0).normal(size=(500, 3)); p /= np.linalg.norm(p, axis=1, keepdims=True); "
+        "n = PCAEstimator(k=12).estimate(p); assert abs(abs((n * p).sum(1)).mean() - 1) < 0.01; "
+        "main(['methods'])"
+    ) % str(site)
     r = _run([sys.executable, "-c", code], cwd=user_folder, env={"PYTHONPATH": f"{site}{os.pathsep}."})
     assert r.returncode == 0, r.stderr
     assert "cmgnet" in r.stdout and "meshlab" in r.stdout
 
 
 def test_dev_install_and_cli_work_from_a_user_folder(user_folder):
-    code = ("import cmgpipe; from cmgpipe.app.recipes import reconstruct_pipeline; "
-            "s, r = reconstruct_pipeline('sphere', points=3000, depth=5).run(); print(r.metrics['smd'])")
+    code = (
+        "import cmgpipe; from cmgpipe.app.recipes import reconstruct_pipeline; "
+        "s, r = reconstruct_pipeline('sphere', points=3000, depth=5).run(); print(r.metrics['smd'])"
+    )
     r = _run([sys.executable, "-c", code], cwd=user_folder)
     assert r.returncode == 0, r.stderr
     assert float(r.stdout) < 0.01
@@ -77,11 +115,14 @@ def test_dev_install_and_cli_work_from_a_user_folder(user_folder):
 
 
 def test_help_imports_neither_torch_nor_open3d():
-    code = ("import sys\nfrom cmgpipe.app.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
-            "for cmd in ('reconstruct', 'compare', 'train'):\n    try:\n        main([cmd, '--help'])\n"
-            "    except SystemExit:\n        pass\n"
-            "heavy = sorted(m for m in ('torch', 'open3d', 'pymeshlab', 'matplotlib') if m in sys.modules)\n"
-            "print('HEAVY', heavy)\n")
+    code = (
+        "import sys\nfrom cmgpipe.app.cli import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "for cmd in ('reconstruct', 'compare', 'train'):\n    try:\n        main([cmd, '--help'])\n"
+        "    except SystemExit:\n        pass\n"
+        "heavy = sorted(m for m in ('torch', 'open3d', 'pymeshlab', 'matplotlib') if m in sys.modules)\n"
+        "print('HEAVY', heavy)\n"
+    )
     r = _run([sys.executable, "-c", code], cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert "HEAVY []" in r.stdout and "cmgnet|gt|jet|pca" in r.stdout

@@ -12,12 +12,14 @@ from tests.conftest import run_cli
 
 
 def test_imports_leave_matplotlib_torch_and_allocator_alone():
-    code = ("import matplotlib, torch\nbefore = matplotlib.get_backend(), torch.get_rng_state().clone()\n"
-            "import cmgpipe.app.plots, cmgpipe.app.compare, cmgpipe.models.cmgnet.inference\n"
-            "from cmgpipe.models.cmgnet import runtime\n"
-            "assert matplotlib.get_backend() == before[0], matplotlib.get_backend()\n"
-            "assert torch.equal(torch.get_rng_state(), before[1])\n"
-            "assert getattr(runtime.tune_allocator, '_done', None) is None\nprint('ok')\n")
+    code = (
+        "import matplotlib, torch\nbefore = matplotlib.get_backend(), torch.get_rng_state().clone()\n"
+        "import cmgpipe.app.plots, cmgpipe.app.compare, cmgpipe.models.cmgnet.inference\n"
+        "from cmgpipe.models.cmgnet import runtime\n"
+        "assert matplotlib.get_backend() == before[0], matplotlib.get_backend()\n"
+        "assert torch.equal(torch.get_rng_state(), before[1])\n"
+        "assert getattr(runtime.tune_allocator, '_done', None) is None\nprint('ok')\n"
+    )
     env = {**os.environ, "MPLBACKEND": "svg"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr
@@ -46,7 +48,9 @@ def test_trainer_leaves_torch_rng_and_disk_alone(tmp_path):
     a = Trainer(cfg, clouds, [], tmp_path / "run")
     assert torch.equal(torch.get_rng_state(), before) and not (tmp_path / "run").exists()
     b = Trainer(cfg, clouds, [], tmp_path / "run2")
-    assert all(torch.equal(x, y) for x, y in zip(a.model.state_dict().values(), b.model.state_dict().values()))
+    assert all(
+        torch.equal(x, y) for x, y in zip(a.model.state_dict().values(), b.model.state_dict().values())
+    )
     a.fit(progress=False)
     assert torch.equal(torch.get_rng_state(), before) and (tmp_path / "run" / "checkpoint.pt").exists()
 
@@ -69,10 +73,38 @@ def test_cmgnet_model_loaded_once_per_file_and_device(monkeypatch):
 
 
 def test_shared_options_before_or_after_the_command(tmp_path):
-    a = run_cli(["--seed", "3", "reconstruct", "--shape", "sphere", "--points", "3000", "--depth", "5", "--quiet",
-                 "-o", str(tmp_path / "a")])
-    b = run_cli(["reconstruct", "--shape", "sphere", "--points", "3000", "--depth", "5", "--seed", "3", "--quiet",
-                 "-o", str(tmp_path / "b")])
+    a = run_cli(
+        [
+            "--seed",
+            "3",
+            "reconstruct",
+            "--shape",
+            "sphere",
+            "--points",
+            "3000",
+            "--depth",
+            "5",
+            "--quiet",
+            "-o",
+            str(tmp_path / "a"),
+        ]
+    )
+    b = run_cli(
+        [
+            "reconstruct",
+            "--shape",
+            "sphere",
+            "--points",
+            "3000",
+            "--depth",
+            "5",
+            "--seed",
+            "3",
+            "--quiet",
+            "-o",
+            str(tmp_path / "b"),
+        ]
+    )
     assert a.exit_code == 0 and b.exit_code == 0 and a.stdout == "" == b.stdout
     ra, rb = (json.loads((tmp_path / x / "report.json").read_text()) for x in "ab")
     assert ra["seed"] == rb["seed"] == 3 and ra["metrics"] == rb["metrics"]
@@ -80,8 +112,10 @@ def test_shared_options_before_or_after_the_command(tmp_path):
 
 def test_device_reaches_run(tmp_path):
     y = tmp_path / "p.yaml"
-    y.write_text("steps:\n  - {type: shape, params: {shape: box, points: 500}}\n"
-                 "  - {type: normals, params: {method: pca}}\n")
+    y.write_text(
+        "steps:\n  - {type: shape, params: {shape: box, points: 500}}\n"
+        "  - {type: normals, params: {method: pca}}\n"
+    )
     r = run_cli(["run", str(y), "--device", "cpu", "-o", str(tmp_path / "o")])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "o" / "report.json").read_text())["device"] == "cpu"

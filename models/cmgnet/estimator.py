@@ -110,7 +110,7 @@ class CMGNetEstimator:
 
     def load(self):
         """(model, metadata) of the weights, from the process's model cache (``weights.MODELS``)."""
-        from cmgpipe.models.cmgnet.inference import resolve_device
+        from cmgpipe.models.cmgnet.inference import resolve_device  # torch: imported when first used
         from cmgpipe.models.cmgnet.weights import MODELS, shipped_weights
 
         path = self.weights or shipped_weights(self.preset)
@@ -123,7 +123,7 @@ class CMGNetEstimator:
 
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
-        from cmgpipe.models.cmgnet.inference import predict_cloud
+        from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used
         from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
 
         model, meta = self.load()

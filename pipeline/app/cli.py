@@ -13,11 +13,15 @@ from pathlib import Path
 import click
 
 from cmgpipe.app import recipes
+from cmgpipe.app.compare import Grid, run_grid, write_tables
 from cmgpipe.app.options import RegistryChoice, SharedGroup, SpecType, group_callback
+from cmgpipe.app.plots import make_plots, write_html
 from cmgpipe.app.train import train
+from cmgpipe.core.composition import Pipeline
 from cmgpipe.core.errors import CmgpipeError
+from cmgpipe.core.io import write_cloud, write_mesh, write_normals, write_text
 from cmgpipe.core.metric_table import format_table
-from cmgpipe.core.registry import ESTIMATORS, ORIENTERS, RECONSTRUCTORS
+from cmgpipe.core.registry import DENOISERS, ESTIMATORS, ORIENTERS, RECONSTRUCTORS, STAGES
 from cmgpipe.core.specs import key_values
 from cmgpipe.geometry.shapes import SHAPES
 
@@ -85,8 +89,6 @@ def _opts():
 
 
 def _write_outputs(out_dir: Path, state, report) -> None:
-    from cmgpipe.core.io import write_cloud, write_mesh, write_text
-
     out_dir.mkdir(parents=True, exist_ok=True)
     if state.mesh is not None:
         write_mesh(out_dir / "mesh.ply", state.mesh)
@@ -147,9 +149,7 @@ def cli(**shared):
     "--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising."
 )
 @click.option("--reconstructor", type=RegistryChoice(RECONSTRUCTORS), default="open3d", show_default=True)
-@click.option(
-    "--depth", type=click.IntRange(1, 12), help="Poisson octree depth (default 8)."
-)
+@click.option("--depth", type=click.IntRange(1, 12), help="Poisson octree depth (default 8).")
 @click.option(
     "--trim",
     "trim_quantile",
@@ -224,8 +224,6 @@ def reconstruct(
 @click.option("--orient", type=RegistryChoice(ORIENTERS), default="none", show_default=True)
 def normals(input, out_path, estimator, estimator_params, indices, orient):
     """Estimate normals of a point cloud INPUT and write them to OUT."""
-    from cmgpipe.core.io import write_cloud, write_normals
-
     o = _opts()
     out = Path(out_path)
     if out.suffix.lower() not in (".ply", ".pcd", ".xyz", ".normals"):
@@ -275,8 +273,6 @@ def shapes():
 @cli.command()
 def methods():
     """List every registered method of every family (built-in and plug-in)."""
-    from cmgpipe.core.registry import DENOISERS, STAGES
-
     for title, reg in (
         ("normal estimators (--normals)", ESTIMATORS),
         ("orienters (--orient)", ORIENTERS),
@@ -289,8 +285,6 @@ def methods():
 
 
 def _load_pipeline(path):
-    from cmgpipe.core.composition import Pipeline
-
     p = Path(path)
     if not p.exists():
         raise CmgpipeError(f"{p}: no such file")
@@ -371,9 +365,6 @@ def compare(
     out_dir,
 ):
     """Compare normal estimators on normal accuracy and downstream reconstruction (resumable)."""
-    from cmgpipe.app.compare import Grid, run_grid, write_tables
-    from cmgpipe.app.plots import make_plots, write_html
-
     o = _opts()
     grid = Grid.from_options(
         shapes=shapes,

@@ -19,6 +19,7 @@ import click
 from cmgpipe.core.errors import CmgpipeError
 from cmgpipe.core.registry import Registry
 from cmgpipe.core.specs import parse_spec
+from cmgpipe.models.cmgnet.runtime import tune_allocator
 
 
 @dataclass(frozen=True)
@@ -76,8 +77,6 @@ def _merge(base: RunOptions, given: dict) -> RunOptions:
 def apply_runtime(opts: RunOptions) -> None:
     """Process-wide settings that belong to the application, not the library: logging, warnings and
     glibc's allocator thresholds for CMG-Net's activations (``CMGPIPE_NO_MALLOC_TUNING=1`` opts out)."""
-    from cmgpipe.models.cmgnet.runtime import tune_allocator
-
     level = logging.ERROR if opts.quiet else getattr(logging, opts.log_level.upper(), logging.WARNING)
     logging.basicConfig(
         level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True
