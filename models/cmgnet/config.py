@@ -147,10 +147,9 @@ the rest at evenly spaced ranks. Measured reason: with a dense 224-point patch t
 less support than PCA's best k at PCPNet's medium/high noise (k = 256 on our validation shapes:
 5.8° CND at σ = 0.006 vs 10.4° for the dense-224 network after 14k samples), so it could not beat it.
 
-Why these numbers (measured with FlopCounterMode and fp32 batch-256 inference on the 2-core dev
-machine): paper 5.54 GFLOP/patch, 3.2 patches/s; patch 256 + halved k and widths: 0.343 GFLOP
-(1/16, too much); patch 200: 0.268 (1/20.6); this preset: 0.205 GFLOP (1/27), 80 patches/s before
-the factorised edge layers. A patch of 224 nearest points on a 100k-point cloud still spans
+Why these numbers (FlopCounterMode): paper 5.54 GFLOP/patch; patch 256 with halved k and widths
+0.343 GFLOP (1/16); patch 200 0.268 (1/20.6); this preset 0.205 GFLOP (1/27).
+A patch of 224 nearest points on a 100k-point cloud still spans
 about three noise sigmas at PCPNet's high noise (0.012 of the diagonal); accuracy of the
 shipped weights against PCA and jet is in their metadata. The shipped weights were trained with
 this preset but run with ``patch_support`` 400, chosen on the validation shapes

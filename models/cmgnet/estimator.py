@@ -55,10 +55,8 @@ def spread_from_seeds(
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
     """Patches per batch so that stage 1's per-edge tensor (M1 × k × C floats per patch) would stay
     within ``budget_bytes`` even unsliced (training), at most 64: 16 for ``paper``, 64 for ``fast``.
-    In eval those tensors are sliced (``layers.EDGE_CHUNK``); larger batches then did not pay in
-    ``predict_cloud`` on the 2-core CPU (ad hoc, 10k points of a noisy fandisk, one view: fast
-    batch 64 22.3 / 24.5 s, 256 22.9 / 21.4 s; 512 points with paper: batch 16 14.0 / 13.7 s,
-    64 14.0 / 13.1 s), so the smaller batch and its smaller footprint are kept."""
+    In eval those tensors are sliced (``layers.EDGE_CHUNK``), so larger batches buy little speed
+    (``benchmarks/cmgnet_speed.py`` times batch sizes) and the smaller footprint is kept."""
     per_patch = cfg.point_counts[1] * cfg.hier_k[0] * cfg.phi3[1] * 4
     return int(max(8, min(64, budget_bytes // per_patch)))
 
@@ -73,8 +71,8 @@ class CMGNetEstimator:
         preset: which shipped weights to use when ``weights`` is None (``fast`` or ``paper``).
         device: auto | cpu | cuda. precision: fp32 | bf16 (autocast).
         seeds: None, or the fraction of points the network runs on (budget mode).
-        seed_strategy: uniform | adaptive. batch_size: patches per forward pass (0: sized so one
-            batch's largest edge tensor stays near 64 MB, which bounds memory for any preset).
+        seed_strategy: uniform | adaptive. batch_size: patches per forward pass (0: ``auto_batch_size``,
+            which bounds one batch's largest edge tensor for any preset).
         views: test-time ensemble size (each point's patch subsampled ``views`` ways from the same
             support, predictions averaged; ``views``× the network time). None: the weights'
             metadata ``inference.views`` (chosen on validation shapes), else 1.

@@ -86,7 +86,7 @@ class Dense(nn.Module):
         """BN (training only; folded otherwise) then ReLU on a pre-activation built from ``weight_bias``.
 
         ``channels_first``: ``pre`` is (C, ...) instead of (..., C); BN then runs on a (1, C, L)
-        view, which PyTorch's CPU kernels do about 3× faster than (L, C) (same statistics)."""
+        view, which PyTorch's CPU kernels reduce faster than (L, C) (same statistics)."""
         if self.bn is not None and self.training:
             if channels_first:
                 pre = nn.BatchNorm1d.forward(self.bn, pre.reshape(1, pre.shape[0], -1)).view_as(pre)
@@ -106,7 +106,7 @@ class Dense(nn.Module):
 def fused_linear_applies(x: torch.Tensor) -> bool:
     """Whether ``fused_linear`` should run on ``x`` (..., C_in): CPU, no autograd, oneDNN in this
     PyTorch build, and either bf16 autocast or at least 2048 rows (below that, in float32, oneDNN's
-    ~25 µs call overhead loses to F.linear; measured on 2 cores)."""
+    per-call overhead loses to F.linear)."""
     if x.device.type != "cpu" or torch.is_grad_enabled() or not torch.backends.mkldnn.is_available():
         return False
     big = x.numel() >= 2048 * x.shape[-1]
@@ -124,8 +124,8 @@ def linear_relu(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) -
 def fused_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) -> torch.Tensor:
     """(..., C_in) → (..., C_out): ReLU(x·wᵀ + b) (or without ReLU) as one oneDNN inner product with
     bias and ReLU fused, in the CPU autocast dtype when autocast is on. ``F.linear`` + ReLU instead
-    makes two extra passes over the output (copying the bias into it, then the ReLU): on 10k–150k
-    rows the fused call measured 1.2–2.5× (fp32) and 2–3× (bf16) faster. Inference only (no autograd)."""
+    makes two extra passes over the output (copying the bias into it, then the ReLU). Inference only
+    (no autograd)."""
     dt = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
     return torch.ops.mkldnn._linear_pointwise(
         x.to(dt), w.to(dt), b.to(dt), "relu" if relu else "none", [], ""
@@ -135,10 +135,8 @@ def fused_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) 
 EDGE_CHUNK = 32768
 """Edges per slice of an eval-mode per-edge pipeline (see ``in_chunks``). Whole, the paper preset's
 first hierarchy stage writes a (238,592 × 256) GEMM product per batch of 16 patches to memory and
-reads it back for the max over k; a slice stays in cache. ``paper`` batch 16 on the 2-core dev
-machine (patches/s, best of 3, ad hoc) with slices of 2048 / 8192 / 16384 / 32768 / 65536 / 131072
-edges / whole: fp32 28.2 / 34.0 / 36.2 / 35.8 / 35.1 / 34.0 / 33.8, bf16 33.0 / 43.9 / 46.8 / 49.5 /
-49.1 / 48.9 / 44.1. Smaller slices lose to per-call overhead."""
+reads it back for the max over k; a slice stays in cache. Much smaller slices lose to per-call
+overhead, much larger ones to memory traffic."""
 
 
 def in_chunks(fn, rows: int, step: int, dim: int = 0) -> torch.Tensor:

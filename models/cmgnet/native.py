@@ -11,9 +11,8 @@ float rounding and ties in kNN).
 
 Threads: the kernels parallelise with OpenMP. Loaded after ``import torch``, its ``libgomp.so.1``
 resolves to the copy PyTorch already loaded, so the rows run on PyTorch's own worker threads. (With
-Python threads instead, PyTorch's OpenMP workers, still spinning after the previous op, took the
-second core: on the 2-core dev machine two Python threads ran the fast preset's kNN in 17.5 ms,
-one thread in 9.1 ms.)
+Python threads instead, PyTorch's OpenMP workers, still spinning after the previous op, would
+compete with them for the cores.)
 """
 
 from __future__ import annotations

@@ -4,8 +4,7 @@
 On CPU it runs ``native_kernels.c`` (see ``native.py``) on PyTorch's OpenMP threads: one
 distance pass and a threshold select per query row, no (B, N, N) matrix. Elsewhere, or without a
 C compiler, it builds the (B, N, N) squared distances once and uses ``topk``. Both are exact; they
-may order exactly tied neighbours differently. Paper preset, batch 16, 2 cores (the four queries
-of one forward): PyTorch about 60 ms, native about 10 ms (``benchmarks/native_speed.py``).
+may order exactly tied neighbours differently; ``benchmarks/native_speed.py`` times the two.
 """
 
 from __future__ import annotations

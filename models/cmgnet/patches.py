@@ -12,8 +12,7 @@ import torch
 class PatchIndex:
     """A KD-tree (scipy cKDTree, all cores) over one cloud's (N, 3) points.
 
-    scipy rather than Open3D here: for CMG-Net's 700-neighbour queries it measured about twice as
-    fast on the 2-core dev machine (8192 queries: 0.42 s against 0.91 s)."""
+    scipy rather than Open3D here: it answers CMG-Net's many-neighbour queries faster."""
 
     def __init__(self, points: np.ndarray):
         from scipy.spatial import cKDTree

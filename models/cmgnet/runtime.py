@@ -2,13 +2,13 @@
 
 glibc serves allocations above its mmap threshold (dynamic, at most 32 MB) with a fresh ``mmap``
 and returns them with ``munmap``, so every forward pass page-faults its per-edge tensors in again.
-Raising the mmap and trim thresholds keeps that memory in the heap for reuse. In ad-hoc timing loops
-on the 2-core dev machine this took fast-preset batch 32 from 211 to about 260 patches/s and the paper
-preset at batch 1 from 15.5 to 20.8; compare ``benchmarks/cmgnet_speed.py`` with and without
-``CMGPIPE_NO_MALLOC_TUNING=1`` to see it on another machine. The cost is that the process keeps its
-peak heap (about one batch of activations) until it exits.
+Raising the mmap and trim thresholds keeps that memory in the heap for reuse (compare
+``benchmarks/cmgnet_speed.py`` with and without ``CMGPIPE_NO_MALLOC_TUNING=1``). The cost is that the
+process keeps its peak heap (about one batch of activations) until it exits.
 
-Set ``CMGPIPE_NO_MALLOC_TUNING=1`` to leave the allocator alone. No effect outside glibc.
+This is a process-wide setting: the CLI calls ``tune_allocator()`` once per command; library code
+never does, and a program that wants it calls it itself. ``CMGPIPE_NO_MALLOC_TUNING=1`` leaves the
+allocator alone. No effect outside glibc.
 """
 
 from __future__ import annotations
