@@ -1,6 +1,7 @@
 """CMG-Net inference speed and arithmetic efficiency (prints figures; ``--json`` one object).
 
-For both presets, fp32 and bf16, batch sizes 1/64/256 and the one ``--normals cmgnet`` uses (16 for
+For the presets (``official`` is ``paper`` as the authors coded it), fp32 and bf16, batch sizes
+1/64/256 and the one ``--normals cmgnet`` uses (16 for
 ``paper``): patches per second (after two warm-up batches, timed for at least a second), nominal
 GFLOP per patch (FlopCounterMode on the literal concatenate-then-GEMM form, i.e. the spec's count),
 achieved GFLOPS (nominal GFLOP × patches/s), and efficiency = achieved ÷ fp32 GFLOPS of a 4096×4096
@@ -88,14 +89,18 @@ def main():
         "native_kernels": native_library() is not None,
         "table": [],
     }
-    for preset in ("paper", "fast"):
+    for preset in (
+        "paper",
+        "official",
+        "fast",
+    ):  # official: the authors' network, as convert-weights loads it
         model = CMGNet(get_preset(preset)).eval()
         g = nominal_gflop(model)
         for precision in ("fp32", "bf16"):
             for batch in sorted({1, 64, 256, auto_batch_size(model.cfg)}):  # + the batch the product uses
-                if a.quick and batch == 256 and preset == "paper":
+                if a.quick and batch == 256 and preset != "fast":
                     continue
-                need = batch if preset == "paper" else 2 * batch
+                need = batch if preset != "fast" else 2 * batch
                 pps = patches_per_s(model, batch, precision, need)
                 res["table"].append(
                     {

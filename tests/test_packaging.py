@@ -2,6 +2,7 @@
 ``cmgpipe --help`` imports neither torch nor open3d."""
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -22,6 +23,9 @@ def _run(args, cwd, env=None, timeout=600):
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
     out = tmp_path_factory.mktemp("wheel")
+    shutil.rmtree(
+        ROOT / "build", ignore_errors=True
+    )  # setuptools' in-tree build folder may hold stale modules
     r = _run(
         [
             sys.executable,

@@ -29,6 +29,14 @@ class CMGNetConfig:
         hier_global: (Conv1D width before max, global feature width).
         code: encoder code width.
         pos_dim: position embedding width in the PFF; decoder_hidden, decoder_blocks: PFF ResNet.
+        eps: added to the hierarchical stages' normalising lengths (0: none, as the authors' code).
+        frame: the patch frame. ``canonical``: principal directions by decreasing variance, each
+            column's sign fixed by the patch's third moment (rotation-equivariant). ``official``: the
+            authors' ``PCATrans``, U from the SVD of the mean-centred patch, LAPACK's signs.
+        hier_skip_nearest: the authors' double-offset kNN in the hierarchical stages: k − 1
+            neighbours at ranks 2…k (the point itself and its nearest neighbour dropped).
+        qstn_pool: 0 to max-pool the QSTN over all points; otherwise over the first ``qstn_pool``
+            points only (the authors' hard-coded 700-point window).
     """
 
     patch_size: int = 700
@@ -50,6 +58,9 @@ class CMGNetConfig:
     decoder_hidden: int = 128
     decoder_blocks: int = 3
     eps: float = 1e-8
+    frame: str = "canonical"
+    hier_skip_nearest: bool = False
+    qstn_pool: int = 0
 
     @property
     def lfe_out(self) -> int:
@@ -94,6 +105,12 @@ class CMGNetConfig:
         return n0, m1, m2, m3, m3
 
     def validate(self) -> "CMGNetConfig":
+        if self.frame not in ("canonical", "official"):
+            raise ConfigError(f"frame {self.frame!r}: expected canonical or official")
+        if self.qstn_pool and not 0 < self.qstn_pool <= self.patch_size:
+            raise ConfigError(
+                f"qstn_pool {self.qstn_pool} must be in 1..patch_size {self.patch_size} (or 0: all)"
+            )
         n = self.point_counts
         if n[3] < max(self.decoder_k, 2):
             raise ConfigError(f"patch_size {self.patch_size} too small for the hierarchy")
@@ -159,7 +176,11 @@ same support (``view_ranks``) and averaged; the weights' metadata names the view
 validation (``inference.views``).
 """
 
-PRESETS = {"paper": PAPER, "fast": FAST}
+OFFICIAL = dataclasses.replace(PAPER, eps=0.0, frame="official", hier_skip_nearest=True, qstn_pool=700)
+"""The authors' network exactly, as their ``train.py`` builds it: ``paper`` without the fixes
+(no epsilons, their PCA frame, hierarchy neighbours at ranks 2…k, the QSTN's 700-point window)."""
+
+PRESETS = {"paper": PAPER, "fast": FAST, "official": OFFICIAL}
 
 
 def get_preset(name: str) -> CMGNetConfig:

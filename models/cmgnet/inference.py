@@ -112,7 +112,7 @@ def _view_normals(
     model: CMGNet, index: PatchIndex, nb: np.ndarray, ranks: np.ndarray, batch_size: int, precision: str
 ) -> torch.Tensor:
     """(Q, K) neighbour lists, nearest first → (Q, 3) world-frame normals of the patches at ``ranks``."""
-    patches, u = normalize_patches(torch.from_numpy(select_ranks(index.points, nb, ranks)))
+    patches, u = normalize_patches(torch.from_numpy(select_ranks(index.points, nb, ranks)), model.cfg.frame)
     return (predict_patches(model, patches, batch_size, precision).unsqueeze(1) @ u.transpose(1, 2)).squeeze(
         1
     )

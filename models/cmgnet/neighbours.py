@@ -42,7 +42,8 @@ class PatchNeighbours:
     the k nearest of each patch's first n points to each of its first m points.
 
     ``include_self``: ranks 0…k−1 nearest first, the point itself at rank 0. Otherwise the k nearest
-    other points, in an order consumers must not rely on (they pool over k)."""
+    other points, nearest first with ``ordered`` and in an order consumers must not rely on without
+    it (they pool over k)."""
 
     def __init__(self, p: torch.Tensor, native: bool = True):
         self.p = p
@@ -56,7 +57,9 @@ class PatchNeighbours:
     def uses_native(self) -> bool:
         return self.lib is not None
 
-    def __call__(self, m: int, n: int, k: int, include_self: bool = False) -> torch.Tensor:
+    def __call__(
+        self, m: int, n: int, k: int, include_self: bool = False, ordered: bool = False
+    ) -> torch.Tensor:
         if not (0 < m <= n <= self.p.shape[1] and 0 < k <= n - (0 if include_self else 1)):
             raise ValueError(
                 f"kNN query m={m}, n={n}, k={k} does not fit patches of {self.p.shape[1]} points"
@@ -64,10 +67,10 @@ class PatchNeighbours:
         if self.lib is not None and k <= self.lib.cmg_knn_max_k():
             if self._pt is None:
                 self._pt = self.p.detach().float().transpose(1, 2).contiguous()
-            return native_knn(self.lib, self._pt, m, n, k, include_self)
+            return native_knn(self.lib, self._pt, m, n, k, include_self)  # always nearest first
         if self._d is None:
             self._d = pairwise_sq_dist(self.p)
         if include_self == self._self_excluded:  # flip the diagonal in place: 0 (self first) or +inf
             self._d.diagonal(dim1=1, dim2=2).fill_(float("inf") if not include_self else 0.0)
             self._self_excluded = not include_self
-        return self._d[:, :m, :n].topk(k, dim=-1, largest=False, sorted=include_self).indices
+        return self._d[:, :m, :n].topk(k, dim=-1, largest=False, sorted=include_self or ordered).indices

@@ -58,11 +58,13 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
 
 
 class QSTN(nn.Module):
-    """Quaternion spatial transformer: (B, N, 3) → R (B, 3, 3). Global max over all N points."""
+    """Quaternion spatial transformer: (B, N, 3) → R (B, 3, 3). Max over all N points, or over the
+    first ``pool`` only (the authors' window)."""
 
-    def __init__(self, widths=(64, 128, 1024, 512, 256)):
+    def __init__(self, widths=(64, 128, 1024, 512, 256), pool: int = 0):
         super().__init__()
         c1, c2, c3, f1, f2 = widths
+        self.pool = pool
         self.point_mlp = nn.Sequential(Dense(3, c1), Dense(c1, c2), Dense(c2, c3))
         self.fc = nn.Sequential(Dense(c3, f1), Dense(f1, f2))
         self.out = nn.Linear(f2, 4)
@@ -72,6 +74,8 @@ class QSTN(nn.Module):
     native = True  # the native max over points where it loads (CMGNet.set_native)
 
     def forward(self, p: torch.Tensor) -> torch.Tensor:
+        if self.pool:
+            p = p[:, : self.pool]
         if self.training:
             g = self.point_mlp(p).amax(dim=1)
         else:
@@ -438,7 +442,7 @@ class Encoder(nn.Module):
     def __init__(self, cfg: CMGNetConfig):
         super().__init__()
         self.cfg = cfg
-        self.qstn = QSTN(cfg.qstn)
+        self.qstn = QSTN(cfg.qstn, cfg.qstn_pool)
         self.lfe_small = LFEBranch(cfg)
         self.lfe_large = LFEBranch(cfg)
         self.aff = AFF(cfg.lfe_out, cfg.aff_reduction)
@@ -468,11 +472,12 @@ class Encoder(nn.Module):
             f_s, f_l = self.lfe_small(pr, idx_s), self.lfe_large(pr, idx_l)
         f = self.phi3(self.aff(f_s, f_l))
         g = None
+        first = 2 if cfg.hier_skip_nearest else 1  # the authors' code drops the nearest neighbour too
         for h, stage in enumerate(self.stages):
             if h == 0:  # candidates = the whole patch: the first stage's neighbours are ranks 1…k of ``full``
-                idx = full[:, : counts[1], 1 : cfg.hier_k[0] + 1]
+                idx = full[:, : counts[1], first : cfg.hier_k[0] + 1]
             else:
-                idx = knn(counts[h + 1], counts[h], cfg.hier_k[h])
+                idx = knn(counts[h + 1], counts[h], cfg.hier_k[h], ordered=first > 1)[..., first - 1 :]
             f, g = stage(f, pr, idx, counts[h + 1], g)
         f = self.head_res(f) + f
         return self.head_code(f), r, pr, full[:, : counts[3], : cfg.decoder_k]

@@ -31,7 +31,7 @@ class PatchIndex:
         return idx
 
 
-def normalize_patches(raw: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+def normalize_patches(raw: torch.Tensor, frame: str = "canonical") -> Tuple[torch.Tensor, torch.Tensor]:
     """(B, N, 3) raw neighbourhoods (query first) → (PCA-frame patches (B, N, 3), U (B, 3, 3)).
 
     Centre on the query, divide by the largest distance (farthest point has norm 1), then P·U with
@@ -39,11 +39,17 @@ def normalize_patches(raw: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
     sign is fixed so the patch's third moment along it is positive, making the frame (and hence
     the prediction) follow any rotation of the input; U may then be a reflection, which is harmless
     because every loss and metric is unoriented and the inverse is always Uᵀ.
+
+    ``frame="official"``: the authors' ``PCATrans`` instead, U the left singular vectors of the
+    mean-centred patch (3, N) in float64, with the signs LAPACK gives them (not rotation-equivariant).
     """
     p = raw - raw[:, :1]
     r = p.norm(dim=-1).amax(dim=1).clamp_min(1e-12)
     p = p / r[:, None, None]
     c = p - p.mean(dim=1, keepdim=True)
+    if frame == "official":  # in float64, as their data loader gives it: LAPACK's signs depend on it
+        u = torch.linalg.svd(c.double().transpose(1, 2), full_matrices=False).U.to(p.dtype)
+        return p @ u, u
     cov = c.transpose(1, 2) @ c
     _, u = torch.linalg.eigh(cov.double())
     u = u.flip(-1).to(p.dtype)
@@ -65,9 +71,11 @@ def select_ranks(points: np.ndarray, nb: np.ndarray, ranks: np.ndarray) -> np.nd
     return points[nb[:, np.minimum(ranks, nb.shape[1] - 1)]]
 
 
-def make_patches(index: PatchIndex, query: np.ndarray, ranks) -> Tuple[torch.Tensor, torch.Tensor]:
+def make_patches(
+    index: PatchIndex, query: np.ndarray, ranks, frame: str = "canonical"
+) -> Tuple[torch.Tensor, torch.Tensor]:
     """PCA-frame patches (Q, N, 3) float32 and U (Q, 3, 3) for (Q,) query indices.
 
     ``ranks``: (N,) neighbour ranks (``CMGNetConfig.patch_ranks()``), or an int N for the N nearest."""
     ranks = np.arange(ranks) if np.isscalar(ranks) else np.asarray(ranks)
-    return normalize_patches(torch.from_numpy(gather_patch_points(index, query, ranks)))
+    return normalize_patches(torch.from_numpy(gather_patch_points(index, query, ranks)), frame)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import pickle
 from collections import OrderedDict
 from pathlib import Path
 from typing import Dict, Optional, Tuple
@@ -17,6 +18,7 @@ import torch
 
 from cmgpipe.core.errors import InputError
 from cmgpipe.core.io import atomic_path, write_text
+from cmgpipe.models.cmgnet import official
 from cmgpipe.models.cmgnet.config import CMGNetConfig
 from cmgpipe.models.cmgnet.network import CMGNet, count_parameters
 
@@ -74,13 +76,23 @@ def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, 
 
 def load_weights(path, device: str = "cpu", digest: Optional[str] = None) -> Tuple[CMGNet, dict]:
     """Build the model described by ``path``'s metadata and load its state_dict (eval mode, float32).
-    ``digest``: the file's sha256 when the caller has it already."""
+
+    ``path`` is a weights entry (``.pt`` with its ``.json``), or a checkpoint of the authors' ``train.py``
+    (recognised by its structure; see ``official.py``). ``digest``: the file's sha256 when the caller
+    has it already."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: weights file not found")
     meta_path = path.with_suffix(".json")
     if not meta_path.exists():
-        raise InputError(f"{path}: missing metadata file {meta_path.name}")
+        obj = official.read_checkpoint(path)
+        if not official.is_official(obj):
+            raise InputError(
+                f"{path}: missing metadata file {meta_path.name}, and not a checkpoint of the "
+                f"authors' train.py either"
+            )
+        model, meta = official.load_official(obj, path, digest or sha256(path))
+        return model.to(device).eval(), meta
     try:
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as e:
@@ -97,7 +109,7 @@ def load_weights(path, device: str = "cpu", digest: Optional[str] = None) -> Tup
     try:
         sd = torch.load(path, map_location="cpu", weights_only=True)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
-    except (RuntimeError, KeyError, EOFError, ValueError) as e:
+    except (RuntimeError, KeyError, EOFError, ValueError, pickle.UnpicklingError, AttributeError) as e:
         raise InputError(
             f"{path}: state_dict does not match the {meta.get('preset', '?')} model "
             f"({str(e).splitlines()[0]})"

@@ -396,6 +396,40 @@ def compare(
         sys.exit(1)
 
 
+@cli.command("convert-weights")
+@click.argument("source", type=click.Path(dir_okay=False))
+@click.option(
+    "-o",
+    "--out",
+    "out_path",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Weights entry to write: OUT.pt (state_dict) and OUT.json (metadata).",
+)
+def convert_weights(source, out_path):
+    """Convert a checkpoint of the authors' CMG-Net train.py (or a cmgpipe entry) into a cmgpipe weights
+    entry, so that later loads are plain weights_only state_dicts."""
+    from cmgpipe.models.cmgnet.weights import load_weights, save_weights  # torch: imported when used
+
+    out = Path(out_path)
+    if out.suffix.lower() != ".pt":
+        raise CmgpipeError(
+            f"{out}: the weights entry must be a .pt file (its metadata goes beside it as .json)"
+        )
+    model, meta = load_weights(source)
+    keep = {
+        k: v
+        for k, v in meta.items()
+        if k not in ("preset", "config", "patch_size", "num_params", "storage", "sha256")
+    }
+    info = save_weights(out, model, meta.get("preset", "official"), keep)
+    if not _opts().quiet:
+        click.echo(
+            f"wrote {out} and {out.with_suffix('.json').name}: {info['preset']} preset, "
+            f"{info['num_params']:,} parameters, sha256 {info['sha256'][:12]}"
+        )
+
+
 cli.add_command(train)
 
 
