@@ -56,6 +56,13 @@ def uniform_outliers(
     return rng.uniform(lo - pad, hi + pad, size=(m, 3)).astype(np.float32)
 
 
+def _extend_origins(origin, extra: int, rng: np.random.Generator):
+    """Per-point sensor origins for ``extra`` added outliers: each seen by a scanner drawn from the scan's."""
+    if origin is None or origin.ndim == 1:
+        return origin
+    return np.vstack([origin, origin[rng.integers(0, len(origin), extra)]])
+
+
 @STAGES.register("corrupt")
 @dataclass(frozen=True)
 class Corrupt(Stage):
@@ -99,7 +106,7 @@ class Corrupt(Stage):
                 np.vstack([cloud.points, extra]),
                 gt_normals=gt,
                 indices=cloud.indices,
-                origin=cloud.origin,
+                origin=_extend_origins(cloud.origin, len(extra), rng),
                 meta={**cloud.meta, "outliers": len(extra)},
             )
         meta = {**cloud.meta, "noise": self.noise, "density": self.density, "outlier_fraction": self.outliers}

@@ -15,6 +15,7 @@ from cmgpipe.core.io import is_mesh_file, read_cloud, read_indices, read_mesh
 from cmgpipe.core.registry import STAGES
 from cmgpipe.core.stage import Stage
 from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.geometry.scanner import simulate_scan
 from cmgpipe.geometry.shapes import SHAPES, make_shape
 
 log = logging.getLogger(__name__)
@@ -139,3 +140,51 @@ class LoadResult(Stage):
             else f"{len(state.cloud)} points"
         )
         return f"{what} from {Path(self.path).name}"
+
+
+@STAGES.register("scan")
+@dataclass(frozen=True)
+class SimulateScan(Stage):
+    """Simulate a merged multi-view laser scan of a built-in ``shape`` or a mesh file ``path``
+    (``cmgpipe.geometry.scanner``): ``views`` scanners, range noise ``range_noise`` and misregistration
+    ``misalignment`` (fractions of the diagonal), about ``points`` points. The cloud keeps each point's
+    scanner position (``origin``) and the hit face's normal; the mesh is the ground truth."""
+
+    shape: str = "fandisk"
+    path: Optional[str] = None
+    points: int = 100_000
+    views: int = 6
+    range_noise: float = 0.0
+    misalignment: float = 0.0
+    distance: float = 1.5
+    type_name = "scan"
+
+    def validate(self):
+        if self.path is None and self.shape not in SHAPES:
+            raise ConfigError(f"unknown shape {self.shape!r}; valid names: {', '.join(SHAPES)}")
+        _check_points(self.points)
+        if self.views < 1 or self.range_noise < 0 or self.misalignment < 0 or not self.distance > 0.6:
+            raise ConfigError(
+                "scan: views >= 1, range_noise >= 0, misalignment >= 0 and distance > 0.6 required"
+            )
+
+    def apply(self, state: State) -> State:
+        self.validate()
+        mesh = read_mesh(self.path) if self.path else make_shape(self.shape)
+        seed = int(rng_for(state.seed, f"scan:{self.path or self.shape}").integers(2**31))
+        s = simulate_scan(
+            mesh, self.points, self.views, self.range_noise, self.misalignment, self.distance, seed
+        )
+        cloud = PointCloud(
+            s["points"],
+            gt_normals=s["normals"],
+            origin=s["origins"],
+            meta={**mesh.meta, "scan_views": self.views, "range_noise": self.range_noise},
+        )
+        return fresh_state(state, cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
+
+    def summary(self, state):
+        return (
+            f"{len(state.cloud)} points scanned from {Path(self.path).name if self.path else self.shape}, "
+            f"{self.views} views"
+        )

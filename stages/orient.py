@@ -1,6 +1,7 @@
 """The orient stage: any registered orienter (``auto``, ``mst``, ``viewpoint``, ``oracle``, ``none``, …).
 
-With ground truth at hand it also records ``orientation_error_rate``.
+It records ``orientation_uncertainty`` (no ground truth needed) and, with ground truth at hand,
+``orientation_error_rate``.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from cmgpipe.core.errors import InputError
 from cmgpipe.core.registry import ORIENTERS, STAGES
 from cmgpipe.core.stage import Stage
 from cmgpipe.geometry.closest import reference_normals
-from cmgpipe.geometry.metrics import orientation_error_rate
+from cmgpipe.geometry.metrics import orientation_error_rate, orientation_uncertainty
 
 
 @STAGES.register("orient")
@@ -37,6 +38,8 @@ class Orient(Stage):
         kw = {"reference": ref} if ref is not None else {}
         n = orienter.orient(cloud.points, cloud.normals, viewpoint=cloud.origin, **kw)
         state = state.replace(cloud=cloud.replace(normals=n))
+        if len(n) > 1:
+            state = state.with_metrics(orientation_uncertainty=orientation_uncertainty(cloud.points, n))
         if self.method != "none":
             ref = ref if ref is not None else reference_normals(state)
             if ref is not None:
@@ -46,5 +49,9 @@ class Orient(Stage):
     def summary(self, state):
         orienter = ORIENTERS.build(self.method, self.params)
         choice = orienter.choice(state.cloud.origin) if hasattr(orienter, "choice") else self.method
-        e = state.metrics.get("orientation_error_rate")
-        return choice + (f", {100 * e:.2f}% against ground truth" if e is not None else "")
+        e, u = state.metrics.get("orientation_error_rate"), state.metrics.get("orientation_uncertainty")
+        return (
+            choice
+            + (f", {100 * u:.2f}% uncertain" if u is not None else "")
+            + (f", {100 * e:.2f}% against ground truth" if e is not None else "")
+        )

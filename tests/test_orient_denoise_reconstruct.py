@@ -82,5 +82,7 @@ def test_auto_orientation_uses_sensor_origin():
     out = Orient("auto").apply(st)
     # the sensor sits at the centre: every normal must face it (inwards)
     assert orientation_error_rate(out.cloud.normals, -(p - 5.0)) == 0
-    assert Orient("auto").summary(out) == "viewpoint"
-    assert Orient("auto").summary(out.replace(cloud=out.cloud.replace(origin=None))) == "mst"
+    assert Orient("auto").summary(out).startswith("propagate with sensor positions")
+    assert Orient("auto").summary(out.replace(cloud=out.cloud.replace(origin=None))).startswith("propagate,")
+    unseen = Orient("auto").apply(st.replace(cloud=st.cloud.replace(origin=None)))  # no sensor: top faces +z
+    assert orientation_error_rate(unseen.cloud.normals, p - 5.0) == 0

@@ -28,6 +28,7 @@ from cmgpipe.core.io import MESH_READERS, read_cloud, read_mesh, suffixes
 from cmgpipe.geometry.closest import closest_on_mesh, raycasting_scene
 from cmgpipe.geometry.procedural import random_cad_parts
 from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.geometry.scanner import simulate_scan
 from cmgpipe.geometry.shapes import make_shape
 from cmgpipe.models.cmgnet.patches import PatchIndex, gather_patch_points, normalize_patches
 
@@ -121,43 +122,77 @@ def load_sources(
 
     ``builtin:NAME[,NAME...]`` built-in shapes; ``procedural:cad:COUNT[:SEED]`` random CAD-like
     parts (``cmgpipe.geometry.procedural``); a mesh file; a folder of meshes; ``LIST.txt`` in a PCPNet folder
-    (its shapes); a PCPNet ``.xyz`` file (that shape, clean).
+    (its shapes); a PCPNet ``.xyz`` file (that shape, clean); ``scan:`` before any mesh source: those
+    meshes as simulated multi-view laser scans (``clouds_from_scans``).
     """
     clouds: List[TrainingCloud] = []
     for spec in specs:
-        if spec.startswith("builtin:"):
-            for name in filter(None, spec[len("builtin:") :].split(",")):
-                clouds += clouds_from_mesh(make_shape(name), name, points, noise_levels, seed)
-            continue
-        if spec.startswith("procedural:"):
-            kind, *args = spec[len("procedural:") :].split(":")
-            try:
-                count, part_seed = int(args[0]), int(args[1]) if len(args) > 1 else 0
-            except (IndexError, ValueError):
-                raise InputError(f"{spec!r}: expected procedural:cad:COUNT[:SEED]") from None
-            if kind != "cad" or count < 1:
-                raise InputError(f"{spec!r}: expected procedural:cad:COUNT[:SEED] with COUNT ≥ 1")
-            for mesh in random_cad_parts(count, part_seed):
-                clouds += clouds_from_mesh(mesh, mesh.meta["shape"], points, noise_levels, seed)
+        if spec.startswith("scan:"):  # the same meshes, as simulated multi-view laser scans
+            for mesh, name in _meshes(spec[len("scan:") :]):
+                clouds += clouds_from_scans(mesh, name, points, noise_levels, seed)
             continue
         p = Path(spec)
-        if not p.exists():
-            raise InputError(f"{p}: training data not found")
-        if p.is_dir():
-            meshes = sorted(f for f in p.iterdir() if f.suffix.lower() in suffixes(MESH_READERS))
-            if not meshes:
-                raise InputError(f"{p}: no meshes ({', '.join(suffixes(MESH_READERS))}) in this folder")
-            for f in meshes:
-                clouds += clouds_from_mesh(read_mesh(f), f.stem, points, noise_levels, seed)
-        elif p.suffix == ".txt":
-            clouds += clouds_from_pcpnet(pcpnet.list_folder(p), pcpnet.read_list(p), cache, seed)
-        elif p.suffix == ".xyz":
-            clouds += clouds_from_pcpnet(p.parent, [p.stem], cache, seed)
-        else:
-            clouds += clouds_from_mesh(read_mesh(p), p.stem, points, noise_levels, seed)
+        if not spec.startswith(("builtin:", "procedural:")) and p.suffix in (".txt", ".xyz"):
+            if not p.exists():
+                raise InputError(f"{p}: training data not found")
+            if p.suffix == ".txt":
+                clouds += clouds_from_pcpnet(pcpnet.list_folder(p), pcpnet.read_list(p), cache, seed)
+            else:
+                clouds += clouds_from_pcpnet(p.parent, [p.stem], cache, seed)
+            continue
+        for mesh, name in _meshes(spec):
+            clouds += clouds_from_mesh(mesh, name, points, noise_levels, seed)
     if not clouds:
         raise InputError("no training clouds")
     return clouds
+
+
+def _meshes(spec: str) -> List[tuple]:
+    """(mesh, name) pairs of a mesh source spec: ``builtin:NAMES``, ``procedural:cad:COUNT[:SEED]``, a mesh
+    file or a folder of meshes."""
+    if spec.startswith("builtin:"):
+        return [(make_shape(name), name) for name in filter(None, spec[len("builtin:") :].split(","))]
+    if spec.startswith("procedural:"):
+        kind, *args = spec[len("procedural:") :].split(":")
+        try:
+            count, part_seed = int(args[0]), int(args[1]) if len(args) > 1 else 0
+        except (IndexError, ValueError):
+            raise InputError(f"{spec!r}: expected procedural:cad:COUNT[:SEED]") from None
+        if kind != "cad" or count < 1:
+            raise InputError(f"{spec!r}: expected procedural:cad:COUNT[:SEED] with COUNT ≥ 1")
+        return [(mesh, mesh.meta["shape"]) for mesh in random_cad_parts(count, part_seed)]
+    p = Path(spec)
+    if not p.exists():
+        raise InputError(f"{p}: training data not found")
+    if p.is_dir():
+        files = sorted(f for f in p.iterdir() if f.suffix.lower() in suffixes(MESH_READERS))
+        if not files:
+            raise InputError(f"{p}: no meshes ({', '.join(suffixes(MESH_READERS))}) in this folder")
+        return [(read_mesh(f), f.stem) for f in files]
+    return [(read_mesh(p), p.stem)]
+
+
+def clouds_from_scans(
+    mesh, name: str, points: int = 100_000, noise_levels=DEFAULT_NOISE, seed: int = 0
+) -> List[TrainingCloud]:
+    """One simulated multi-view scan of ``mesh`` per noise level (``geometry.scanner``: range noise σ ×
+    the diagonal, misregistration σ/3, 4–8 scanners), with CND targets (the normal of the closest
+    surface point) and the hit faces' normals as annotated targets."""
+    rng = rng_for(seed, f"scan:{name}")
+    scene = raycasting_scene(mesh)
+    out = []
+    for s in noise_levels:
+        scan = simulate_scan(
+            mesh,
+            points,
+            views=int(rng.integers(4, 9)),
+            range_noise=s,
+            misalignment=s / 3,
+            seed=int(rng.integers(2**31)),
+        )
+        cnd = scan["normals"] if s == 0 else closest_on_mesh(mesh, scan["points"], scene)[1]
+        out.append(TrainingCloud(f"scan:{name}@{s:g}", scan["points"], cnd, scan["normals"], s))
+    return out
 
 
 class PatchSampler:

@@ -127,7 +127,7 @@ def cli(**shared):
     type=click.FloatRange(min=0),
     default=0.0,
     show_default=True,
-    help="Gaussian sigma, fraction of the diagonal.",
+    help="Gaussian sigma, fraction of the diagonal (with --scan: the range noise).",
 )
 @click.option("--density", type=click.Choice(["stripes", "gradient"]), help="PCPNet-style density variation.")
 @click.option(
@@ -136,6 +136,11 @@ def cli(**shared):
     default=0.0,
     help="Uniform outliers, fraction of the point count.",
 )
+@click.option(
+    "--scan",
+    type=click.IntRange(min=1),
+    help="Simulate a laser scan of the shape or mesh from this many scanners instead of sampling it.",
+)
 @click.option("--gt", type=click.Path(dir_okay=False), help="Ground-truth mesh for scoring a scan.")
 @estimator_options
 @click.option(
@@ -143,7 +148,7 @@ def cli(**shared):
     type=RegistryChoice(ORIENTERS),
     default="auto",
     show_default=True,
-    help="auto: viewpoint if the scan has a sensor origin (PCD VIEWPOINT), else mst.",
+    help="auto: propagate, with the scan's sensor positions when it has them (see `cmgpipe methods`).",
 )
 @click.option(
     "--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising."
@@ -167,6 +172,7 @@ def reconstruct(
     noise,
     density,
     outliers,
+    scan,
     gt,
     estimator,
     estimator_params,
@@ -198,6 +204,7 @@ def reconstruct(
         denoise=denoise,
         reconstructor=reconstructor,
         reconstructor_params=rparams,
+        scan=scan or 0,
         seed=o.seed_or(0),
     )
     state, report = pipe.run(progress=o.progress, device=o.device)
@@ -337,7 +344,13 @@ def validate(pipeline_file):
 )
 @click.option("--density", default="none", show_default=True, help="Density variants: none,stripes,gradient.")
 @click.option("--outliers", default="0", show_default=True, help="Outlier fractions, comma-separated.")
-@click.option("--orient", type=RegistryChoice(ORIENTERS), default="oracle", show_default=True)
+@click.option(
+    "--orient",
+    default="oracle",
+    show_default=True,
+    help="Orientation methods, comma-separated (a grid axis), e.g. oracle,mst,propagate.",
+)
+@click.option("--scan", type=click.IntRange(min=1), help="Simulated laser scans from this many scanners.")
 @click.option("--denoise", type=click.Choice(["off", "on", "both"]), default="off", show_default=True)
 @click.option("--reconstructor", type=RegistryChoice(RECONSTRUCTORS), default="open3d", show_default=True)
 @click.option("--depth", type=click.IntRange(1, 12), default=8, show_default=True)
@@ -356,6 +369,7 @@ def compare(
     density,
     outliers,
     orient,
+    scan,
     denoise,
     reconstructor,
     depth,
@@ -379,6 +393,7 @@ def compare(
         points=points,
         seed=o.seed_or(0),
         downstream=downstream,
+        scan=scan or 0,
     )
     rows = run_grid(grid.cells(), out_dir, jobs=jobs, progress=o.progress)
     write_tables(rows, out_dir)

@@ -43,6 +43,8 @@ TABLE_METRICS = (
     "normal_cnd_deg",
     "normal_rmse_deg",
     "pgp_auc",
+    "orientation_error_rate",
+    "orientation_uncertainty",
     "smd",
     "cd",
     "hausdorff",
@@ -72,6 +74,7 @@ class Cell:
     points: int
     seed: int
     downstream: bool = True
+    scan: int = 0
 
     def input_identity(self) -> str:
         p = Path(self.shape)
@@ -93,7 +96,12 @@ class Cell:
         """The cell's run, from the same recipes as ``cmgpipe reconstruct``."""
         name, params = parse_spec(self.estimator)
         steps = recipes.load_steps(
-            self.shape, self.points, noise=self.noise, density=self.density, outliers=self.outliers
+            self.shape,
+            self.points,
+            noise=self.noise,
+            density=self.density,
+            outliers=self.outliers,
+            scan=self.scan,
         ) + recipes.normal_steps(name, params, self.orient)
         if self.downstream:
             steps += recipes.surface_steps(
@@ -139,21 +147,23 @@ class Grid:
     estimators: Tuple[str, ...]
     densities: Tuple[Optional[str], ...] = (None,)
     outliers: Tuple[float, ...] = (0.0,)
-    orient: str = "oracle"
+    orients: Tuple[str, ...] = ("oracle",)
     denoise: Tuple[bool, ...] = (False,)
     reconstructor: str = "open3d"
     depth: int = 8
     points: int = 20_000
     seed: int = 0
     downstream: bool = True
+    scan: int = 0
 
     def __post_init__(self):
-        for axis in ("shapes", "noises", "estimators", "densities", "outliers", "denoise"):
+        for axis in ("shapes", "noises", "estimators", "densities", "outliers", "orients", "denoise"):
             if not getattr(self, axis):
                 raise ConfigError(f"compare: no {axis} given")
         for e in self.estimators:  # fail early on a bad estimator spec
             ESTIMATORS.build(*parse_spec(e))
-        ORIENTERS.build(self.orient)
+        for o in self.orients:
+            ORIENTERS.build(o)
         RECONSTRUCTORS.build(self.reconstructor, depth_params(self.reconstructor, self.depth))
         bad = [d for d in self.densities if d not in (None, "stripes", "gradient")]
         if bad:
@@ -178,7 +188,7 @@ class Grid:
             estimators=tuple(split_specs(estimators)),
             densities=tuple(None if d.strip() in ("none", "") else d.strip() for d in density.split(",")),
             outliers=tuple(number_list(outliers, "--outliers", minimum=0)),
-            orient=orient,
+            orients=tuple(o.strip() for o in orient.split(",") if o.strip()),
             denoise=tuple({"off": [False], "on": [True], "both": [False, True]}[denoise]),
             **kw,
         )
@@ -191,16 +201,23 @@ class Grid:
                 d,
                 float(o),
                 e,
-                self.orient,
+                orient,
                 bool(dn),
                 self.reconstructor,
                 int(self.depth),
                 int(self.points),
                 int(self.seed),
                 self.downstream,
+                int(self.scan),
             )
-            for s, n, d, o, e, dn in itertools.product(
-                self.shapes, self.noises, self.densities, self.outliers, self.estimators, self.denoise
+            for s, n, d, o, e, orient, dn in itertools.product(
+                self.shapes,
+                self.noises,
+                self.densities,
+                self.outliers,
+                self.estimators,
+                self.orients,
+                self.denoise,
             )
         ]
 
@@ -329,16 +346,23 @@ def _mean(vals):
     return float(np.mean(vals)) if vals else float("nan")
 
 
+def series_label(rows: List[dict]):
+    """row → its series name: the estimator, with the orientation when the rows hold several."""
+    several = len({r["orient"] for r in rows}) > 1
+    return lambda r: f"{r['estimator']} | {r['orient']}" if several else r["estimator"]
+
+
 def paper_table(rows: List[dict], metric: str) -> str:
-    """Rows: estimators; columns: noise levels; cell = mean of ``metric`` over shapes (ok cells)."""
+    """Rows: estimators (× orientations); columns: noise levels; cell = mean of ``metric`` over shapes."""
     fmt = METRICS[metric].fmt
+    label = series_label(rows)
     ok = [r for r in rows if r["status"] == "ok"]
-    ests = list(dict.fromkeys(r["estimator"] for r in rows))
+    ests = list(dict.fromkeys(label(r) for r in rows))
     noises = sorted({r["noise"] for r in rows})
     head = f"| {metric} | " + " | ".join(f"σ={n:g}" for n in noises) + " | mean |"
     lines = [head, "|" + "---|" * (len(noises) + 2)]
     for e in ests:
-        vals = [_mean([r.get(metric) for r in ok if r["estimator"] == e and r["noise"] == n]) for n in noises]
+        vals = [_mean([r.get(metric) for r in ok if label(r) == e and r["noise"] == n]) for n in noises]
         lines.append(
             f"| {e} | " + " | ".join(fmt.format(v) for v in vals) + f" | {fmt.format(_mean(vals))} |"
         )

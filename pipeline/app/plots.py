@@ -12,7 +12,7 @@ from typing import Dict, List
 
 import numpy as np
 
-from cmgpipe.app.compare import PGP_CURVE, TABLE_METRICS, paper_table
+from cmgpipe.app.compare import PGP_CURVE, TABLE_METRICS, paper_table, series_label
 from cmgpipe.core.io import atomic_path, write_text
 from cmgpipe.core.metric_table import METRICS
 
@@ -38,8 +38,9 @@ def pgp_curves(rows, out: Path) -> List[str]:
     for noise in sorted({r["noise"] for r in ok}):
         fig, axes = _figure()
         ax = axes[0][0]
-        for est in dict.fromkeys(r["estimator"] for r in ok):
-            curves = [r["pgp_curve"] for r in ok if r["noise"] == noise and r["estimator"] == est]
+        label = series_label(ok)
+        for est in dict.fromkeys(label(r) for r in ok):
+            curves = [r["pgp_curve"] for r in ok if r["noise"] == noise and label(r) == est]
             if curves:
                 ax.plot(PGP_CURVE, np.mean(curves, axis=0), label=est)
         ax.set(
@@ -61,11 +62,10 @@ def metrics_vs_noise(rows, out: Path) -> str:
     fig, axes = _figure(1, len(keys), figsize=(4 * len(keys), 3.4))
     noises = sorted({r["noise"] for r in ok})
     for ax, k in zip(axes[0], keys):
-        for est in dict.fromkeys(r["estimator"] for r in ok):
+        label = series_label(ok)
+        for est in dict.fromkeys(label(r) for r in ok):
             ys = [
-                np.nanmean(
-                    [r.get(k, np.nan) for r in ok if r["estimator"] == est and r["noise"] == n] or [np.nan]
-                )
+                np.nanmean([r.get(k, np.nan) for r in ok if label(r) == est and r["noise"] == n] or [np.nan])
                 for n in noises
             ]
             ax.plot(noises, ys, marker="o", label=est)
@@ -84,8 +84,9 @@ def pareto(rows, out: Path) -> str:
     ok = [r for r in rows if r["status"] == "ok" and r.get("normal_cnd_deg") is not None]
     fig, axes = _figure()
     ax = axes[0][0]
-    for est in dict.fromkeys(r["estimator"] for r in ok):
-        rs = [r for r in ok if r["estimator"] == est]
+    label = series_label(ok)
+    for est in dict.fromkeys(label(r) for r in ok):
+        rs = [r for r in ok if label(r) == est]
         x, y = np.mean([r["normals_seconds"] for r in rs]), np.mean([r["normal_cnd_deg"] for r in rs])
         ax.scatter([x], [y], s=40)
         ax.annotate(est, (x, y), fontsize=8, xytext=(4, 4), textcoords="offset points")

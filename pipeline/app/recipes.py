@@ -26,10 +26,33 @@ def load_steps(
     noise: float = 0.0,
     density: Optional[str] = None,
     outliers: float = 0.0,
+    scan: int = 0,
 ) -> List[Step]:
     """Load a built-in shape (``source`` names one) or a file, then corrupt it when asked.
 
+    ``scan`` > 0: a simulated laser scan of the shape or mesh from that many scanners instead of area
+    samples; ``noise`` is then the range noise (and a third of it the views' misregistration).
     A PCPNet noisy shape (``NAME_noise_white_S.xyz``) is corrupted already: no noise is added to it."""
+    if scan:
+        where = {"shape": source} if source in SHAPES and not Path(source).exists() else {"path": str(source)}
+        steps = [
+            (
+                "load",
+                S(
+                    "scan",
+                    {
+                        **where,
+                        "points": points,
+                        "views": scan,
+                        "range_noise": noise,
+                        "misalignment": noise / 3,
+                    },
+                ),
+            )
+        ]
+        if density or outliers:
+            steps.append(("corrupt", S("corrupt", {"density": density, "outliers": outliers})))
+        return steps
     if source in SHAPES and not Path(source).exists():
         steps = [("load", S("shape", {"shape": source, "points": points}))]
     else:
@@ -114,13 +137,14 @@ def reconstruct_pipeline(
     samples: int = 100_000,
     tau: float = 0.01,
     seed: int = 0,
+    scan: int = 0,
 ) -> Pipeline:
     """The whole chain of ``cmgpipe reconstruct``: load → [corrupt] → normals → orient → score_normals
     → [denoise] → reconstruct → score. ``source``: a built-in shape's name or a file; ``depth`` is
     shorthand for the reconstructor's ``depth`` parameter."""
     rparams = {**(reconstructor_params or {}), **({"depth": depth} if depth is not None else {})}
     return Pipeline(
-        load_steps(source, points, gt, None, noise, density, outliers)
+        load_steps(source, points, gt, None, noise, density, outliers, scan)
         + normal_steps(estimator, estimator_params, orient, orient_params)
         + surface_steps(denoise, denoise_params, reconstructor, rparams, samples, tau),
         seed=seed,

@@ -33,7 +33,8 @@ class PointCloud:
         colors: (N, 3) float32 in [0, 1], or None.
         gt_normals: (N, 3) float32 annotated normals (before corruption), or None.
         indices: (Q,) int64 query indices (PCPNet ``.pidx``), or None for all points.
-        origin: (3,) float32 sensor position, or None.
+        origin: float32 sensor position: (3,) for the whole cloud, or (N, 3), the scanner that saw each
+            point (merged multi-view scans); None when unknown.
         meta: free-form metadata (source file, corruption record, ...).
     """
 
@@ -61,7 +62,10 @@ class PointCloud:
                 raise InputError(f"query indices out of range [0, {len(pts)})")
             object.__setattr__(self, "indices", idx)
         if self.origin is not None:
-            object.__setattr__(self, "origin", np.asarray(self.origin, np.float32).reshape(3))
+            o = np.asarray(self.origin, np.float32).reshape(-1, 3)
+            if len(o) not in (1, len(pts)):
+                raise InputError(f"origin has {len(o)} rows; expected 1 or one per point ({len(pts)})")
+            object.__setattr__(self, "origin", o[0] if len(o) == 1 and len(pts) != 1 else o)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -85,8 +89,10 @@ class PointCloud:
             remap[idx] = np.arange(len(idx))
             mapped = remap[self.indices]
             new_indices = mapped[mapped >= 0]
+        origin = self.origin[idx] if self.origin is not None and self.origin.ndim == 2 else self.origin
         return dataclasses.replace(
             self,
+            origin=origin,
             points=self.points[idx],
             normals=pick(self.normals),
             colors=pick(self.colors),

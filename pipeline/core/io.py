@@ -192,6 +192,51 @@ def _pcd_viewpoint(path: Path) -> Optional[np.ndarray]:
     return None
 
 
+def _quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+@CLOUD_READERS.register("conf")
+def read_range_scans(path: Path) -> dict:
+    """A registered set of range scans in the Stanford repository's form: a ``.conf`` whose lines
+    ``bmesh FILE tx ty tz qi qj qk qr`` place each scan (world = R(q)ᵀ·p + t). The scans are merged; each
+    point's ``origin`` lies far along its scan's viewing axis (local +z), where the scanner looked from."""
+    import open3d as o3d
+
+    pts, origins, names = [], [], []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        words = line.split()
+        if not words or words[0] != "bmesh":
+            continue
+        try:
+            name, vals = words[1], [float(v) for v in words[2:9]]
+        except (IndexError, ValueError):
+            raise InputError(f"{path}:{n}: expected 'bmesh FILE tx ty tz qi qj qk qr'") from None
+        if len(vals) != 7:
+            raise InputError(f"{path}:{n}: expected 'bmesh FILE tx ty tz qi qj qk qr'")
+        scan = path.parent / name
+        if not scan.exists():
+            raise InputError(f"{scan}: range scan listed in {path.name} not found")
+        local = np.asarray(o3d.io.read_point_cloud(str(scan)).points, np.float64)
+        if len(local) == 0:
+            raise InputError(f"{scan}: no points could be read")
+        rot = _quaternion_matrix(*vals[3:]).T
+        world = local @ rot.T + np.array(vals[:3])
+        reach = 10.0 * float(np.linalg.norm(np.ptp(local, axis=0)))
+        pts.append(world)
+        origins.append(world + reach * rot[:, 2])
+        names.append(name)
+    if not pts:
+        raise InputError(f"{path}: no 'bmesh' lines: not a registered range-scan set")
+    return {"points": np.concatenate(pts), "origin": np.concatenate(origins), "meta": {"scans": names}}
+
+
 @CLOUD_READERS.register("las")
 @CLOUD_READERS.register("laz")
 def read_las(path: Path) -> dict:

@@ -146,6 +146,17 @@ METRICS: Dict[str, Metric] = {
             True,
         ),
         Metric(
+            "orientation_uncertainty",
+            "orientation uncertainty",
+            "fraction of points whose sign their 16 nearest neighbours do not confirm (|cos|-weighted "
+            "agreement below 0.5); needs no ground truth",
+            "",
+            "lower",
+            "{:.4g}",
+            "orientation",
+            True,
+        ),
+        Metric(
             "normals_seconds", "normals time", "seconds of the normals stage", "s", "lower", "{:.2f}", "time"
         ),
     )

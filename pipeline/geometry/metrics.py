@@ -24,6 +24,7 @@ import numpy as np
 from cmgpipe.core.data import Mesh, rng_for
 from cmgpipe.core.errors import InputError
 from cmgpipe.geometry.closest import closest_on_mesh
+from cmgpipe.geometry.neighbours import tangent_neighbours
 from cmgpipe.geometry.sampling import sample_mesh
 
 PGP_THRESHOLDS = (5, 10, 15, 20, 25, 30)
@@ -120,3 +121,16 @@ def orientation_error_rate(normals: np.ndarray, reference: np.ndarray) -> float:
     NaN reference or a zero normal are left out."""
     ok = np.isfinite(reference).all(axis=1) & (np.abs(normals).sum(axis=1) > 0)
     return float(np.mean(np.sum(normals[ok] * reference[ok], axis=1) < 0)) if ok.any() else float("nan")
+
+
+def orientation_uncertainty(points: np.ndarray, normals: np.ndarray, k: int = 16, per_point: bool = False):
+    """Orientation confidence without ground truth: the fraction of points whose sign their neighbours do
+    not confirm. Agreement a_i = Σ_j <n_i, n_j> / Σ_j |<n_i, n_j>| over the k nearest that lie near its
+    tangent plane (``tangent_neighbours``: not across a thin part); a point is uncertain when a_i < 0.5
+    (flipped against its neighbourhood, or among neighbours that disagree). 0 on a smooth, consistently
+    oriented surface. (N,) bool with ``per_point``."""
+    idx, near = tangent_neighbours(points, normals, k)
+    dots = np.einsum("nd,nkd->nk", normals, normals[idx]) * near
+    agree = dots.sum(1) / np.maximum(np.abs(dots).sum(1), 1e-12)
+    bad = agree < 0.5
+    return bad if per_point else float(bad.mean())

@@ -1,0 +1,185 @@
+"""Orientation on noisy multi-view scans: shapes × estimators × orientation methods → orientation errors,
+uncertainty (no ground truth needed), and the reconstructed surface (bilateral denoising, Open3D Poisson
+depth 8, SMD and F-score against the exact mesh). Prints a markdown table; ``--json`` one object.
+
+Scans are simulated (``cmgpipe.geometry.scanner``: 6 scanners, range noise and misregistration as given)
+from meshes that no shipped weights were trained or selected on, plus the Stanford bunny's real range
+scans (``bun.conf``, subsampled) when ``../shared`` is present. ``--million``: seconds to orient a
+1M-point cloud with ``propagate`` and with Open3D's ``orient_normals_consistent_tangent_plane`` (same k),
+each in its own process with a time limit.
+
+    python benchmarks/orientation.py [--points 40000] [--noise 0.006] [--estimators pca,cmgnet] [--million]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+TEST_MESHES = ("meshes/libigl_fandisk.off", "meshes/rocker-arm.obj")  # held out of training and validation
+BUILTIN = ("cylinder", "genus2")
+
+
+def scans(points: int, noise: float):
+    from cmgpipe.core.data import PointCloud
+    from cmgpipe.core.io import read_cloud, read_mesh
+    from cmgpipe.geometry.scanner import simulate_scan
+    from cmgpipe.geometry.shapes import make_shape
+
+    meshes = [(name, make_shape(name)) for name in BUILTIN]
+    meshes += [(Path(m).stem, read_mesh(SHARED / m)) for m in TEST_MESHES if (SHARED / m).exists()]
+    for i, (name, mesh) in enumerate(meshes):
+        s = simulate_scan(mesh, points, 6, noise, noise / 3, seed=10 + i)
+        yield name, PointCloud(s["points"], gt_normals=s["normals"], origin=s["origins"]), mesh
+    conf = SHARED / "scans" / "stanford_bunny_range" / "bun.conf"
+    if conf.exists():
+        c = read_cloud(conf)
+        keep = np.random.default_rng(0).choice(len(c), size=min(points, len(c)), replace=False)
+        yield (
+            "stanford bunny (real scans)",
+            c.subset(np.sort(keep)),
+            read_mesh(SHARED / "meshes" / "bun_zipper.ply"),
+        )
+
+
+def run(points: int, noise: float, estimators, orienters):
+    from cmgpipe.core.composition import Pipeline
+    from cmgpipe.core.data import State
+    from cmgpipe.core.registry import ESTIMATORS
+    from cmgpipe.core.stage import stage_from_config as S
+
+    rows = []
+    for name, cloud, mesh in scans(points, noise):
+        base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
+        for est in estimators:
+            t = time.perf_counter()
+            normals = ESTIMATORS.build(est, {"device": "cpu"} if est == "cmgnet" else {}).estimate(
+                cloud.points
+            )
+            est_s = time.perf_counter() - t
+            with_normals = base.replace(cloud=cloud.replace(normals=normals))
+            for orient in orienters:
+                steps = [
+                    ("orient", S("orient", {"method": orient})),
+                    ("score_normals", S("score_normals")),
+                    ("denoise", S("denoise")),
+                    ("reconstruct", S("reconstruct")),
+                    ("score", S("score", {"samples": 50_000})),
+                ]
+                state, rep = Pipeline(steps).run(with_normals)
+                m = state.metrics
+                rows.append(
+                    {
+                        "scan": name,
+                        "points": len(cloud),
+                        "estimator": est,
+                        "orient": orient,
+                        "normal_cnd_deg": m.get("normal_cnd_deg"),
+                        "normals_seconds": est_s,
+                        "orient_seconds": rep.stages[0].seconds,
+                        "orientation_error_rate": m.get("orientation_error_rate"),
+                        "orientation_uncertainty": m.get("orientation_uncertainty"),
+                        "smd": m.get("smd"),
+                        "fscore": m.get("fscore"),
+                    }
+                )
+                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    return rows
+
+
+def markdown(rows) -> str:
+    head = (
+        "| scan | points | normals | CND | normals s | orientation | errors | uncertain | orient s | SMD | "
+        "F-score |\n|---|---|---|---|---|---|---|---|---|---|---|"
+    )
+    lines = [head]
+    for r in rows:
+        lines.append(
+            f"| {r['scan']} | {r['points']} | {r['estimator']} | {r['normal_cnd_deg']:.1f}° | "
+            f"{r['normals_seconds']:.1f} | {r['orient']} | {100 * r['orientation_error_rate']:.2f} % | "
+            f"{100 * r['orientation_uncertainty']:.2f} % | {r['orient_seconds']:.2f} | {r['smd']:.5f} | "
+            f"{r['fscore']:.4f} |"
+        )
+    for est in dict.fromkeys(r["estimator"] for r in rows):
+        for orient in dict.fromkeys(r["orient"] for r in rows):
+            sel = [r for r in rows if r["estimator"] == est and r["orient"] == orient]
+            lines.append(
+                f"| **mean** | | {est} | {np.mean([r['normal_cnd_deg'] for r in sel]):.1f}° | | {orient} | "
+                f"{100 * np.mean([r['orientation_error_rate'] for r in sel]):.2f} % | "
+                f"{100 * np.mean([r['orientation_uncertainty'] for r in sel]):.2f} % | | "
+                f"{np.mean([r['smd'] for r in sel]):.5f} | {np.mean([r['fscore'] for r in sel]):.4f} |"
+            )
+    return "\n".join(lines)
+
+
+MILLION = """
+import sys, time, numpy as np
+from cmgpipe.geometry.sampling import sample_mesh
+from cmgpipe.geometry.shapes import make_shape
+from cmgpipe.models.pca import PCAEstimator
+p, _, _ = sample_mesh(make_shape("fandisk"), 1_000_000, np.random.default_rng(0))
+p = (p + np.random.default_rng(1).normal(0, 0.002 * 2.2, p.shape)).astype(np.float32)
+n = PCAEstimator(k=16).estimate(p)
+t = time.perf_counter()
+if sys.argv[1] == "propagate":
+    from cmgpipe.models.orient import orient_propagate
+    orient_propagate(p, n)
+else:
+    import open3d as o3d
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p.astype(np.float64)))
+    pc.normals = o3d.utility.Vector3dVector(n.astype(np.float64))
+    pc.orient_normals_consistent_tangent_plane(16)
+print(time.perf_counter() - t)
+"""
+
+
+def million(limit: float) -> dict:
+    out = {}
+    for method in ("propagate", "open3d"):
+        try:
+            r = subprocess.run(
+                [sys.executable, "-c", MILLION, method], capture_output=True, text=True, timeout=limit
+            )
+            out[method] = (
+                float(r.stdout.strip().splitlines()[-1])
+                if r.returncode == 0
+                else f"failed: {r.stderr[-200:]}"
+            )
+        except subprocess.TimeoutExpired:
+            out[method] = f"> {limit:.0f} s (stopped)"
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--points", type=int, default=40_000)
+    ap.add_argument("--noise", type=float, default=0.006)
+    ap.add_argument("--estimators", default="pca,cmgnet")
+    ap.add_argument("--orient", default="mst,viewpoint,propagate")
+    ap.add_argument("--million", action="store_true")
+    ap.add_argument("--limit", type=float, default=600.0, help="seconds allowed per 1M-point orientation")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    from cmgpipe.models.cmgnet.runtime import tune_allocator
+
+    tune_allocator()
+    res = {"rows": run(a.points, a.noise, a.estimators.split(","), a.orient.split(","))}
+    if a.million:
+        res["million_seconds"] = million(a.limit)
+    if a.json:
+        print(json.dumps(res, indent=1))
+    else:
+        print(markdown(res["rows"]))
+        if a.million:
+            print(f"\n1M points, seconds to orient: {res['million_seconds']}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,155 @@
+"""Orientation on scans: simulated multi-view scans, per-point scanner positions, propagation per part with
+warnings for uncertain parts, the ground-truth-free uncertainty measure, and orientation as a compare axis."""
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cmgpipe.core.data import PointCloud
+from cmgpipe.core.errors import InputError
+from cmgpipe.geometry.closest import closest_on_mesh
+from cmgpipe.geometry.metrics import orientation_error_rate, orientation_uncertainty
+from cmgpipe.geometry.scanner import simulate_scan
+from cmgpipe.geometry.shapes import make_shape
+from cmgpipe.models.orient import orient_mst, orient_propagate, orient_viewpoint, propagate_signs
+from cmgpipe.models.pca import PCAEstimator
+from tests.conftest import run_cli, sphere_points
+
+STANFORD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "scans" / "stanford_bunny_range"
+
+
+def test_simulated_scan_lies_on_the_mesh_and_faces_its_scanners():
+    mesh = make_shape("fandisk")
+    s = simulate_scan(mesh, points=20000, views=5, range_noise=0.0, misalignment=0.0, seed=3)
+    assert 15000 < len(s["points"]) < 26000 and set(np.unique(s["view"])) == set(range(5))
+    d = closest_on_mesh(mesh, s["points"])[0] / mesh.bbox_diagonal()
+    assert np.quantile(d, 0.99) < 1e-4  # float32 rays
+    facing = ((s["origins"] - s["points"]) * s["normals"]).sum(1)
+    assert (facing > 0).mean() > 0.999  # a scanner sees the outside of the part
+    noisy = simulate_scan(mesh, points=20000, views=5, range_noise=0.004, misalignment=0.001, seed=3)
+    dn = closest_on_mesh(mesh, noisy["points"])[0] / mesh.bbox_diagonal()
+    assert 0.001 < np.median(dn) < 0.004  # noise of the asked size along the ray (its normal part)
+
+
+def test_per_point_origins_follow_subsets_and_are_checked():
+    p = sphere_points(100)
+    c = PointCloud(p, origin=p * 3)
+    sub = c.subset(np.arange(0, 100, 2))
+    assert sub.origin.shape == (50, 3) and np.allclose(sub.origin, p[::2] * 3)
+    assert PointCloud(p, origin=[0, 0, 1]).origin.shape == (3,)
+    with pytest.raises(InputError, match="origin has 7 rows"):
+        PointCloud(p, origin=np.zeros((7, 3)))
+
+
+def test_uncertainty_is_zero_when_consistent_and_counts_flips():
+    p = sphere_points(4000)
+    assert orientation_uncertainty(p, p) == 0.0
+    flipped = p.copy()
+    idx = np.random.default_rng(0).choice(len(p), 40, replace=False)
+    flipped[idx] *= -1
+    assert orientation_uncertainty(p, flipped) == pytest.approx(0.01, abs=0.002)
+
+
+def test_propagation_orients_every_part_and_names_an_uncertain_one(caplog):
+    rng = np.random.default_rng(1)
+    a, b = sphere_points(3000, seed=1), sphere_points(3000, seed=2) + np.float32(10)
+    blob = (rng.normal(size=(400, 3)) * 0.3 + np.array([0, 20, 0])).astype(np.float32)  # no surface at all
+    pts = np.vstack([a, b, blob])
+    truth = np.vstack([a, b - 10, rng.normal(size=(400, 3))]).astype(np.float32)
+    truth /= np.linalg.norm(truth, axis=1, keepdims=True)
+    signs = np.where(rng.random(len(pts)) < 0.5, -1, 1).astype(np.float32)[:, None]
+    with caplog.at_level(logging.WARNING, logger="cmgpipe.models.orient"):
+        out = orient_propagate(pts, truth * signs)
+    assert orientation_error_rate(out[:6000], truth[:6000]) == 0.0  # both spheres outward (top faces +z)
+    assert len([r for r in caplog.records if "part" in r.message and "uncertain" in r.message]) >= 1
+    assert all("around [ " in r.message or "around [" in r.message for r in caplog.records)
+
+
+def test_anchored_propagation_takes_each_region_from_its_nearest_anchor():
+    p = sphere_points(3000)
+    n = -p  # all inward
+    out, labels = propagate_signs(p, n, anchors=np.array([0]), anchor_signs=np.array([-1.0]))
+    assert orientation_error_rate(out, p) == 0.0 and len(np.unique(labels)) == 1
+
+
+@pytest.mark.parametrize("method", [orient_mst, orient_propagate])
+def test_noisy_multi_view_scan_orientation(method):
+    mesh = make_shape("fandisk")
+    s = simulate_scan(mesh, points=30000, views=6, range_noise=0.004, misalignment=0.001, seed=4)
+    n = PCAEstimator(k=32).estimate(s["points"])
+    args = (s["origins"],) if method is orient_propagate else ()
+    assert orientation_error_rate(method(s["points"], n, *args), s["normals"]) < 0.005
+    # the scanners alone are wrong at grazing views; propagation is not
+    assert orientation_error_rate(orient_viewpoint(s["points"], n, s["origins"]), s["normals"]) > 0.005
+
+
+def test_stanford_range_scans_read_with_their_scanners(shared_data):
+    from cmgpipe.core.io import read_cloud, read_mesh
+
+    c = read_cloud(STANFORD / "bun.conf")
+    assert len(c) > 300_000 and c.origin.shape == (len(c), 3) and len(c.meta["scans"]) == 10
+    gt = read_mesh(shared_data / "meshes" / "bun_zipper.ply")
+    d, ref, _ = closest_on_mesh(gt, c.points)
+    assert np.median(d) < 2e-4  # registered: every scan lands on the reconstruction
+    sub = c.subset(np.arange(0, len(c), 4))
+    n = PCAEstimator(k=24).estimate(sub.points)
+    assert orientation_error_rate(orient_propagate(sub.points, n, sub.origin), ref[::4]) < 0.001
+
+
+def test_reconstruct_a_simulated_scan_from_the_cli(tmp_path):
+    r = run_cli(
+        [
+            "reconstruct",
+            "--shape",
+            "box",
+            "--scan",
+            "5",
+            "--points",
+            "20000",
+            "--noise",
+            "0.003",
+            "--depth",
+            "6",
+            "--json",
+            "-o",
+            str(tmp_path / "o"),
+        ]
+    )
+    assert r.exit_code == 0, r.output
+    m = json.loads(r.stdout)
+    assert m["orientation_error_rate"] < 0.01 and m["orientation_uncertainty"] < 0.05 and m["smd"] < 0.005
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert report["stages"][0]["type"] == "scan" and "propagate" in report["stages"][2]["summary"]
+
+
+def test_compare_takes_orientation_as_an_axis(tmp_path):
+    r = run_cli(
+        [
+            "compare",
+            "--shapes",
+            "torus",
+            "--noise",
+            "0.003",
+            "--estimators",
+            "pca:k=16",
+            "--orient",
+            "oracle,propagate",
+            "--scan",
+            "4",
+            "--points",
+            "6000",
+            "--depth",
+            "5",
+            "-o",
+            str(tmp_path / "c"),
+        ]
+    )
+    assert r.exit_code == 0, r.output
+    rows = json.loads((tmp_path / "c" / "results.json").read_text())
+    assert sorted(row["orient"] for row in rows) == ["oracle", "propagate"]
+    assert "pca:k=16 | propagate" in (tmp_path / "c" / "summary.md").read_text()
+    oracle = next(row for row in rows if row["orient"] == "oracle")
+    assert oracle["orientation_error_rate"] == 0.0 and oracle["scan"] == 4
