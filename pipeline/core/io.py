@@ -317,18 +317,21 @@ def is_mesh_file(path: os.PathLike) -> bool:
     return suf in suffixes(MESH_READERS) and suf not in suffixes(CLOUD_READERS)
 
 
+def _write_by_suffix(path: os.PathLike, registry: Registry, obj, what: str) -> None:
+    path = Path(path)
+    suf = path.suffix.lower()
+    if suf not in suffixes(registry):
+        raise InputError(
+            f"{path}: cannot write {what} as {suf or '(none)'}; use one of {', '.join(suffixes(registry))}"
+        )
+    with atomic_path(path) as tmp:
+        registry.get(suf[1:])(tmp, obj)
+
+
 def write_cloud(path: os.PathLike, cloud: PointCloud) -> None:
     """Write a cloud by suffix: ``.ply``/``.pcd`` with normals and colours, or ``.xyz``/``.txt``/``.pts``
     text."""
-    path = Path(path)
-    suf = path.suffix.lower()
-    if suf not in suffixes(CLOUD_WRITERS):
-        raise InputError(
-            f"{path}: cannot write point clouds as {suf or '(none)'}; "
-            f"use one of {', '.join(suffixes(CLOUD_WRITERS))}"
-        )
-    with atomic_path(path) as tmp:
-        CLOUD_WRITERS.get(suf[1:])(tmp, cloud)
+    _write_by_suffix(path, CLOUD_WRITERS, cloud, "point clouds")
 
 
 @CLOUD_WRITERS.register("xyz")
@@ -356,15 +359,7 @@ def write_normals(path: os.PathLike, normals: np.ndarray) -> None:
 
 def write_mesh(path: os.PathLike, mesh: Mesh) -> None:
     """Write a mesh by suffix (PLY, OBJ, OFF, STL)."""
-    path = Path(path)
-    suf = path.suffix.lower()
-    if suf not in suffixes(MESH_WRITERS):
-        raise InputError(
-            f"{path}: cannot write meshes as {suf or '(none)'}; "
-            f"use one of {', '.join(suffixes(MESH_WRITERS))}"
-        )
-    with atomic_path(path) as tmp:
-        MESH_WRITERS.get(suf[1:])(tmp, mesh)
+    _write_by_suffix(path, MESH_WRITERS, mesh, "meshes")
 
 
 @MESH_WRITERS.register("ply")
