@@ -120,3 +120,17 @@ def test_stage_set_params_is_checked_and_keeps_the_original():
     assert s.params == {"k": 12} and t.params == {"k": 20}
     with pytest.raises(CmgpipeError):
         s.set_params(method="nosuch")
+
+
+@pytest.mark.parametrize("name", ["pca", "jet"])
+def test_estimators_take_open3d_clouds_as_well_as_arrays(name, torus):
+    import open3d as o3d
+
+    from cmgpipe.core.data import PointCloud
+
+    pts, _ = torus
+    o3d_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
+    est = ESTIMATORS.build(name)
+    assert np.allclose(est.estimate(o3d_cloud), est.estimate(pts), atol=1e-6)
+    back = PointCloud.from_open3d(PointCloud(pts, normals=est.estimate(pts)).to_open3d())
+    assert np.allclose(back.points, pts) and back.normals is not None
