@@ -348,8 +348,8 @@ def _mean(vals):
 
 def series_label(rows: List[dict]):
     """row → its series name: the estimator, with the orientation when the rows hold several."""
-    several = len({r["orient"] for r in rows}) > 1
-    return lambda r: f"{r['estimator']} | {r['orient']}" if several else r["estimator"]
+    several = len({r.get("orient") for r in rows}) > 1
+    return lambda r: f"{r['estimator']} | {r.get('orient')}" if several else r["estimator"]
 
 
 def paper_table(rows: List[dict], metric: str) -> str:
