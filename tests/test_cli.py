@@ -162,6 +162,10 @@ def test_run_and_validate_yaml(tmp_path):
         (["normals", "FEW.xyz", "-o", "X.ply"], "fewer"),
         (["normals", "LINE.xyz", "-o", "X.ply"], "collinear"),
         (["normals", "SAME.xyz", "-o", "X.ply"], "equal"),
+        (["normals", "FLINE.xyz", "-o", "X.ply"], "collinear"),
+        (["train", "--data", "builtin:box", "--batch-size", "0", "-o", "T"], "range"),
+        (["train", "--data", "builtin:box", "--lr", "nan", "-o", "T"], "finite"),
+        (["reconstruct", "--shape", "box", "--noise", "nan", "-o", "X"], "finite"),
         (["normals", "FEW.xyz", "-o", "X.doc"], "output must be"),
         (["score", "FEW.xyz", "--gt", "FEW.xyz"], "unknown mesh format"),
         (["score", "FEW.xyz", "--gt", "PC.ply"], "no faces"),
@@ -182,6 +186,7 @@ def test_bad_input_one_line_exit_2_no_output(tmp_path, monkeypatch, args, needle
     np.savetxt(tmp_path / "FEW.xyz", r.random((5, 3)))
     np.savetxt(tmp_path / "LINE.xyz", np.outer(np.arange(100), [1, 2, 3]))
     np.savetxt(tmp_path / "SAME.xyz", np.ones((100, 3)))
+    np.savetxt(tmp_path / "FLINE.xyz", np.outer(r.random(500), [1, 2, 3]))  # a float line: not exactly collinear
     write_cloud(tmp_path / "PC.ply", PointCloud(r.random((50, 3))))
     (tmp_path / "BADSTEP.yaml").write_text("steps:\n  - {type: teleport}\n")
     before = set(p.name for p in tmp_path.rglob("*"))

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import shlex
 from pathlib import Path
 
@@ -18,6 +19,22 @@ from cmgpipe.core.io import write_text
 from cmgpipe.core.specs import number_list
 
 DEFAULT_SEED = 2022
+
+
+class _FinitePositive(click.ParamType):
+    name = "number"
+
+    def convert(self, value, param, ctx):
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(v) or v <= 0:
+            self.fail(f"{value!r} must be a finite number > 0", param, ctx)
+        return v
+
+
+FINITE_POSITIVE = _FinitePositive()
 
 
 @click.command()
@@ -32,10 +49,12 @@ DEFAULT_SEED = 2022
     "--val", "val", multiple=True, help="Validation source (held-out shapes), same forms as --data."
 )
 @click.option("--preset", type=click.Choice(["paper", "fast"]), default="fast", show_default=True)
-@click.option("--epochs", type=int, default=20, show_default=True)
-@click.option("--iters-per-epoch", type=int, default=200, show_default=True)
-@click.option("--batch-size", type=int, default=64, show_default=True)
-@click.option("--lr", type=float, default=5e-4, show_default=True)
+@click.option("--epochs", type=click.IntRange(min=1), default=20, show_default=True)
+@click.option("--iters-per-epoch", type=click.IntRange(min=1), default=200, show_default=True)
+@click.option(
+    "--batch-size", type=click.IntRange(min=2), default=64, show_default=True, help="At least 2 (BatchNorm)."
+)
+@click.option("--lr", type=FINITE_POSITIVE, default=5e-4, show_default=True)
 @click.option(
     "--target",
     type=click.Choice(["cnd", "annotated"]),
@@ -43,7 +62,13 @@ DEFAULT_SEED = 2022
     show_default=True,
     help="cnd: normal of the nearest clean surface point (paper); annotated: the ablation.",
 )
-@click.option("--points", type=int, default=100_000, show_default=True, help="Points sampled per mesh.")
+@click.option(
+    "--points",
+    type=click.IntRange(min=1),
+    default=100_000,
+    show_default=True,
+    help="Points sampled per mesh.",
+)
 @click.option("--noise", default="0,0.00125,0.006,0.012", show_default=True, help="Noise levels for meshes.")
 @click.option(
     "--val-noise",
@@ -51,9 +76,9 @@ DEFAULT_SEED = 2022
     show_default=True,
     help="Noise levels of the validation clouds (PCPNet protocol by default, whatever --noise is).",
 )
-@click.option("--val-queries", type=int, default=400, show_default=True)
-@click.option("--checkpoint-minutes", type=float, default=5.0, show_default=True)
-@click.option("--threads", type=int, default=0, help="torch threads (0: torch's default).")
+@click.option("--val-queries", type=click.IntRange(min=1), default=400, show_default=True)
+@click.option("--checkpoint-minutes", type=FINITE_POSITIVE, default=5.0, show_default=True)
+@click.option("--threads", type=click.IntRange(min=0), default=0, help="torch threads (0: torch's default).")
 @click.option("-o", "--out", "run_dir", type=click.Path(file_okay=False), help="Run folder (new run).")
 @click.option(
     "--resume", "resume_dir", type=click.Path(file_okay=False), help="Resume the run in this folder."

@@ -27,7 +27,7 @@ def check_points(points: np.ndarray, k: int = 3, what: str = "points") -> np.nda
     sv = np.linalg.svd(c[:: max(1, len(c) // 20000)], compute_uv=False)
     if sv[0] <= 1e-12 * max(1.0, np.abs(pts).max()):
         raise InputError(f"{what}: degenerate input, all points are equal")
-    if sv[1] <= 1e-9 * sv[0]:
+    if sv[1] <= 1e-5 * sv[0]:  # float32 coordinates of a straight line still spread ~1e-7 across it
         raise InputError(f"{what}: degenerate input, the points are collinear (no surface normal)")
     return pts
 
