@@ -186,7 +186,9 @@ def test_bad_input_one_line_exit_2_no_output(tmp_path, monkeypatch, args, needle
     np.savetxt(tmp_path / "FEW.xyz", r.random((5, 3)))
     np.savetxt(tmp_path / "LINE.xyz", np.outer(np.arange(100), [1, 2, 3]))
     np.savetxt(tmp_path / "SAME.xyz", np.ones((100, 3)))
-    np.savetxt(tmp_path / "FLINE.xyz", np.outer(r.random(500), [1, 2, 3]))  # a float line: not exactly collinear
+    np.savetxt(
+        tmp_path / "FLINE.xyz", np.outer(r.random(500), [1, 2, 3])
+    )  # a float line: not exactly collinear
     write_cloud(tmp_path / "PC.ply", PointCloud(r.random((50, 3))))
     (tmp_path / "BADSTEP.yaml").write_text("steps:\n  - {type: teleport}\n")
     before = set(p.name for p in tmp_path.rglob("*"))

@@ -130,3 +130,25 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
     assert not target.exists() and list(tmp_path.iterdir()) == []
     write_normals(tmp_path / "n.normals", np.eye(3))
     assert np.allclose(np.loadtxt(tmp_path / "n.normals"), np.eye(3))
+
+
+def test_ply_that_promises_more_vertices_than_it_holds_is_an_error(tmp_path):
+    import open3d as o3d
+
+    p = np.random.default_rng(0).random((1000, 3)).astype(np.float32)
+    write_cloud(tmp_path / "ok.ply", PointCloud(p))
+    data = (tmp_path / "ok.ply").read_bytes()
+    (tmp_path / "short.ply").write_bytes(data.replace(b"element vertex 1000", b"element vertex 3000"))
+    with pytest.raises(InputError, match="promises 3000 vertices, the file holds data for 1000"):
+        read_cloud(tmp_path / "short.ply")
+    o3d.io.write_point_cloud(str(tmp_path / "a.ply"), PointCloud(p).to_open3d(), write_ascii=True)
+    text = (tmp_path / "a.ply").read_text()
+    (tmp_path / "a_short.ply").write_text(text.replace("element vertex 1000", "element vertex 1200"))
+    with pytest.raises(InputError, match="promises 1200 vertices, the file holds 1000"):
+        read_cloud(tmp_path / "a_short.ply")
+    lines = text.splitlines()
+    lines[lines.index("end_header") + 5] = "abc 1 2"
+    (tmp_path / "a_text.ply").write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError, match="not numeric"):
+        read_cloud(tmp_path / "a_text.ply")
+    assert len(read_cloud(tmp_path / "ok.ply")) == 1000 == len(read_cloud(tmp_path / "a.ply"))

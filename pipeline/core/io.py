@@ -147,6 +147,64 @@ def read_table_cloud(path: Path) -> dict:
     return out
 
 
+PLY_SIZES = {
+    "char": 1,
+    "uchar": 1,
+    "int8": 1,
+    "uint8": 1,
+    "short": 2,
+    "ushort": 2,
+    "int16": 2,
+    "uint16": 2,
+    "int": 4,
+    "uint": 4,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
+
+
+def check_ply(path: Path) -> None:
+    """Check that a PLY file holds the vertices its header promises (readers fill a short file with zeros).
+
+    Binary: the file must be at least as long as the header plus the vertex rows (when they come first and
+    have fixed-size properties). ASCII: the vertex rows must be there and numeric."""
+    with open(path, "rb") as fh:
+        head = fh.read(65536)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        raise InputError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
+    header_len = head.index(b"\n", end) + 1
+    lines = head[:header_len].decode("latin-1").splitlines()
+    fmt = next((ln.split()[1] for ln in lines if ln.startswith("format")), "")
+    elements, current = [], None
+    for ln in lines:
+        words = ln.split()
+        if words[:1] == ["element"] and len(words) == 3:
+            current = [words[1], int(words[2]) if words[2].isdigit() else -1, 0]
+            elements.append(current)
+        elif words[:1] == ["property"] and current is not None:
+            size = PLY_SIZES.get(words[1]) if words[1] != "list" else None
+            current[2] = current[2] + size if size is not None and current[2] is not None else None
+    if not elements or elements[0][0] != "vertex" or elements[0][1] < 0:
+        return  # nothing to hold against the data
+    _, count, row = elements[0]
+    if fmt.startswith("binary") and row:
+        have = (path.stat().st_size - header_len) // row
+        if have < count:
+            raise InputError(f"{path}: the header promises {count} vertices, the file holds data for {have}")
+    elif fmt == "ascii" and count:
+        try:
+            rows = np.loadtxt(path, skiprows=len(lines), max_rows=count, ndmin=2, usecols=(0, 1, 2))
+        except ValueError as e:
+            raise InputError(f"{path}: vertex data is not numeric ({str(e).splitlines()[0]})") from None
+        if len(rows) < count:
+            raise InputError(f"{path}: the header promises {count} vertices, the file holds {len(rows)}")
+
+
 @CLOUD_READERS.register("ply")
 @CLOUD_READERS.register("pcd")
 def read_open3d_cloud(path: Path) -> dict:
@@ -155,7 +213,10 @@ def read_open3d_cloud(path: Path) -> dict:
     import open3d as o3d
 
     suf = path.suffix.lower()
-    pc = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+    if suf == ".ply":
+        check_ply(path)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        pc = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
     pts = np.asarray(pc.points)
     if len(pts) == 0 and suf == ".ply":
         raise InputError(f"{path}: no vertices could be read (not a PLY point cloud?)")
@@ -294,6 +355,8 @@ def read_open3d_mesh(path: Path) -> tuple:
     """(vertices (V, 3), faces (F, 3)) through Open3D."""
     import open3d as o3d
 
+    if path.suffix.lower() == ".ply":
+        check_ply(path)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         m = o3d.io.read_triangle_mesh(str(path))
     return np.asarray(m.vertices), np.asarray(m.triangles)
