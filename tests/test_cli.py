@@ -163,6 +163,10 @@ def test_run_and_validate_yaml(tmp_path):
         (["normals", "LINE.xyz", "-o", "X.ply"], "collinear"),
         (["normals", "SAME.xyz", "-o", "X.ply"], "equal"),
         (["normals", "FLINE.xyz", "-o", "X.ply"], "collinear"),
+        (["run", "EMPTY.yaml"], "no steps"),
+        (["run", "DEEP.yaml"], "too deeply"),
+        (["run", "BIN.yaml"], "not a text"),
+        (["train", "--resume", "BADRUN"], "not a readable training configuration"),
         (["train", "--data", "builtin:box", "--batch-size", "0", "-o", "T"], "range"),
         (["train", "--data", "builtin:box", "--lr", "nan", "-o", "T"], "finite"),
         (["reconstruct", "--shape", "box", "--noise", "nan", "-o", "X"], "finite"),
@@ -186,6 +190,11 @@ def test_bad_input_one_line_exit_2_no_output(tmp_path, monkeypatch, args, needle
     np.savetxt(tmp_path / "FEW.xyz", r.random((5, 3)))
     np.savetxt(tmp_path / "LINE.xyz", np.outer(np.arange(100), [1, 2, 3]))
     np.savetxt(tmp_path / "SAME.xyz", np.ones((100, 3)))
+    (tmp_path / "EMPTY.yaml").write_text("steps: []\n")
+    (tmp_path / "DEEP.yaml").write_text("steps: " + "[" * 5000 + "]" * 5000 + "\n")
+    (tmp_path / "BIN.yaml").write_bytes(bytes(range(256)) * 4)
+    (tmp_path / "BADRUN").mkdir()
+    (tmp_path / "BADRUN" / "train_config.json").write_text("{not json")
     np.savetxt(
         tmp_path / "FLINE.xyz", np.outer(r.random(500), [1, 2, 3])
     )  # a float line: not exactly collinear

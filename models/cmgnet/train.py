@@ -8,6 +8,7 @@ import dataclasses
 import json
 import logging
 import math
+import pickle
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -127,7 +128,11 @@ class Trainer:
     def resume(self) -> bool:
         if not self.ckpt.exists():
             return False
-        s = torch.load(self.ckpt, map_location=self.device, weights_only=True)
+        try:
+            s = torch.load(self.ckpt, map_location=self.device, weights_only=True)
+        except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ConfigError(f"{self.ckpt}: cannot resume from this checkpoint ({msg[:120]})") from None
         self.model.load_state_dict(s["model"])
         self.opt.load_state_dict(s["opt"])
         self.epoch, self.step_in_epoch = int(s["epoch"]), int(s["step_in_epoch"])

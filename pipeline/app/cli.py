@@ -295,7 +295,11 @@ def _load_pipeline(path):
     p = Path(path)
     if not p.exists():
         raise CmgpipeError(f"{p}: no such file")
-    return Pipeline.from_yaml(p.read_text())
+    try:
+        text = p.read_text()
+    except UnicodeDecodeError:
+        raise CmgpipeError(f"{p}: not a text (YAML) file") from None
+    return Pipeline.from_yaml(text)
 
 
 @cli.command()

@@ -156,10 +156,15 @@ def train(
     if resume_dir:
         if not cfg_file.exists():
             raise CmgpipeError(f"{folder}: not a training run (no train_config.json)")
-        saved = json.loads(cfg_file.read_text())
-        cfg = TrainConfig(**saved["train"])
-        command = saved.get("command")
-        noise_levels, points = tuple(saved["noise"]), saved["points"]
+        try:
+            saved = json.loads(cfg_file.read_text())
+            cfg = TrainConfig(**saved["train"])
+            command = saved.get("command")
+            noise_levels, points = tuple(saved["noise"]), saved["points"]
+        except (ValueError, KeyError, TypeError) as e:
+            raise CmgpipeError(
+                f"{cfg_file}: not a readable training configuration ({type(e).__name__})"
+            ) from None
         val_levels = tuple(saved.get("val_noise", saved["noise"]))
     else:
         if cfg_file.exists():

@@ -91,6 +91,8 @@ class Pipeline:
     def from_config(cls, config: dict) -> "Pipeline":
         if not isinstance(config, dict) or not isinstance(config.get("steps"), list):
             raise ConfigError("a pipeline is a mapping with a 'steps' list")
+        if not config["steps"]:
+            raise ConfigError("the pipeline has no steps")
         steps = []
         for i, item in enumerate(config["steps"]):
             if not isinstance(item, dict) or "type" not in item:
@@ -115,6 +117,8 @@ class Pipeline:
             cfg = yaml.safe_load(text)
         except yaml.YAMLError as e:
             raise ConfigError(f"invalid YAML: {str(e).splitlines()[0]}") from None
+        except RecursionError:
+            raise ConfigError("invalid YAML: nested too deeply") from None
         return cls.from_config(cfg)
 
     def __repr__(self):
