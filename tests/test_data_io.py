@@ -152,3 +152,28 @@ def test_ply_that_promises_more_vertices_than_it_holds_is_an_error(tmp_path):
     with pytest.raises(InputError, match="not numeric"):
         read_cloud(tmp_path / "a_text.ply")
     assert len(read_cloud(tmp_path / "ok.ply")) == 1000 == len(read_cloud(tmp_path / "a.ply"))
+
+
+def test_output_sets_replace_each_other_whole(tmp_path):
+    from cmgpipe.core.io import atomic_folder
+
+    out = tmp_path / "run"
+    names = ("a.txt", "b.txt")
+    with atomic_folder(out, names) as tmp:
+        (tmp / "a.txt").write_text("1")
+        (tmp / "b.txt").write_text("1")
+    with pytest.raises(KeyboardInterrupt):  # killed half way through the second set
+        with atomic_folder(out, names) as tmp:
+            (tmp / "a.txt").write_text("2")
+            raise KeyboardInterrupt
+    assert (out / "a.txt").read_text() == "1" == (out / "b.txt").read_text()
+    (tmp_path / ".run.tmp-stale").mkdir()  # what a kill -9 leaves
+    with atomic_folder(out, names) as tmp:
+        (tmp / "a.txt").write_text("3")
+        (tmp / "b.txt").write_text("3")
+    assert (out / "a.txt").read_text() == "3" == (out / "b.txt").read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+    (out / "user.txt").write_text("keep")  # a folder holding other files is not swapped: its files stay
+    with atomic_folder(out, names) as tmp:
+        (tmp / "a.txt").write_text("4")
+    assert (out / "user.txt").read_text() == "keep" and (out / "a.txt").read_text() == "4"

@@ -19,7 +19,7 @@ from cmgpipe.app.plots import make_plots, write_html
 from cmgpipe.app.train import train
 from cmgpipe.core.composition import Pipeline
 from cmgpipe.core.errors import CmgpipeError
-from cmgpipe.core.io import write_cloud, write_mesh, write_normals, write_text
+from cmgpipe.core.io import atomic_folder, write_cloud, write_mesh, write_normals, write_text
 from cmgpipe.core.metric_table import format_table
 from cmgpipe.core.registry import DENOISERS, ESTIMATORS, ORIENTERS, RECONSTRUCTORS, STAGES
 from cmgpipe.core.specs import key_values
@@ -88,13 +88,18 @@ def _opts():
     return click.get_current_context().obj
 
 
+OUTPUTS = ("mesh.ply", "points.ply", "report.json")
+
+
 def _write_outputs(out_dir: Path, state, report) -> None:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if state.mesh is not None:
-        write_mesh(out_dir / "mesh.ply", state.mesh)
-    if state.cloud is not None:
-        write_cloud(out_dir / "points.ply", state.cloud)
-    write_text(out_dir / "report.json", report.to_json())
+    """mesh.ply, points.ply and report.json as one set (``atomic_folder``): a killed run leaves the
+    previous set whole."""
+    with atomic_folder(out_dir, OUTPUTS) as tmp:
+        if state.mesh is not None:
+            write_mesh(tmp / "mesh.ply", state.mesh)
+        if state.cloud is not None:
+            write_cloud(tmp / "points.ply", state.cloud)
+        write_text(tmp / "report.json", report.to_json())
 
 
 @click.group(

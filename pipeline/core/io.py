@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import shutil
 import tempfile
 import warnings
 from pathlib import Path
@@ -57,6 +58,33 @@ def atomic_path(path: os.PathLike) -> Iterator[Path]:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+@contextlib.contextmanager
+def atomic_folder(folder: os.PathLike, names: tuple) -> Iterator[Path]:
+    """Yield a temporary folder beside ``folder`` to write a set of files (``names``) into; on success the
+    set replaces ``folder``'s as a whole. When ``folder`` holds nothing but files of the set it is
+    swapped by renames (a reader sees the old set or the new one, never a mixture); otherwise the files
+    move in one by one. Temporary folders a killed run left behind are removed first."""
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    for stale in folder.parent.glob(f".{folder.name}.tmp-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.tmp-", dir=folder.parent))
+    try:
+        yield tmp
+        own = not folder.exists() or {p.name for p in folder.iterdir()} <= set(names)
+        if own:
+            old = tmp.with_name(tmp.name.replace(".tmp-", ".old-"))
+            if folder.exists():
+                os.replace(folder, old)
+            os.replace(tmp, folder)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            for p in sorted(tmp.iterdir(), key=lambda p: p.name == names[-1]):  # the last name last
+                os.replace(p, folder / p.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def write_text(path: os.PathLike, text: str) -> None:
