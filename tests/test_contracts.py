@@ -134,3 +134,16 @@ def test_estimators_take_open3d_clouds_as_well_as_arrays(name, torus):
     assert np.allclose(est.estimate(o3d_cloud), est.estimate(pts), atol=1e-6)
     back = PointCloud.from_open3d(PointCloud(pts, normals=est.estimate(pts)).to_open3d())
     assert np.allclose(back.points, pts) and back.normals is not None
+
+
+def test_one_call_api_for_notebooks():
+    import cmgpipe
+    from tests.conftest import sphere_points
+
+    p = sphere_points(3000)
+    n = cmgpipe.estimate_normals(p, method="pca", k=16)
+    assert n.shape == p.shape and np.median(np.abs((n * p).sum(1))) > 0.99
+    out = cmgpipe.estimate_normals(p, method="jet", orient="auto")
+    assert ((out * p).sum(1) > 0).mean() == 1.0  # outward: the top point faces +z
+    state, report = cmgpipe.reconstruct("sphere", points=5000, depth=5)
+    assert report.metrics["smd"] < 0.01 and state.mesh is not None
