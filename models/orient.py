@@ -24,67 +24,53 @@ import numpy as np
 from cmgpipe.core.errors import ConfigError, InputError
 from cmgpipe.core.registry import ORIENTERS
 from cmgpipe.geometry.metrics import orientation_uncertainty
-from cmgpipe.geometry.neighbours import knn, tangent_neighbours
+from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
 
 log = logging.getLogger(__name__)
 
 
-def _mst(points: np.ndarray, normals: np.ndarray, k: int):
-    """Symmetric minimum spanning tree (CSR) of the kNN graph. Edge weight 1 − |<n_i, n_j>| (Hoppe), plus how
-    steeply the edge leaves the tangent plane, |<p_j − p_i, n_i>| / |p_j − p_i| (an edge through a thin
+def _mst(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray):
+    """Symmetric minimum spanning tree (CSR) of the graph joining each point to its neighbours ``idx``
+    (N, K). Edge weight 1 − |<n_i, n_j>| (Hoppe), plus ``rise`` (N, K) (``edge_rise``: an edge through a thin
     part joins its two sides, whose normals are parallel but opposite), plus a tiny length term so that
     planar regions keep distinct weights."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import minimum_spanning_tree
 
     n = len(points)
-    k = int(min(k, n))
-    idx = knn(points, points, k)[:, 1:]
-    rows = np.repeat(np.arange(n), k - 1)
+    rows = np.repeat(np.arange(n), idx.shape[1])
     cols = idx.ravel()
     cos = np.abs(np.sum(normals[rows] * normals[cols], axis=1))
-    d = points[cols] - points[rows]
-    length = np.linalg.norm(d, axis=1)
-    rise = np.abs(np.sum(d * normals[rows], axis=1)) / np.maximum(length, 1e-30)  # leaves the tangent plane
-    w = (1.0 - cos) + rise + 1e-6 + 1e-3 * length / max(length.max(), 1e-30)
+    length = np.linalg.norm(points[cols] - points[rows], axis=1)
+    w = (1.0 - cos) + rise.ravel() + 1e-6 + 1e-3 * length / max(length.max(), 1e-30)
     g = coo_matrix((w, (rows, cols)), shape=(n, n)).tocsr()
     tree = minimum_spanning_tree(g.maximum(g.T))
     return tree.maximum(tree.T).tocsr()
 
 
-def propagate_signs(
-    points: np.ndarray,
-    normals: np.ndarray,
-    k: int = 16,
-    anchors: Optional[np.ndarray] = None,
-    anchor_signs: Optional[np.ndarray] = None,
-    tree=None,
-) -> Tuple[np.ndarray, np.ndarray]:
-    """Consistent signs by propagation over the kNN graph's minimum spanning tree (Hoppe et al. 1992).
+def _neighbourhood(points: np.ndarray, normals: np.ndarray, k: int):
+    """(idx (N, k−1), rise (N, k−1)): the one kNN query every step of an orientation shares."""
+    idx = knn(points, points, int(min(k, len(points))))[:, 1:]
+    return idx, edge_rise(points, normals, idx)
 
-    With ``anchors`` ((A,) indices whose sign is known: ``anchor_signs`` (A,) ±1 times the given normal),
-    every anchor is a source and every other point takes its sign from the nearest anchor along the tree,
-    so an error cannot travel far. A part of the tree without anchors is rooted at its highest point,
-    whose normal is set to face +z. One breadth-first pass over all parts (a virtual root joins the
-    sources). points, normals (N, 3) → ((N, 3) oriented normals, (N,) part label of each point)."""
+
+def propagate_signs(points: np.ndarray, normals: np.ndarray, tree) -> Tuple[np.ndarray, np.ndarray]:
+    """Consistent signs by propagation over a spanning ``tree`` of the points (``_mst``; Hoppe et al. 1992).
+
+    Each connected part is rooted at its highest point, whose normal is set to face +z, and every other
+    point takes its parent's sign times the sign of their normals' dot product. One breadth-first pass over
+    all parts (a virtual root joins the part roots), so many small parts cost no more than one.
+    points, normals (N, 3) → ((N, 3) oriented normals, (N,) part label of each point)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import breadth_first_order, connected_components
 
     n = len(points)
-    tree = _mst(points, normals, k) if tree is None else tree
-    ncomp, labels = connected_components(tree, directed=False)
-    src_sign = np.zeros(n, np.int8)
-    if anchors is not None and len(anchors):
-        src_sign[anchors] = np.where(np.asarray(anchor_signs) < 0, -1, 1)
-    has_anchor = np.zeros(ncomp, bool)
-    has_anchor[labels[src_sign != 0]] = True
+    _, labels = connected_components(tree, directed=False)
     order = np.lexsort((points[:, 2], labels))  # by part, then height: the last of each part is its top
-    last = np.r_[np.flatnonzero(np.diff(labels[order])), n - 1]
-    tops = order[last]
-    tops = tops[~has_anchor[labels[tops]]]
-    src_sign[tops] = np.where(normals[tops, 2] < 0, -1, 1)
-    sources = np.flatnonzero(src_sign)
-    virtual = coo_matrix((np.ones(len(sources)), (np.full(len(sources), n), sources)), shape=(n + 1, n + 1))
+    roots = order[np.r_[np.flatnonzero(np.diff(labels[order])), n - 1]]
+    root_sign = np.zeros(n, np.int8)
+    root_sign[roots] = np.where(normals[roots, 2] < 0, -1, 1)
+    virtual = coo_matrix((np.ones(len(roots)), (np.full(len(roots), n), roots)), shape=(n + 1, n + 1))
     t = tree.tocoo()
     graph = (coo_matrix((t.data, (t.row, t.col)), shape=(n + 1, n + 1)) + virtual + virtual.T).tocsr()
     bfs, pred = breadth_first_order(graph, n, directed=False, return_predecessors=True)
@@ -95,7 +81,7 @@ def propagate_signs(
     inner = parents != n
     same[inner] = np.where(np.sum(normals[nodes[inner]] * normals[parents[inner]], axis=1) < 0, -1, 1)
     for node, parent, f in zip(nodes.tolist(), parents.tolist(), same.tolist()):
-        sign[node] = src_sign[node] if parent == n else sign[parent] * f
+        sign[node] = root_sign[node] if parent == n else sign[parent] * f
     return (normals * sign[:n, None]).astype(np.float32), labels
 
 
@@ -103,14 +89,16 @@ def orient_mst(points: np.ndarray, normals: np.ndarray, k: int = 16) -> np.ndarr
     """Consistent orientation over a minimum spanning tree (Hoppe et al. 1992): signs flow from each
     connected part's highest point, whose normal is set to point up (+z). points, normals (N, 3) → (N, 3).
     (Open3D's orient_normals_consistent_tangent_plane does the same but can stall on planes.)"""
-    return propagate_signs(points, normals, k)[0]
+    return propagate_signs(points, normals, _mst(points, normals, *_neighbourhood(points, normals, k)))[0]
 
 
-def sign_vote(points: np.ndarray, normals: np.ndarray, k: int = 16, rounds: int = 5) -> np.ndarray:
+def sign_vote(
+    points: np.ndarray, normals: np.ndarray, k: int = 16, rounds: int = 5, neighbours=None
+) -> np.ndarray:
     """Flip each normal that disagrees with the sum of its k nearest neighbours' near its tangent plane
-    (|cos|-weighted vote; ``tangent_neighbours``), ``rounds`` times or until none flips: removes isolated
-    sign errors. (N, 3) → (N, 3)."""
-    idx, near = tangent_neighbours(points, normals, k)
+    (|cos|-weighted vote; ``tangent_neighbours``, or ``neighbours`` when the caller has them), ``rounds``
+    times or until none flips: removes isolated sign errors. (N, 3) → (N, 3)."""
+    idx, near = neighbours if neighbours is not None else tangent_neighbours(points, normals, k)
     out = normals.astype(np.float32).copy()
     for _ in range(rounds):
         flip = (np.einsum("nd,nkd->nk", out, out[idx]) * near).sum(1) < 0
@@ -142,14 +130,15 @@ def orient_propagate(
     at weak links of the tree measured worse: grazing views outvote the tree.) A part with more than
     ``warn_above`` of its points uncertain (``orientation_uncertainty``) is named in a warning.
     points, normals (N, 3); viewpoint (3,) or (N, 3) or None → (N, 3)."""
-    tree = _mst(points, normals, k)
-    out, labels = propagate_signs(points, normals, k, tree=tree)
+    idx, rise = _neighbourhood(points, normals, k)
+    near = (idx, rise < 0.5)  # tangent_neighbours, from the same query
+    out, labels = propagate_signs(points, normals, _mst(points, normals, idx, rise))
     if viewpoint is not None:  # each connected part takes the sign its scanners give
         cos = view_cosines(points, out, viewpoint)
         score = np.bincount(labels, weights=cos * np.abs(cos), minlength=labels.max() + 1)
         out = np.where((score[labels] < 0)[:, None], -out, out)
-    out = sign_vote(points, out, k, vote_rounds)
-    bad = orientation_uncertainty(points, out, k, per_point=True)
+    out = sign_vote(points, out, k, vote_rounds, neighbours=near)
+    bad = orientation_uncertainty(points, out, k, per_point=True, neighbours=near)
     counts = np.bincount(labels)
     frac = np.bincount(labels, weights=bad, minlength=len(counts)) / np.maximum(counts, 1)
     for part in np.flatnonzero((frac > warn_above) & (counts >= 50)):
@@ -250,20 +239,12 @@ class PropagateOrienter:
 
 @ORIENTERS.register("auto")
 @dataclass(frozen=True)
-class AutoOrienter:
+class AutoOrienter(PropagateOrienter):
     """The default: ``propagate``, which uses the scan's sensor positions (PCD VIEWPOINT, per-point scanners)
     when it has them."""
 
-    k: int = 16
-
-    def __post_init__(self):
-        MSTOrienter(self.k)
-
     def choice(self, viewpoint) -> str:
         return "propagate with sensor positions" if viewpoint is not None else "propagate"
-
-    def orient(self, points, normals, viewpoint=None, **kw) -> np.ndarray:
-        return orient_propagate(points, normals, viewpoint, self.k)
 
 
 @ORIENTERS.register("none")

@@ -14,7 +14,7 @@ from cmgpipe.geometry.closest import closest_on_mesh
 from cmgpipe.geometry.metrics import orientation_error_rate, orientation_uncertainty
 from cmgpipe.geometry.scanner import simulate_scan
 from cmgpipe.geometry.shapes import make_shape
-from cmgpipe.models.orient import orient_mst, orient_propagate, orient_viewpoint, propagate_signs
+from cmgpipe.models.orient import orient_mst, orient_propagate, orient_viewpoint
 from cmgpipe.models.pca import PCAEstimator
 from tests.conftest import run_cli, sphere_points
 
@@ -65,14 +65,13 @@ def test_propagation_orients_every_part_and_names_an_uncertain_one(caplog):
         out = orient_propagate(pts, truth * signs)
     assert orientation_error_rate(out[:6000], truth[:6000]) == 0.0  # both spheres outward (top faces +z)
     assert len([r for r in caplog.records if "part" in r.message and "uncertain" in r.message]) >= 1
-    assert all("around [ " in r.message or "around [" in r.message for r in caplog.records)
+    assert all("around [" in r.message for r in caplog.records)
 
 
-def test_anchored_propagation_takes_each_region_from_its_nearest_anchor():
+def test_propagation_over_the_tree_turns_an_inward_sphere_outward():
     p = sphere_points(3000)
-    n = -p  # all inward
-    out, labels = propagate_signs(p, n, anchors=np.array([0]), anchor_signs=np.array([-1.0]))
-    assert orientation_error_rate(out, p) == 0.0 and len(np.unique(labels)) == 1
+    out = orient_mst(p, -p)  # all inward; the top point must face +z, and everything follows it
+    assert orientation_error_rate(out, p) == 0.0
 
 
 @pytest.mark.parametrize("method", [orient_mst, orient_propagate])

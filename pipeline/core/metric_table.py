@@ -7,7 +7,7 @@ that is not here is not shown anywhere.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Iterable, List, Optional
+from typing import Dict, List, Optional
 
 
 @dataclass(frozen=True)
@@ -163,10 +163,9 @@ METRICS: Dict[str, Metric] = {
 }
 
 
-def headline(names: Optional[Iterable[str]] = None) -> List[Metric]:
-    """The headline metrics in table order (restricted to ``names`` when given)."""
-    keep = None if names is None else set(names)
-    return [m for m in METRICS.values() if m.headline and (keep is None or m.name in keep)]
+def headline() -> List[Metric]:
+    """The headline metrics in table order."""
+    return [m for m in METRICS.values() if m.headline]
 
 
 def by_family(family: str) -> List[str]:

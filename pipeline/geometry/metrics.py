@@ -123,13 +123,16 @@ def orientation_error_rate(normals: np.ndarray, reference: np.ndarray) -> float:
     return float(np.mean(np.sum(normals[ok] * reference[ok], axis=1) < 0)) if ok.any() else float("nan")
 
 
-def orientation_uncertainty(points: np.ndarray, normals: np.ndarray, k: int = 16, per_point: bool = False):
+def orientation_uncertainty(
+    points: np.ndarray, normals: np.ndarray, k: int = 16, per_point: bool = False, neighbours=None
+):
     """Orientation confidence without ground truth: the fraction of points whose sign their neighbours do
     not confirm. Agreement a_i = Σ_j <n_i, n_j> / Σ_j |<n_i, n_j>| over the k nearest that lie near its
     tangent plane (``tangent_neighbours``: not across a thin part); a point is uncertain when a_i < 0.5
     (flipped against its neighbourhood, or among neighbours that disagree). 0 on a smooth, consistently
-    oriented surface. (N,) bool with ``per_point``."""
-    idx, near = tangent_neighbours(points, normals, k)
+    oriented surface. (N,) bool with ``per_point``. ``neighbours``: ``tangent_neighbours``' result when the
+    caller has it (it does not change when signs flip)."""
+    idx, near = neighbours if neighbours is not None else tangent_neighbours(points, normals, k)
     dots = np.einsum("nd,nkd->nk", normals, normals[idx]) * near
     agree = dots.sum(1) / np.maximum(np.abs(dots).sum(1), 1e-12)
     bad = agree < 0.5

@@ -29,11 +29,16 @@ def pca_normals_from_neighbors(nbrs: np.ndarray) -> np.ndarray:
     return smallest_eigvec(cov).astype(np.float32)
 
 
+def edge_rise(points: np.ndarray, normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(N, K) how steeply each edge to a neighbour leaves the point's tangent plane,
+    |<p_j − p_i, n_i>| / |p_j − p_i|, for (N, K) neighbour indices ``idx`` (sign-free in the normals)."""
+    d = points[idx] - points[:, None, :]
+    return np.abs(np.sum(d * normals[:, None, :], axis=2)) / np.maximum(np.linalg.norm(d, axis=2), 1e-30)
+
+
 def tangent_neighbours(points: np.ndarray, normals: np.ndarray, k: int = 16, max_rise: float = 0.5):
     """The k nearest neighbours of each point (self excluded) and a (N, k−1) mask of those that lie near
-    its tangent plane: |<p_j − p_i, n_i>| / |p_j − p_i| < ``max_rise``. The others are across a thin
-    part or a sharp edge, where the normals need not agree. → ((N, k−1) int64, (N, k−1) bool)."""
+    its tangent plane (``edge_rise`` < ``max_rise``). The others are across a thin part or a sharp edge,
+    where the normals need not agree. → ((N, k−1) int64, (N, k−1) bool)."""
     idx = knn(points, points, min(k, len(points)))[:, 1:]
-    d = points[idx] - points[:, None, :]
-    rise = np.abs(np.einsum("nkd,nd->nk", d, normals)) / np.maximum(np.linalg.norm(d, axis=2), 1e-30)
-    return idx, rise < max_rise
+    return idx, edge_rise(points, normals, idx) < max_rise
