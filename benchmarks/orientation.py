@@ -9,6 +9,7 @@ scans (``bun.conf``, subsampled) when ``../shared`` is present. ``--million``: s
 each in its own process with a time limit.
 
     python benchmarks/orientation.py [--points 40000] [--noise 0.006] [--estimators pca,cmgnet] [--million]
+    python benchmarks/orientation.py --million --no-table
 """
 
 from __future__ import annotations
@@ -164,19 +165,22 @@ def main():
     ap.add_argument("--estimators", default="pca,cmgnet")
     ap.add_argument("--orient", default="mst,viewpoint,propagate")
     ap.add_argument("--million", action="store_true")
+    ap.add_argument("--no-table", action="store_true", help="only the 1M-point timing (with --million)")
     ap.add_argument("--limit", type=float, default=600.0, help="seconds allowed per 1M-point orientation")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     from cmgpipe.models.cmgnet.runtime import tune_allocator
 
     tune_allocator()
-    res = {"rows": run(a.points, a.noise, a.estimators.split(","), a.orient.split(","))}
+    rows = [] if a.no_table else run(a.points, a.noise, a.estimators.split(","), a.orient.split(","))
+    res = {"rows": rows}
     if a.million:
         res["million_seconds"] = million(a.limit)
     if a.json:
         print(json.dumps(res, indent=1))
     else:
-        print(markdown(res["rows"]))
+        if rows:
+            print(markdown(rows))
         if a.million:
             print(f"\n1M points, seconds to orient: {res['million_seconds']}")
 
