@@ -65,6 +65,10 @@ class JetEstimator:
         if int(self.k) < need:
             raise ConfigError(f"jet: degree {self.degree} needs k >= {need}")
 
+    def support(self) -> int:
+        """Neighbours each normal reads (tiled runs size their halo by it)."""
+        return int(self.k)
+
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
         pts = check_points(points, int(self.k))

@@ -34,6 +34,12 @@ class PCAEstimator:
         if self.radius is not None and not self.radius > 0:
             raise ConfigError("pca: radius must be positive")
 
+    def support(self) -> int:
+        """Neighbours each normal reads (tiled runs size their halo by it)."""
+        if self.radius is not None:
+            raise ConfigError("pca: a radius neighbourhood cannot run in tiles; give k instead")
+        return int(self.k)
+
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
         import open3d as o3d

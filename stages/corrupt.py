@@ -108,6 +108,7 @@ class Corrupt(Stage):
                 indices=cloud.indices,
                 origin=_extend_origins(cloud.origin, len(extra), rng),
                 meta={**cloud.meta, "outliers": len(extra)},
+                offset=cloud.offset,
             )
         meta = {**cloud.meta, "noise": self.noise, "density": self.density, "outlier_fraction": self.outliers}
         return state.replace(cloud=cloud.replace(normals=None, meta=meta))

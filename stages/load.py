@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
+
 from cmgpipe.core import pcpnet
 from cmgpipe.core.data import Mesh, PointCloud, State, rng_for
 from cmgpipe.core.errors import ConfigError
@@ -29,8 +31,13 @@ def fresh_state(state: State, **fields) -> State:
 def sampled_state(state: State, mesh: Mesh, points: int, tag: str) -> State:
     """State with ``points`` samples of ``mesh`` (exact normals), the mesh as ground truth."""
     pts, nrm, _ = sample_mesh(mesh, points, rng_for(state.seed, tag))
-    cloud = PointCloud(pts, gt_normals=nrm, meta=dict(mesh.meta))
+    cloud = PointCloud(pts, gt_normals=nrm, meta=dict(mesh.meta), offset=mesh.offset)
     return fresh_state(state, cloud=cloud, gt_mesh=mesh, clean=cloud, scale=mesh.bbox_diagonal())
+
+
+def _zero_if_none(offset):
+    """A GT mesh takes its scan's offset, none included (it must not pick its own)."""
+    return np.zeros(3) if offset is None else offset
 
 
 def _check_points(points: int) -> None:
@@ -84,13 +91,15 @@ class LoadFile(Stage):
     def apply(self, state: State) -> State:
         self.validate()
         path = Path(self.path)
-        gt_mesh = read_mesh(self.gt) if self.gt else None
         if is_mesh_file(path):
-            s = sampled_state(state, read_mesh(path), self.points, f"file:{path.name}")
-            if gt_mesh is not None:
+            mesh = read_mesh(path)
+            s = sampled_state(state, mesh, self.points, f"file:{path.name}")
+            if self.gt:
+                gt_mesh = read_mesh(self.gt, offset=_zero_if_none(mesh.offset))
                 s = s.replace(gt_mesh=gt_mesh, scale=gt_mesh.bbox_diagonal())
             return self._with_indices(s)
         cloud = read_cloud(path)
+        gt_mesh = read_mesh(self.gt, offset=_zero_if_none(cloud.offset)) if self.gt else None
         clean = cloud if cloud.gt_normals is not None else None
         clean_path = pcpnet.clean_path(path)
         if clean_path is not None and clean_path.exists():
@@ -128,8 +137,11 @@ class LoadResult(Stage):
     def apply(self, state: State) -> State:
         self.validate()
         gt_mesh = read_mesh(self.gt)
+        same = _zero_if_none(gt_mesh.offset)
         fields = (
-            {"mesh": read_mesh(self.path)} if is_mesh_file(self.path) else {"cloud": read_cloud(self.path)}
+            {"mesh": read_mesh(self.path, same)}
+            if is_mesh_file(self.path)
+            else {"cloud": read_cloud(self.path, same)}
         )
         return fresh_state(state, gt_mesh=gt_mesh, scale=gt_mesh.bbox_diagonal(), **fields)
 

@@ -32,7 +32,7 @@ class Reconstruct(Stage):
         mesh = backend.reconstruct(cloud.points, cloud.normals)
         if len(mesh.faces) == 0:
             raise InputError("reconstruct: Poisson produced an empty mesh")
-        return state.replace(mesh=mesh)
+        return state.replace(mesh=mesh.replace(offset=cloud.offset) if cloud.offset is not None else mesh)
 
     def summary(self, state):
         m = state.mesh

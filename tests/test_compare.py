@@ -126,9 +126,12 @@ def test_cli_compare_exit_codes(tmp_path):
     assert r.exit_code == 2 and "unknown shape" in r.stderr
 
 
-def test_parallel_jobs_give_the_same_rows(tmp_path):
+def test_a_local_dask_cluster_gives_the_same_rows(tmp_path):
+    from cmgpipe.core.executors import DaskExecutor
+
     cells = grid(["torus"], [0.006], ["pca:k=12", "jet"], points=2000, downstream=False)
     serial = cmp.run_grid(cells, tmp_path / "a", progress=False)
-    parallel = cmp.run_grid(cells, tmp_path / "b", jobs=2, progress=False)
+    with DaskExecutor(workers=2) as ex:
+        parallel = cmp.run_grid(cells, tmp_path / "b", executor=ex, progress=False)
     for a, b in zip(serial, parallel):
         assert a["key"] == b["key"] and a["normal_cnd_deg"] == b["normal_cnd_deg"]

@@ -87,7 +87,8 @@ def test_las_reads_scaled_coordinates(tmp_path):
     las.x, las.y, las.z = p[:, 0], p[:, 1], p[:, 2]
     las.write(str(tmp_path / "a.las"))
     c = read_cloud(tmp_path / "a.las")
-    assert np.abs(c.points.astype(np.float64) - p).max() < 0.01
+    assert np.abs(c.world_points() - p).max() < 0.001  # the file's own quantisation
+    assert c.offset is not None and np.abs(c.points).max() < 2  # local float32 frame
 
 
 @pytest.mark.parametrize("suffix", [".ply", ".obj", ".off", ".stl"])

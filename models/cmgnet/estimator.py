@@ -119,6 +119,10 @@ class CMGNetEstimator:
             )
         return MODELS.load(path, str(resolve_device(self.device)))
 
+    def support(self) -> int:
+        """Neighbours a patch spans (tiled runs size their halo by it)."""
+        return int(self.load()[0].cfg.neighbours_needed)
+
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
         from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used

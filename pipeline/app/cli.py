@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import sys
+import time
 from pathlib import Path
 
 import click
@@ -19,12 +21,14 @@ from cmgpipe.app.plots import make_plots, write_html
 from cmgpipe.app.train import train
 from cmgpipe.core.composition import Pipeline
 from cmgpipe.core.errors import CmgpipeError
+from cmgpipe.core.executors import SCHEDULER_ENV, describe, make_executor
 from cmgpipe.core.io import atomic_folder, write_cloud, write_mesh, write_normals, write_text
 from cmgpipe.core.metric_table import format_table
 from cmgpipe.core.registry import DENOISERS, ESTIMATORS, ORIENTERS, RECONSTRUCTORS, STAGES
 from cmgpipe.core.specs import key_values
 from cmgpipe.geometry.shapes import SHAPES
 
+log = logging.getLogger("cmgpipe")
 EXIT_USAGE = 2
 CMGNET_KEYS = ("weights", "preset", "precision", "seeds", "views", "refine_deg")
 
@@ -84,8 +88,62 @@ def estimator_options(f):
     return wrapper
 
 
+def executor_options(f):
+    """--workers and --scheduler, passed on as ``executor``: a factory of the executor (in-process, a local
+    Dask cluster, or an existing one; ``cmgpipe.core.executors.make_executor``)."""
+
+    @click.option(
+        "--workers",
+        "--jobs",
+        "workers",
+        type=click.IntRange(min=1),
+        default=1,
+        show_default=True,
+        help="Worker processes of a local Dask cluster (1: run in this process).",
+    )
+    @click.option(
+        "--scheduler",
+        metavar="ADDRESS",
+        help=f"An existing Dask cluster, e.g. tcp://HOST:8786 (default: ${SCHEDULER_ENV} when set).",
+    )
+    @functools.wraps(f)
+    def wrapper(*args, workers, scheduler, **kw):
+        return f(*args, executor=functools.partial(make_executor, workers, scheduler), **kw)
+
+    return wrapper
+
+
 def _opts():
     return click.get_current_context().obj
+
+
+def surface_options(f):
+    """--orient, --denoise, --reconstructor, --depth and --trim (reconstruct and batch)."""
+    for option in reversed(SURFACE_OPTIONS):
+        f = option(f)
+    return f
+
+
+SURFACE_OPTIONS = [
+    click.option(
+        "--orient",
+        type=RegistryChoice(ORIENTERS),
+        default="auto",
+        show_default=True,
+        help="auto: propagate, with the scan's sensor positions when it has them (see `cmgpipe methods`).",
+    ),
+    click.option(
+        "--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising."
+    ),
+    click.option("--reconstructor", type=RegistryChoice(RECONSTRUCTORS), default="open3d", show_default=True),
+    click.option("--depth", type=click.IntRange(1, 12), help="Poisson octree depth (default 8)."),
+    click.option(
+        "--trim",
+        "trim_quantile",
+        type=click.FloatRange(0, 1, max_open=True),
+        help="Remove Poisson vertices below this density quantile (open3d).",
+    ),
+]
 
 
 OUTPUTS = ("mesh.ply", "points.ply", "report.json")
@@ -148,24 +206,7 @@ def cli(**shared):
 )
 @click.option("--gt", type=click.Path(dir_okay=False), help="Ground-truth mesh for scoring a scan.")
 @estimator_options
-@click.option(
-    "--orient",
-    type=RegistryChoice(ORIENTERS),
-    default="auto",
-    show_default=True,
-    help="auto: propagate, with the scan's sensor positions when it has them (see `cmgpipe methods`).",
-)
-@click.option(
-    "--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising."
-)
-@click.option("--reconstructor", type=RegistryChoice(RECONSTRUCTORS), default="open3d", show_default=True)
-@click.option("--depth", type=click.IntRange(1, 12), help="Poisson octree depth (default 8).")
-@click.option(
-    "--trim",
-    "trim_quantile",
-    type=click.FloatRange(0, 1, max_open=True),
-    help="Remove Poisson vertices below this density quantile (open3d).",
-)
+@surface_options
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as one JSON object.")
 @click.option(
     "-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder."
@@ -229,17 +270,32 @@ def reconstruct(
     "out_path",
     required=True,
     type=click.Path(dir_okay=False),
-    help="Output: .ply/.pcd/.xyz (points with normals) or .normals (one row per query point).",
+    help="Output: .ply/.pcd/.xyz/.las/.laz (points with normals; LAS keeps the input's dimensions) or "
+    ".normals (one row per query point).",
 )
 @estimator_options
 @click.option("--indices", type=click.Path(dir_okay=False), help="PCPNet .pidx: estimate only these points.")
 @click.option("--orient", type=RegistryChoice(ORIENTERS), default="none", show_default=True)
-def normals(input, out_path, estimator, estimator_params, indices, orient):
+@click.option(
+    "--tile-points",
+    type=click.IntRange(min=1000),
+    help="Run in tiles of about this many points (clouds larger than memory: LAS/LAZ streamed, "
+    "output .las/.laz/.ply/.normals); results equal the untiled run's.",
+)
+@executor_options
+def normals(input, out_path, estimator, estimator_params, indices, orient, tile_points, executor):
     """Estimate normals of a point cloud INPUT and write them to OUT."""
     o = _opts()
     out = Path(out_path)
-    if out.suffix.lower() not in (".ply", ".pcd", ".xyz", ".normals"):
-        raise CmgpipeError(f"{out}: output must be .ply, .pcd, .xyz or .normals")
+    if out.suffix.lower() not in (".ply", ".pcd", ".xyz", ".las", ".laz", ".normals"):
+        raise CmgpipeError(f"{out}: output must be .ply, .pcd, .xyz, .las, .laz or .normals")
+    if tile_points:
+        if indices or orient != "none":
+            raise CmgpipeError(
+                "--tile-points computes unoriented normals of every point (no --indices/--orient)"
+            )
+        _tiled_normals(input, out, estimator, estimator_params, tile_points, executor, o)
+        return
     pipe = recipes.normals_pipeline(
         input, estimator, estimator_params, orient, indices=indices, seed=o.seed_or(0)
     )
@@ -251,6 +307,24 @@ def normals(input, out_path, estimator, estimator_params, indices, orient):
         write_cloud(out, c if c.indices is None else c.subset(c.indices))
     if not o.quiet:
         click.echo(f"wrote {len(c.query_indices)} normals to {out} ({report.total_seconds:.2f} s)")
+
+
+def _tiled_normals(input, out, estimator, estimator_params, tile_points, executor, o):
+    from cmgpipe.app.tiles import normals_in_tiles  # the tiled path's imports stay off the others
+
+    if not Path(input).exists():
+        raise CmgpipeError(f"{input}: no such file")
+    t0 = time.perf_counter()
+    with executor() as ex:
+        log.info(describe(ex))
+        stats = normals_in_tiles(
+            input, out, estimator, estimator_params, tile_points, ex, o.device, progress=o.progress
+        )
+    if not o.quiet:
+        click.echo(
+            f"wrote {stats['points']} normals to {out} in {stats['tiles']} tiles "
+            f"({time.perf_counter() - t0:.1f} s)"
+        )
 
 
 @cli.command()
@@ -296,15 +370,25 @@ def methods():
         click.echo("\n".join("  " + line for line in reg.describe().splitlines()))
 
 
-def _load_pipeline(path):
+def _pipeline_text(path) -> str:
     p = Path(path)
     if not p.exists():
         raise CmgpipeError(f"{p}: no such file")
     try:
-        text = p.read_text()
+        return p.read_text()
     except UnicodeDecodeError:
         raise CmgpipeError(f"{p}: not a text (YAML) file") from None
-    return Pipeline.from_yaml(text)
+
+
+def _load_pipeline(path):
+    return Pipeline.from_yaml(_pipeline_text(path))
+
+
+def _pipeline_config(path) -> dict:
+    """A pipeline YAML as data (for ``batch``: its read step gets each scan)."""
+    from cmgpipe.core.composition import parse_yaml
+
+    return parse_yaml(_pipeline_text(path))
 
 
 @cli.command()
@@ -367,9 +451,7 @@ def validate(pipeline_file):
 @click.option(
     "--downstream/--no-downstream", default=True, show_default=True, help="Reconstruct and score surfaces."
 )
-@click.option(
-    "--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Cells in parallel processes."
-)
+@executor_options
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False))
 def compare(
     shapes,
@@ -384,7 +466,7 @@ def compare(
     depth,
     points,
     downstream,
-    jobs,
+    executor,
     out_dir,
 ):
     """Compare normal estimators on normal accuracy and downstream reconstruction (resumable)."""
@@ -404,7 +486,9 @@ def compare(
         downstream=downstream,
         scan=scan or 0,
     )
-    rows = run_grid(grid.cells(), out_dir, jobs=jobs, progress=o.progress)
+    with executor() as ex:
+        log.info(describe(ex))
+        rows = run_grid(grid.cells(), out_dir, executor=ex, progress=o.progress)
     write_tables(rows, out_dir)
     write_html(rows, make_plots(rows, out_dir), out_dir)
     bad = [r for r in rows if r["status"] != "ok"]
@@ -417,6 +501,91 @@ def compare(
                 f"failed: {r['shape_name']} noise {r['noise']:g} {r['estimator']}: {r['error']}", err=True
             )
         click.echo(f"error: {len(bad)} of {len(rows)} cells failed", err=True)
+        sys.exit(1)
+
+
+@cli.command()
+@click.argument("inputs", nargs=-1, required=True)
+@click.option("--gt", type=click.Path(dir_okay=False), help="Ground-truth mesh for every scan.")
+@click.option(
+    "--gt-pattern",
+    metavar="PATTERN",
+    help="Each scan's ground truth: a path with {stem}, {name} or {parent}, e.g. 'gt/{stem}.ply'.",
+)
+@click.option(
+    "--pipeline",
+    "pipeline_file",
+    type=click.Path(dir_okay=False),
+    help="Run this pipeline YAML on each scan (its read step gets the scan) instead of the options below.",
+)
+@click.option(
+    "--points",
+    type=click.IntRange(min=1),
+    default=100_000,
+    show_default=True,
+    help="Points sampled from mesh inputs.",
+)
+@estimator_options
+@surface_options
+@executor_options
+@click.option(
+    "-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder."
+)
+def batch(
+    inputs,
+    gt,
+    gt_pattern,
+    pipeline_file,
+    points,
+    estimator,
+    estimator_params,
+    orient,
+    denoise,
+    reconstructor,
+    depth,
+    trim_quantile,
+    executor,
+    out_dir,
+):
+    """Reconstruct many scans: INPUTS are files, folders (recursive), globs or .lst files (a path per
+    line). Writes OUT/scans/<name>/, results.csv, results.json, summary.md, report.html. Rerunning the same
+    command skips the scans already done; a failing scan is recorded and the rest go on (exit status 1)."""
+    from cmgpipe.app.batch import check_work, expand_inputs, make_jobs, run_batch, write_results
+
+    o = _opts()
+    if gt and gt_pattern:
+        raise CmgpipeError("give --gt or --gt-pattern, not both")
+    if pipeline_file:
+        work = {"pipeline": _pipeline_config(pipeline_file)}
+    else:
+        rparams = {k: v for k, v in (("depth", depth), ("trim_quantile", trim_quantile)) if v is not None}
+        work = {
+            "reconstruct": {
+                "points": points,
+                "estimator": estimator,
+                "estimator_params": estimator_params,
+                "orient": orient,
+                "denoise": denoise,
+                "reconstructor": reconstructor,
+                "reconstructor_params": rparams,
+            }
+        }
+    check_work(work)
+    jobs = make_jobs(expand_inputs(inputs), work, o.seed_or(0), gt, gt_pattern)
+    with executor() as ex:
+        log.info(describe(ex))
+        if ex.dashboard_link and not o.quiet:
+            click.echo(f"Dask dashboard: {ex.dashboard_link}", err=True)
+        rows = run_batch(jobs, out_dir, executor=ex, progress=o.progress)
+    write_results(rows, out_dir)
+    bad = [r for r in rows if r["status"] != "ok"]
+    if not o.quiet:
+        click.echo((Path(out_dir) / "summary.md").read_text())
+        click.echo(f"wrote {out_dir}/scans/, results.csv, results.json, summary.md, report.html")
+    if bad:
+        for r in bad:
+            click.echo(f"failed: {r['name']}: {r['error']}", err=True)
+        click.echo(f"error: {len(bad)} of {len(rows)} scans failed", err=True)
         sys.exit(1)
 
 

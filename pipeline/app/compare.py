@@ -26,6 +26,7 @@ from cmgpipe.app import recipes
 from cmgpipe.core import pcpnet
 from cmgpipe.core.composition import Pipeline
 from cmgpipe.core.errors import CmgpipeError, ConfigError
+from cmgpipe.core.executors import InProcess
 from cmgpipe.core.io import MESH_READERS, atomic_path, suffixes, write_mesh, write_text
 from cmgpipe.core.metric_table import METRICS, by_family
 from cmgpipe.core.registry import ESTIMATORS, ORIENTERS, RECONSTRUCTORS, parameter_names
@@ -277,32 +278,33 @@ def finished(out: Path, cell: Cell) -> Optional[dict]:
     return None
 
 
-def run_grid(cells: List[Cell], out_dir, jobs: int = 1, progress: bool = True) -> List[dict]:
-    """Run every cell not finished yet (in ``jobs`` processes) → all rows in grid order."""
+def run_grid(cells: List[Cell], out_dir, executor=None, progress: bool = True) -> List[dict]:
+    """Run every cell not finished yet (on ``executor``, default this process) → all rows in grid order."""
     from tqdm.auto import tqdm
 
     out = Path(out_dir)
     (out / "cells").mkdir(parents=True, exist_ok=True)
     (out / "meshes").mkdir(parents=True, exist_ok=True)
     rows = {c.key: finished(out, c) for c in cells}
-    todo = [c for c in cells if rows[c.key] is None]
+    todo = {c.key: (c, str(out)) for c in cells if rows[c.key] is None}
     log.info("%d cells, %d already finished", len(cells), len(cells) - len(todo))
     bar = tqdm(total=len(cells), initial=len(cells) - len(todo), unit="cell", disable=not progress)
-    if jobs <= 1:
-        for c in todo:
-            rows[c.key] = run_cell(c, str(out))
-            bar.update(1)
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(run_cell, c, str(out)): c for c in todo}
-            for f in as_completed(futs):
-                rows[futs[f].key] = f.result()
-                bar.update(1)
+    for key, ok, row in (executor or InProcess()).map_unordered(run_cell, todo):
+        rows[key] = row if ok else _lost_row(todo[key][0], row)
+        bar.update(1)
     bar.close()
     return [rows[c.key] for c in cells]
+
+
+def _lost_row(cell: Cell, error: BaseException) -> dict:
+    """The row of a cell whose worker was lost (run_cell records its own errors)."""
+    return {
+        "key": cell.key,
+        **dataclasses.asdict(cell),
+        "shape_name": cell.shape_name,
+        "status": "error",
+        "error": f"{type(error).__name__}: {error}".splitlines()[0],
+    }
 
 
 CSV_COLUMNS = [

@@ -65,7 +65,10 @@ def shared_options():
             help="Logging level (default warning).",
         ),
         click.Option(
-            ["--quiet"], is_flag=True, default=None, help="Only errors: no table, no progress, no warnings."
+            ["-q", "--quiet"],
+            is_flag=True,
+            default=None,
+            help="Only errors: no table, no progress, no warnings.",
         ),
     ]
 

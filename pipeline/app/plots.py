@@ -169,6 +169,12 @@ def _md_table_to_html(md: str) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
+STYLE = """body{font-family:sans-serif;max-width:1200px;margin:2em auto}
+table{border-collapse:collapse;margin:1em 0}
+td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}figure{display:inline-block;margin:6px}
+img{max-width:560px}"""
+
+
 def write_html(rows, plots: Dict[str, List[str]], out_dir) -> Path:
     """One self-contained report.html: tables and every image embedded as base64."""
     out = Path(out_dir)
@@ -202,10 +208,7 @@ def write_html(rows, plots: Dict[str, List[str]], out_dir) -> Path:
         )
         failed = f"<h2>Failed cells</h2><ul>{items}</ul>"
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>cmgpipe compare</title>
-<style>body{{font-family:sans-serif;max-width:1200px;margin:2em auto}}
-table{{border-collapse:collapse;margin:1em 0}}
-td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}figure{{display:inline-block;margin:6px}}
-img{{max-width:560px}}</style></head><body>
+<style>{STYLE}</style></head><body>
 <h1>Normal estimators: accuracy and downstream quality</h1>
 <p>{len(ok)} cells ok, {len(bad)} failed. Orientation: {html.escape(orient)} (oracle: sign from ground truth).
 Angles are unoriented, in degrees; lengths are fractions of the GT bounding-box diagonal.
@@ -216,6 +219,36 @@ Values are means over shapes.</p>
 <h2>Accuracy against time</h2>{"".join(img(n) for n in plots["pareto"])}
 <h2>Per-point errors</h2>{"".join(img(n) for n in plots["errors"])}
 {failed}
+</body></html>"""
+    write_text(out / "report.html", doc)
+    return out / "report.html"
+
+
+def write_batch_html(rows, summary_md: str, out_dir) -> Path:
+    """report.html of a batch: the summary table, each scan's outputs linked, failures listed."""
+    out = Path(out_dir)
+    links = "".join(
+        f'<li>{html.escape(r["name"])}: <a href="scans/{html.escape(r["name"])}/mesh.ply">mesh.ply</a>, '
+        f'<a href="scans/{html.escape(r["name"])}/points.ply">points.ply</a>, '
+        f'<a href="scans/{html.escape(r["name"])}/report.json">report.json</a></li>'
+        for r in rows
+        if r["status"] == "ok"
+    )
+    body = _md_table_to_html("\n".join(ln for ln in summary_md.splitlines() if ln.startswith("|")))
+    failed = [r for r in rows if r["status"] != "ok"]
+    fail_html = (
+        "<h2>Failed scans</h2><ul>"
+        + "".join(f"<li>{html.escape(r['name'])}: {html.escape(r['error'])}</li>" for r in failed)
+        + "</ul>"
+        if failed
+        else ""
+    )
+    doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>cmgpipe batch</title>
+<style>{STYLE}</style></head><body>
+<h1>Batch: {len(rows) - len(failed)} of {len(rows)} scans ok</h1>
+<p>Lengths are fractions of each scan's GT bounding-box diagonal; angles in degrees; seconds and peak
+resident memory (MB) per scan, on its worker.</p>
+{body}<h2>Outputs</h2><ul>{links}</ul>{fail_html}
 </body></html>"""
     write_text(out / "report.html", doc)
     return out / "report.html"

@@ -111,16 +111,20 @@ class Pipeline:
 
     @classmethod
     def from_yaml(cls, text: str) -> "Pipeline":
-        import yaml
-
-        try:
-            cfg = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise ConfigError(f"invalid YAML: {str(e).splitlines()[0]}") from None
-        except RecursionError:
-            raise ConfigError("invalid YAML: nested too deeply") from None
-        return cls.from_config(cfg)
+        return cls.from_config(parse_yaml(text))
 
     def __repr__(self):
         inner = ", ".join(f"{n}={s!r}" for n, s in self.steps)
         return f"Pipeline([{inner}], seed={self.seed})"
+
+
+def parse_yaml(text: str):
+    """YAML text → data; malformed YAML is a one-line ConfigError."""
+    import yaml
+
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"invalid YAML: {str(e).splitlines()[0]}") from None
+    except RecursionError:
+        raise ConfigError("invalid YAML: nested too deeply") from None

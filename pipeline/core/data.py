@@ -1,6 +1,7 @@
 """Data containers that travel between stages.
 
-``PointCloud`` and ``Mesh`` hold numpy arrays (float32 coordinates); ``State`` bundles the
+``PointCloud`` and ``Mesh`` hold numpy arrays (float32 coordinates, plus a float64 ``offset`` for
+georeferenced data: world = points + offset); ``State`` bundles the
 current cloud, the reconstruction, the ground truth and the metrics so far (PDAL's PointView).
 All containers are frozen dataclasses: stages return new objects via ``replace``.
 """
@@ -36,6 +37,8 @@ class PointCloud:
         origin: float32 sensor position: (3,) for the whole cloud, or (N, 3), the scanner that saw each
             point (merged multi-view scans); None when unknown.
         meta: free-form metadata (source file, corruption record, ...).
+        offset: (3,) float64 added to ``points`` (and ``origin``) to give world coordinates, or None.
+            Readers subtract it in float64 from coordinates far from zero (UTM), writers add it back.
     """
 
     points: np.ndarray
@@ -45,10 +48,12 @@ class PointCloud:
     indices: Optional[np.ndarray] = None
     origin: Optional[np.ndarray] = None
     meta: dict = field(default_factory=dict)
+    offset: Optional[np.ndarray] = None
 
     def __post_init__(self):
         pts = _as_points(self.points)
         object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "offset", _as_offset(self.offset))
         for name in ("normals", "colors", "gt_normals"):
             val = getattr(self, name)
             if val is not None:
@@ -104,6 +109,10 @@ class PointCloud:
         """Length of the axis-aligned bounding-box diagonal (float)."""
         return bbox_diagonal(self.points)
 
+    def world_points(self) -> np.ndarray:
+        """(N, 3) float64 coordinates with the offset added back."""
+        return world(self.points, self.offset)
+
     @classmethod
     def from_open3d(cls, pc, **meta) -> "PointCloud":
         """An ``open3d.geometry.PointCloud`` (points, and normals and colours when it has them)."""
@@ -115,9 +124,10 @@ class PointCloud:
         )
 
     def to_open3d(self):
+        """An ``open3d.geometry.PointCloud`` in world coordinates (offset added, float64)."""
         import open3d as o3d
 
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points.astype(np.float64)))
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.world_points()))
         if self.normals is not None:
             pc.normals = o3d.utility.Vector3dVector(self.normals.astype(np.float64))
         if self.colors is not None:
@@ -134,15 +144,18 @@ class Mesh:
         faces: (F, 3) int64 vertex indices.
         vertex_values: (V,) float32 per-vertex scalar (e.g. Poisson density), or None.
         meta: free-form metadata.
+        offset: (3,) float64 added to ``vertices`` for world coordinates, or None.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     vertex_values: Optional[np.ndarray] = None
     meta: dict = field(default_factory=dict)
+    offset: Optional[np.ndarray] = None
 
     def __post_init__(self):
         object.__setattr__(self, "vertices", _as_points(self.vertices, "vertices"))
+        object.__setattr__(self, "offset", _as_offset(self.offset))
         f = np.asarray(self.faces, dtype=np.int64).reshape(-1, 3)
         if f.size and (f.min() < 0 or f.max() >= len(self.vertices)):
             raise InputError("mesh faces reference missing vertices")
@@ -166,11 +179,14 @@ class Mesh:
     def bbox_diagonal(self) -> float:
         return bbox_diagonal(self.vertices)
 
+    def replace(self, **changes) -> "Mesh":
+        return dataclasses.replace(self, **changes)
+
     def to_open3d(self):
         import open3d as o3d
 
         m = o3d.geometry.TriangleMesh(
-            o3d.utility.Vector3dVector(self.vertices.astype(np.float64)),
+            o3d.utility.Vector3dVector(world(self.vertices, self.offset)),
             o3d.utility.Vector3iVector(self.faces.astype(np.int32)),
         )
         m.compute_vertex_normals()
@@ -179,6 +195,35 @@ class Mesh:
     @classmethod
     def from_open3d(cls, m, **meta) -> "Mesh":
         return cls(np.asarray(m.vertices, np.float32), np.asarray(m.triangles, np.int64), meta=dict(meta))
+
+
+def _as_offset(offset) -> Optional[np.ndarray]:
+    if offset is None:
+        return None
+    o = np.asarray(offset, np.float64).reshape(-1)
+    if o.shape != (3,) or not np.isfinite(o).all():
+        raise InputError(f"offset must be 3 finite numbers, got {o.tolist()}")
+    return None if not o.any() else o
+
+
+def world(points: np.ndarray, offset: Optional[np.ndarray]) -> np.ndarray:
+    """(N, 3) float64 ``points + offset`` (``offset`` None: the points as float64)."""
+    p = np.asarray(points, np.float64)
+    return p if offset is None else p + offset
+
+
+def local_offset(points: np.ndarray) -> Optional[np.ndarray]:
+    """The offset to subtract (in float64) from (N, 3) coordinates before they become float32: the bbox
+    centre rounded to whole units when it lies farther from zero than the cloud is wide (georeferenced
+    data, where float32 would lose centimetres), else None."""
+    p = np.asarray(points, np.float64)
+    if len(p) == 0:
+        return None
+    lo, hi = p.min(0), p.max(0)
+    centre = (lo + hi) / 2
+    if np.linalg.norm(centre) <= max(np.linalg.norm(hi - lo), 1.0):
+        return None
+    return np.round(centre)
 
 
 def bbox_diagonal(points: np.ndarray) -> float:

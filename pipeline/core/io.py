@@ -2,7 +2,7 @@
 
 Point clouds: PLY, PCD (organized clouds: NaN points dropped and counted), XYZ/PTS/TXT
 (``x y z [nx ny nz]``), PCPNet shapes (``NAME.xyz`` with sibling ``.normals``/``.pidx``),
-LAS/LAZ (laspy, scaled coordinates). Meshes: PLY, OBJ, OFF, STL.
+LAS/LAZ and E57 (``cmgpipe.core.lidar``, float64 coordinates). Meshes: PLY, OBJ, OFF, STL.
 
 Readers and writers are registries keyed by suffix (``CLOUD_READERS["ply"]``…); a plug-in adds a
 format through the entry-point groups ``cmgpipe.cloud_readers``, ``cmgpipe.mesh_readers``,
@@ -20,11 +20,11 @@ import shutil
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Iterable, Iterator, Optional
 
 import numpy as np
 
-from cmgpipe.core.data import Mesh, PointCloud
+from cmgpipe.core.data import Mesh, PointCloud, local_offset
 from cmgpipe.core.errors import InputError
 from cmgpipe.core.registry import Registry
 
@@ -128,8 +128,10 @@ def _load_table(path: Path) -> np.ndarray:
     return data
 
 
-def read_cloud(path: os.PathLike) -> PointCloud:
-    """Read a point cloud file into a PointCloud (see module docstring for formats)."""
+def read_cloud(path: os.PathLike, offset: Optional[np.ndarray] = None) -> PointCloud:
+    """Read a point cloud file into a PointCloud (see module docstring for formats). Coordinates far
+    from zero (georeferenced) lose their rounded centre in float64 first: it becomes the ``offset``
+    (or the given (3,) ``offset`` is subtracted, to share another file's frame)."""
     path = Path(path)
     suf = _check_file(path, suffixes(CLOUD_READERS), "point cloud")
     raw = CLOUD_READERS.get(suf[1:])(path)
@@ -137,6 +139,11 @@ def read_cloud(path: os.PathLike) -> PointCloud:
     _finite_or_fail(pts, path)
     if len(pts) == 0:
         raise InputError(f"{path}: the point cloud is empty")
+    offset = local_offset(pts) if offset is None else np.asarray(offset, np.float64)
+    origin = raw.get("origin")
+    if offset is not None:
+        pts = pts - offset
+        origin = None if origin is None else np.asarray(origin, np.float64) - offset
     normals = raw.get("normals")
     if normals is not None:
         ln = np.linalg.norm(normals, axis=1, keepdims=True)
@@ -149,8 +156,9 @@ def read_cloud(path: os.PathLike) -> PointCloud:
         colors=raw.get("colors"),
         gt_normals=raw.get("gt_normals"),
         indices=raw.get("indices"),
-        origin=raw.get("origin"),
+        origin=origin,
         meta={"source": str(path), **raw.get("meta", {})},
+        offset=offset,
     )
 
 
@@ -326,28 +334,6 @@ def read_range_scans(path: Path) -> dict:
     return {"points": np.concatenate(pts), "origin": np.concatenate(origins), "meta": {"scans": names}}
 
 
-@CLOUD_READERS.register("las")
-@CLOUD_READERS.register("laz")
-def read_las(path: Path) -> dict:
-    """LAS/LAZ through laspy: scaled coordinates, RGB when present."""
-    try:
-        import laspy
-    except ImportError:  # pragma: no cover
-        raise InputError("reading LAS/LAZ needs the 'laspy' package") from None
-    try:
-        las = laspy.read(str(path))
-    except Exception as e:  # laspy raises many types; report one line
-        raise InputError(
-            f"{path}: cannot read LAS/LAZ ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
-        ) from None
-    pts = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)  # scaled coordinates
-    colors = None
-    if {"red", "green", "blue"} <= set(las.point_format.dimension_names):
-        rgb = np.stack([las.red, las.green, las.blue], axis=1).astype(np.float64)
-        colors = rgb / max(rgb.max(), 1.0)
-    return {"points": pts, "colors": colors}
-
-
 def read_indices(path: os.PathLike, n_points: Optional[int] = None) -> np.ndarray:
     """Read a PCPNet ``.pidx`` file: one integer index per line → (Q,) int64."""
     path = Path(path)
@@ -362,8 +348,10 @@ def read_indices(path: os.PathLike, n_points: Optional[int] = None) -> np.ndarra
     return idx
 
 
-def read_mesh(path: os.PathLike) -> Mesh:
-    """Read a triangle mesh (PLY, OBJ, OFF, STL); a file without faces is an error."""
+def read_mesh(path: os.PathLike, offset: Optional[np.ndarray] = None) -> Mesh:
+    """Read a triangle mesh (PLY, OBJ, OFF, STL); a file without faces is an error. ``offset`` (3,) is
+    subtracted from the vertices in float64 (a GT mesh joins its scan's local frame); None: the mesh's own
+    offset when it is georeferenced (``local_offset``)."""
     path = Path(path)
     suf = _check_file(path, suffixes(MESH_READERS), "mesh")
     v, f = MESH_READERS.get(suf[1:])(path)
@@ -371,8 +359,10 @@ def read_mesh(path: os.PathLike) -> Mesh:
         raise InputError(f"{path}: no vertices could be read")
     if len(f) == 0:
         raise InputError(f"{path}: the mesh has no faces (a point cloud cannot be ground truth)")
-    _finite_or_fail(np.asarray(v), path)
-    return Mesh(v, f, meta={"source": str(path)})
+    v = np.asarray(v, np.float64)
+    _finite_or_fail(v, path)
+    offset = local_offset(v) if offset is None else np.asarray(offset, np.float64)
+    return Mesh(v if offset is None else v - offset, f, meta={"source": str(path)}, offset=offset)
 
 
 @MESH_READERS.register("ply")
@@ -429,7 +419,7 @@ def write_cloud(path: os.PathLike, cloud: PointCloud) -> None:
 @CLOUD_WRITERS.register("txt")
 @CLOUD_WRITERS.register("pts")
 def write_table_cloud(path: Path, cloud: PointCloud) -> None:
-    cols = [cloud.points] + ([cloud.normals] if cloud.normals is not None else [])
+    cols = [cloud.world_points()] + ([cloud.normals] if cloud.normals is not None else [])
     np.savetxt(path, np.concatenate(cols, axis=1), fmt="%.6f")
 
 
@@ -462,3 +452,28 @@ def write_open3d_mesh(path: Path, mesh: Mesh) -> None:
 
     if not o3d.io.write_triangle_mesh(str(path), mesh.to_open3d(), write_ascii=False):
         raise InputError(f"{path}: could not write mesh")
+
+
+def write_ply_points(path: os.PathLike, xyz_chunks: Iterable[np.ndarray], normals: np.ndarray) -> None:
+    """Stream a binary PLY: double x y z from successive (n, 3) float64 ``xyz_chunks`` (world coordinates,
+    e.g. read straight from a LAS) and float normals from the matching rows of (N, 3) ``normals`` (an array
+    or a memmap); for clouds larger than memory. Atomic."""
+    n = len(normals)
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {n}\n"
+        "property double x\nproperty double y\nproperty double z\n"
+        "property float nx\nproperty float ny\nproperty float nz\nend_header\n"
+    )
+    row = np.dtype([("p", "<f8", 3), ("n", "<f4", 3)])
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(header.encode("ascii"))
+            s = 0
+            for xyz in xyz_chunks:
+                rec = np.empty(len(xyz), row)
+                rec["p"], rec["n"] = xyz, normals[s : s + len(xyz)]
+                fh.write(rec.tobytes())
+                s += len(xyz)
+        if s != n:
+            raise InputError(f"{path}: {s} points for {n} normals")

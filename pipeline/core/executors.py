@@ -1,0 +1,182 @@
+"""Where independent tasks run: in this process, or on Dask (a local cluster of worker processes, or an
+existing cluster). ``batch``, ``compare`` and tiled processing use only this interface.
+
+    with make_executor(workers=2) as ex:
+        for key, ok, value in ex.map_unordered(fn, {"a": (1,), "b": (2,)}):
+            ...
+
+A task's exception comes back as ``ok=False`` with the exception as ``value`` (a worker that died counts as
+one); the caller decides what a failure means.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections import deque
+from typing import Any, Callable, Dict, Iterable, Iterator, Optional, Tuple
+
+from cmgpipe.core.errors import ConfigError
+
+log = logging.getLogger(__name__)
+SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
+
+
+class InProcess:
+    """Runs each task here, one after the other (the default for one job)."""
+
+    name = "in-process"
+    dashboard_link: Optional[str] = None
+    workers = 1
+
+    def submit(self, fn: Callable, *args) -> "_Deferred":
+        return _Deferred(fn, args)
+
+    def next_done(self, pending: set) -> "_Deferred":
+        """Runs the oldest pending task and returns it."""
+        task = min(pending, key=lambda t: t.order)
+        task.run()
+        return task
+
+    @staticmethod
+    def outcome(task) -> Tuple[bool, Any]:
+        return task.ok, task.value
+
+    def map_unordered(self, fn: Callable, items: Dict[Any, tuple], window: int = 0):
+        return _map_unordered(self, fn, items, window)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class _Deferred:
+    _count = 0
+
+    def __init__(self, fn, args):
+        _Deferred._count += 1
+        self.order, self.fn, self.args = _Deferred._count, fn, args
+        self.ok, self.value = None, None
+
+    def run(self):
+        try:
+            self.ok, self.value = True, self.fn(*self.args)
+        except Exception as e:  # the caller gets the failure as a value
+            self.ok, self.value = False, e
+
+
+class DaskExecutor:
+    """Tasks on a Dask cluster: a ``LocalCluster`` of ``workers`` single-threaded processes, or the
+    scheduler at ``address`` (``tcp://HOST:PORT``). Workers keep their imports and caches (CMG-Net weights
+    load once per worker process)."""
+
+    name = "dask"
+
+    def __init__(self, workers: Optional[int] = None, address: Optional[str] = None):
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:  # pragma: no cover
+            raise ConfigError("a Dask executor needs the 'distributed' package") from None
+        self._cluster = None
+        if address:
+            try:
+                self.client = Client(address, timeout="10s")
+            except (OSError, TimeoutError) as e:
+                raise ConfigError(f"cannot reach the Dask scheduler at {address}: {e}") from None
+        else:
+            self._cluster = LocalCluster(
+                n_workers=int(workers or 1),
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=":0",
+                silence_logs=logging.ERROR,
+            )
+            self.client = Client(self._cluster)
+        self.workers = max(1, len(self.client.scheduler_info().get("workers", {})) or int(workers or 1))
+        self.dashboard_link = _dashboard(self.client)
+
+    def submit(self, fn: Callable, *args):
+        return self.client.submit(fn, *args, pure=False)
+
+    def next_done(self, pending: set):
+        from distributed import wait
+
+        done = wait(list(pending), return_when="FIRST_COMPLETED").done
+        return next(iter(done))
+
+    @staticmethod
+    def outcome(future) -> Tuple[bool, Any]:
+        if future.status == "finished":
+            return True, future.result()
+        try:
+            return False, future.exception()
+        except Exception as e:  # a cancelled future raises here
+            return False, e
+
+    def map_unordered(self, fn: Callable, items: Dict[Any, tuple], window: int = 0):
+        return _map_unordered(self, fn, items, window)
+
+    def close(self) -> None:
+        self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _dashboard(client) -> Optional[str]:
+    try:
+        import bokeh  # noqa: F401  (the dashboard needs it)
+    except ImportError:
+        return None
+    return client.dashboard_link
+
+
+def _map_unordered(ex, fn: Callable, items: Dict[Any, tuple], window: int = 0) -> Iterator[tuple]:
+    """(key, ok, value) for ``fn(*items[key])`` as each finishes; at most ``window`` tasks are in flight
+    (0: twice the workers), so the arguments of queued tasks are not all held at once."""
+    queue = deque(items.items())
+    window = window or 2 * ex.workers
+    pending: Dict[Any, Any] = {}
+    while queue or pending:
+        while queue and len(pending) < window:
+            key, args = queue.popleft()
+            pending[ex.submit(fn, *args)] = key
+        task = ex.next_done(set(pending))
+        key = pending.pop(task)
+        ok, value = ex.outcome(task)
+        yield key, ok, value
+
+
+def make_executor(workers: int = 1, scheduler: Optional[str] = None):
+    """The executor the options ask for: ``scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``) → that cluster;
+    ``workers`` > 1 → a local Dask cluster of that many processes; else in-process."""
+    address = scheduler or os.environ.get(SCHEDULER_ENV)
+    if address:
+        return DaskExecutor(address=address)
+    if int(workers) > 1:
+        return DaskExecutor(workers=int(workers))
+    return InProcess()
+
+
+def describe(ex) -> str:
+    """One line for the log: where the tasks run."""
+    if isinstance(ex, InProcess):
+        return "running in this process"
+    where = ex.client.scheduler.address if ex.client.scheduler else "?"
+    line = f"running on Dask at {where} ({ex.workers} workers)"
+    return line + (f"; dashboard {ex.dashboard_link}" if ex.dashboard_link else "")
+
+
+def iter_keys(items: Iterable) -> Dict[Any, tuple]:
+    """{item: (item,)}: the ``items`` argument of ``map_unordered`` for one-argument tasks."""
+    return {i: (i,) for i in items}
