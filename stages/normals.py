@@ -3,22 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
 from cmgpipe.core.data import State
-from cmgpipe.core.registry import ESTIMATORS, STAGES, parameter_names
+from cmgpipe.core.registry import STAGES
 from cmgpipe.core.stage import Stage, describe
 from cmgpipe.geometry.closest import reference_normals
+from cmgpipe.stages.providers import build_estimator
+from cmgpipe.stages.tiled import tiled_normals
 
-
-def build_estimator(method: str, params: dict | None = None, device: str | None = None):
-    """Instantiate a registered estimator (bad parameters become a ConfigError); an estimator with a
-    ``device`` parameter that ``params`` does not set gets ``device``."""
-    params = dict(params or {})
-    if device is not None and "device" not in params and "device" in parameter_names(ESTIMATORS.get(method)):
-        params["device"] = device
-    return ESTIMATORS.build(method, params)
+__all__ = ["EstimateNormals", "build_estimator"]
 
 
 @STAGES.register("normals")
@@ -28,11 +24,14 @@ class EstimateNormals(Stage):
 
     ``queries_only``: estimate only at the cloud's query indices (PCPNet sparse evaluation);
     the other points keep no normal (zeros) and the cloud is not fit for reconstruction.
+    ``tile_points``: a larger cloud is processed in tiles of about this many points
+    (``cmgpipe.stages.tiled``; the same normals, bounded memory per tile).
     """
 
     method: str = "pca"
     params: dict = field(default_factory=dict)
     queries_only: bool = False
+    tile_points: Optional[int] = None
     type_name = "normals"
 
     def validate(self):
@@ -42,7 +41,11 @@ class EstimateNormals(Stage):
         cloud = state.require_cloud()
         est = build_estimator(self.method, self.params, state.device)
         query = cloud.indices if self.queries_only else None
-        if getattr(est, "needs_reference", False):
+        if self.tile_points and len(cloud) > self.tile_points and query is None:
+            normals = tiled_normals(
+                cloud.points, self.method, self.params, self.tile_points, device=state.device
+            )
+        elif getattr(est, "needs_reference", False):
             normals = est.estimate(cloud.points, query, reference=reference_normals(state))
         else:
             normals = est.estimate(cloud.points, query)

@@ -11,8 +11,9 @@ import numpy as np
 
 from cmgpipe.core.errors import ConfigError
 from cmgpipe.core.executors import InProcess
-from cmgpipe.geometry.tiling import TileIndex, halo_shortfall, iter_chunks, plan_grid
-from cmgpipe.stages.normals import build_estimator
+from cmgpipe.core.registry import DENOISERS, parameter_names
+from cmgpipe.geometry.tiling import TileIndex, chain_shortfall, halo_shortfall, iter_chunks, plan_grid
+from cmgpipe.stages.providers import build_estimator
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,60 @@ def first_halo(index: TileIndex, k: int, samples: int = 2000) -> float:
     return 1.5 * float(d[:, -1].max())
 
 
+def run_tiles(
+    points: np.ndarray,
+    task,
+    args: tuple,
+    k: int,
+    tile_points: int,
+    executor=None,
+    progress: bool = False,
+    stats: Optional[dict] = None,
+    per_point: tuple = (),
+    hops: int = 1,
+):
+    """Drive ``task(*args, points, *per_point, owned, box, bounds)`` over the tiles of ``points`` (each
+    per-point (N, …) array cut to the tile's candidates like the points) → yields (owned global indices,
+    the task's result) per tile. A task answers {"short": width} when its halo is too narrow; it is then
+    rerun with a wider one. ``k``: the neighbours a point reads and ``hops`` how many rounds of reads a
+    result depends on (they size the first halo)."""
+    from tqdm.auto import tqdm
+
+    executor = executor or InProcess()
+    bounds = bounding_box(points)
+    grid = plan_grid(bounds[0], bounds[1], len(points), tile_points)
+    index = TileIndex(points, grid)
+    halo = hops * first_halo(index, k)
+    tiles = [int(t) for t in index.tiles()]
+    log.info("%d points in %d tiles (grid %s), halo %.4g", len(points), len(tiles), grid.dims.tolist(), halo)
+    info = {"tiles": len(tiles), "reruns": 0, "halo": halo}
+    queue = [(t, halo) for t in tiles][::-1]
+    pending = {}
+    bar = tqdm(total=len(tiles), unit="tile", disable=not progress, leave=False)
+    while queue or pending:
+        while queue and len(pending) < 2 * executor.workers:
+            tile, width = queue.pop()
+            cand, owned, box = index.tile_with_halo(tile, width)
+            cut = [np.ascontiguousarray(points[cand], np.float32)] + [np.asarray(a[cand]) for a in per_point]
+            pending[executor.submit(task, *args, *cut, owned, box, bounds)] = (tile, width, cand[owned])
+        done = executor.next_done(set(pending))
+        tile, width, owned_global = pending.pop(done)
+        ok, res = executor.outcome(done)
+        if not ok:
+            raise res
+        if "short" in res:
+            info["reruns"] += 1
+            wider = width + 1.25 * res["short"] + 0.01 * width
+            info["halo"] = max(info["halo"], wider)
+            queue.append((tile, wider))
+            continue
+        yield owned_global, res
+        bar.update(1)
+    bar.close()
+    if stats is not None:
+        stats.update(info)
+
+
 def tiled_normals(
     points: np.ndarray,
     method: str,
@@ -72,51 +127,95 @@ def tiled_normals(
     stats: Optional[dict] = None,
 ) -> np.ndarray:
     """(N, 3) float32 points (array or memmap) → (N, 3) float32 unoriented normals, computed in tiles of
-    about ``tile_points`` points, each a task on ``executor`` (default: this process).
+    about ``tile_points`` points, each a task on ``executor`` (default: this process); equal to the
+    untiled run's.
 
     ``out``: an (N, 3) float32 array (e.g. a memmap) to write into. ``stats`` receives ``tiles``,
     ``reruns`` (tasks rerun with a wider halo) and ``halo`` (the widest halo used)."""
-    from tqdm.auto import tqdm
-
     params = dict(params or {})
     est = build_estimator(method, params, device)
     if not hasattr(est, "support"):
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
-    executor = executor or InProcess()
-    bounds = bounding_box(points)
-    grid = plan_grid(bounds[0], bounds[1], len(points), tile_points)
-    index = TileIndex(points, grid)
     out = np.zeros((len(points), 3), np.float32) if out is None else out
-    halo = first_halo(index, k)
-    tiles = [int(t) for t in index.tiles()]
-    log.info("%d points in %d tiles (grid %s), halo %.4g", len(points), len(tiles), grid.dims.tolist(), halo)
-    info = {"tiles": len(tiles), "reruns": 0, "halo": halo}
-    queue = [(t, halo) for t in tiles][::-1]
-    pending = {}
-    window = 2 * executor.workers
-    bar = tqdm(total=len(tiles), unit="tile", disable=not progress, leave=False)
-    while queue or pending:
-        while queue and len(pending) < window:
-            tile, width = queue.pop()
-            cand, owned, box = index.tile_with_halo(tile, width)
-            pts = np.ascontiguousarray(points[cand], np.float32)
-            task = executor.submit(estimate_tile, method, params, device, pts, owned, box, bounds, k)
-            pending[task] = (tile, width, cand[owned])
-        task = executor.next_done(set(pending))
-        tile, width, owned_global = pending.pop(task)
-        ok, res = executor.outcome(task)
-        if not ok:
-            raise res
-        if "short" in res:
-            info["reruns"] += 1
-            wider = width + 1.25 * res["short"] + 0.01 * width
-            info["halo"] = max(info["halo"], wider)
-            queue.append((tile, wider))
-            continue
-        out[owned_global] = res["normals"]
-        bar.update(1)
-    bar.close()
-    if stats is not None:
-        stats.update(info)
+    task_args = (method, params, device)
+    for owned, res in run_tiles(points, _normals_task, task_args, k, tile_points, executor, progress, stats):
+        out[owned] = res["normals"]
     return out
+
+
+def _normals_task(method, params, device, points, owned, box, bounds):
+    k = build_estimator(method, params, device).support()
+    return estimate_tile(method, params, device, points, owned, box, bounds, k)
+
+
+def denoise_tile(
+    method: str, params: dict, unit: float, hops: int, k: int, points, normals, owned, box, bounds
+):
+    """One tile's denoising task: (points, normals) of the candidates → the owned points' (points,
+    normals), or {"short": ...} when the halo is narrower than ``hops`` neighbourhood reaches."""
+    short, reach = chain_shortfall(points, owned, box, bounds, k, hops)
+    if short > 0:
+        return {"short": short, "reach": reach}
+    p, n = DENOISERS.build(method, params).denoise(points, normals, unit)
+    return {"points": p[owned], "normals": None if n is None else n[owned], "reach": reach}
+
+
+def tiled_denoise(
+    points: np.ndarray,
+    normals: Optional[np.ndarray],
+    method: str,
+    params: Optional[dict],
+    unit: float,
+    tile_points: int = 1_000_000,
+    executor=None,
+    progress: bool = False,
+    stats: Optional[dict] = None,
+):
+    """Denoise (N, 3) points (and normals) tile by tile → (points, normals). A denoiser runs
+    ``iterations`` passes over ``k`` neighbours (and ``normal_k`` when it re-estimates normals), so the
+    halo spans that many neighbourhoods. An adaptive spatial sigma is fixed once for the whole cloud (from
+    the fullest tile's first pass), so tiles agree; with the same ``sigma_spatial`` the result equals the
+    untiled run's."""
+    params = dict(params or {})
+    den = DENOISERS.build(method, params)
+    reestimate = bool(getattr(den, "reestimate_normals", False))
+    k = max(int(getattr(den, "k", 16)), 32 if reestimate else 0)  # bilateral re-estimates over 32
+    iterations = int(getattr(den, "iterations", 1))
+    hops = iterations * (2 if reestimate else 1) + 1
+    if "sigma_spatial" in parameter_names(type(den)) and den.sigma_spatial is None:
+        params["sigma_spatial"] = adaptive_sigma(points, int(den.k)) / unit
+    out_p = np.empty((len(points), 3), np.float32)
+    out_n = None if normals is None else np.empty((len(points), 3), np.float32)
+    task = denoise_tile if normals is not None else _denoise_points_task
+    extra = () if normals is None else (normals,)
+    task_args = (method, params, unit, hops, k)
+    tiles = run_tiles(points, task, task_args, k, tile_points, executor, progress, stats, extra, hops)
+    for owned, res in tiles:
+        out_p[owned] = res["points"]
+        if out_n is not None:
+            out_n[owned] = res["normals"]
+    return out_p, out_n
+
+
+def _denoise_points_task(method, params, unit, hops, k, points, owned, box, bounds):
+    return denoise_tile(method, params, unit, hops, k, points, None, owned, box, bounds)
+
+
+def adaptive_sigma(points: np.ndarray, k: int, samples: int = 20_000) -> float:
+    """The bilateral filter's adaptive spatial sigma (half the median k-th neighbour distance) from a
+    random sample of query points against the whole cloud, for one sigma shared by every tile."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    n = len(points)
+    if n <= 2_000_000:
+        p = np.asarray(points, np.float64)
+        tree, q = cKDTree(p), p[rng.choice(n, size=min(samples, n), replace=False)]
+    else:  # a big cloud: a random fifth of it stands in for the whole, distances rescaled
+        keep = np.sort(rng.choice(n, size=n // 5, replace=False))
+        p = np.asarray(points[keep], np.float64)
+        tree, q = cKDTree(p), p[rng.choice(len(p), size=samples, replace=False)]
+    d, _ = tree.query(q, k=k)
+    scale = 1.0 if n <= 2_000_000 else 1 / np.sqrt(5)  # surface density: spacing ∝ 1/√density
+    return float(np.median(d[:, -1])) * scale / 2.0

@@ -143,6 +143,18 @@ SURFACE_OPTIONS = [
         type=click.FloatRange(0, 1, max_open=True),
         help="Remove Poisson vertices below this density quantile (open3d).",
     ),
+    click.option(
+        "--max-points",
+        type=click.IntRange(min=1000),
+        default=2_000_000,
+        show_default=True,
+        help="Poisson's point budget: a larger cloud is voxel-downsampled to about this many first.",
+    ),
+    click.option(
+        "--tile-points",
+        type=click.IntRange(min=1000),
+        help="Normals and denoising in tiles of about this many points (bounded memory per tile).",
+    ),
 ]
 
 
@@ -227,6 +239,8 @@ def reconstruct(
     reconstructor,
     depth,
     trim_quantile,
+    max_points,
+    tile_points,
     as_json,
     out_dir,
 ):
@@ -252,6 +266,8 @@ def reconstruct(
         reconstructor_params=rparams,
         scan=scan or 0,
         seed=o.seed_or(0),
+        max_points=max_points,
+        tile_points=tile_points,
     )
     state, report = pipe.run(progress=o.progress, device=o.device)
     _write_outputs(Path(out_dir), state, report)
@@ -544,6 +560,8 @@ def batch(
     reconstructor,
     depth,
     trim_quantile,
+    max_points,
+    tile_points,
     executor,
     out_dir,
 ):
@@ -568,6 +586,8 @@ def batch(
                 "denoise": denoise,
                 "reconstructor": reconstructor,
                 "reconstructor_params": rparams,
+                "max_points": max_points,
+                "tile_points": tile_points,
             }
         }
     check_work(work)

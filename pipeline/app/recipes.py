@@ -76,17 +76,12 @@ def normal_steps(
     orient_params: Optional[dict] = None,
     queries_only: bool = False,
     score: bool = True,
+    tile_points: Optional[int] = None,
 ) -> List[Step]:
-    """Estimate normals, orient them (``orient`` "none" skips it), score them against ground truth."""
-    steps = [
-        (
-            "normals",
-            S(
-                "normals",
-                {"method": estimator, "params": dict(estimator_params or {}), "queries_only": queries_only},
-            ),
-        )
-    ]
+    """Estimate normals (in tiles of ``tile_points`` when given), orient them (``orient`` "none" skips
+    it), score them against ground truth."""
+    params = {"method": estimator, "params": dict(estimator_params or {}), "queries_only": queries_only}
+    steps = [("normals", S("normals", {**params, "tile_points": tile_points}))]
     if orient != "none" or orient_params:
         steps.append(("orient", S("orient", {"method": orient, "params": dict(orient_params or {})})))
     if score:
@@ -101,17 +96,28 @@ def surface_steps(
     reconstructor_params: Optional[dict] = None,
     samples: int = 100_000,
     tau: float = 0.01,
+    max_points: Optional[int] = 2_000_000,
+    tile_points: Optional[int] = None,
 ) -> List[Step]:
-    """Denoise (a denoiser's name, True for bilateral, False/None to skip), reconstruct, score the
-    surface against the GT mesh."""
+    """Denoise (a denoiser's name, True for bilateral, False/None to skip; in tiles of ``tile_points``
+    when given), reconstruct (clouds above ``max_points`` voxel-downsampled first), score the surface
+    against the GT mesh."""
     steps = []
     if denoise:
         method = "bilateral" if denoise is True else denoise
-        steps.append(("denoise", S("denoise", {"method": method, "params": dict(denoise_params or {})})))
+        params = {"method": method, "params": dict(denoise_params or {}), "tile_points": tile_points}
+        steps.append(("denoise", S("denoise", params)))
     steps.append(
         (
             "reconstruct",
-            S("reconstruct", {"method": reconstructor, "params": dict(reconstructor_params or {})}),
+            S(
+                "reconstruct",
+                {
+                    "method": reconstructor,
+                    "params": dict(reconstructor_params or {}),
+                    "max_points": max_points,
+                },
+            ),
         )
     )
     steps.append(("score", S("score", {"samples": samples, "tau": tau})))
@@ -138,15 +144,20 @@ def reconstruct_pipeline(
     tau: float = 0.01,
     seed: int = 0,
     scan: int = 0,
+    max_points: Optional[int] = 2_000_000,
+    tile_points: Optional[int] = None,
 ) -> Pipeline:
     """The whole chain of ``cmgpipe reconstruct``: load → [corrupt] → normals → orient → score_normals
     → [denoise] → reconstruct → score. ``source``: a built-in shape's name or a file; ``depth`` is
-    shorthand for the reconstructor's ``depth`` parameter."""
+    shorthand for the reconstructor's ``depth`` parameter; ``max_points``: Poisson's point budget;
+    ``tile_points``: normals and denoising in tiles of about this many points."""
     rparams = {**(reconstructor_params or {}), **({"depth": depth} if depth is not None else {})}
     return Pipeline(
         load_steps(source, points, gt, None, noise, density, outliers, scan)
-        + normal_steps(estimator, estimator_params, orient, orient_params)
-        + surface_steps(denoise, denoise_params, reconstructor, rparams, samples, tau),
+        + normal_steps(estimator, estimator_params, orient, orient_params, tile_points=tile_points)
+        + surface_steps(
+            denoise, denoise_params, reconstructor, rparams, samples, tau, max_points, tile_points
+        ),
         seed=seed,
     )
 

@@ -27,3 +27,28 @@ def sample_mesh(mesh: Mesh, n: int, rng: np.random.Generator) -> Tuple[np.ndarra
     v = mesh.vertices.astype(np.float64)[mesh.faces[fid]]  # (n, 3, 3)
     pts = np.einsum("nk,nkd->nd", bary, v)
     return pts.astype(np.float32), mesh.face_normals[fid], fid
+
+
+def voxel_budget(points: np.ndarray, normals: np.ndarray, budget: int) -> Tuple[np.ndarray, np.ndarray]:
+    """(N, 3) oriented points and normals → at most about ``budget`` of them: one per voxel, the voxel's
+    mean point and its normals' mean direction, the voxel edge chosen so that the count comes near the
+    budget (three refinements of an area estimate: points on a surface scale as 1 / edge²)."""
+    import open3d as o3d
+
+    if len(points) <= budget:
+        return points, normals
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    pc.normals = o3d.utility.Vector3dVector(normals.astype(np.float64))
+    diag = float(np.linalg.norm(points.max(0).astype(np.float64) - points.min(0)))
+    edge = diag / np.sqrt(budget)
+    down = pc
+    for _ in range(4):
+        down = pc.voxel_down_sample(edge)
+        if len(down.points) <= budget and len(down.points) > 0.8 * budget:
+            break
+        edge *= np.sqrt(len(down.points) / budget) * (1.02 if len(down.points) > budget else 1.0)
+    if len(down.points) > budget:
+        down = pc.voxel_down_sample(edge * np.sqrt(len(down.points) / budget) * 1.05)
+    n = np.asarray(down.normals)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return np.asarray(down.points, np.float32), n.astype(np.float32)

@@ -152,3 +152,26 @@ def halo_shortfall(
 def iter_chunks(n: int, chunk: int) -> Iterator[slice]:
     for s in range(0, n, chunk):
         yield slice(s, min(n, s + chunk))
+
+
+def chain_shortfall(
+    points: np.ndarray, owned: np.ndarray, box: np.ndarray, bounds: np.ndarray, k: int, hops: int
+) -> Tuple[float, float]:
+    """``halo_shortfall`` for iterated methods: ``hops`` rounds of k-nearest reads (a denoiser's passes)
+    carry information ``hops`` neighbourhoods inwards, so the halo must be ``hops`` neighbourhood reaches
+    wide. The reach R is the largest k-th neighbour distance among the candidates whose own
+    neighbourhood is complete; returns (max(0, 1.1 · hops · R − halo width), R)."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, np.float64)
+    if len(owned) == 0:
+        return 0.0, 0.0
+    k = min(int(k), len(p))
+    d, _ = cKDTree(p).query(p, k=k)
+    dk = d if d.ndim == 1 else d[:, -1]
+    lo = np.where(box[0] <= bounds[0], -np.inf, box[0])
+    hi = np.where(box[1] >= bounds[1], np.inf, box[1])
+    border = np.minimum(p - lo, hi - p).min(axis=1)
+    reach = float(dk[dk <= border].max()) if (dk <= border).any() else float(dk.max())
+    width = float(border[owned].min())  # the owned points' nearest border that counts
+    return max(0.0, 1.1 * hops * reach - width), reach
