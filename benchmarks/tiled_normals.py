@@ -4,9 +4,10 @@ each run in its own process so that its peak RSS is its own.
 
 Prints, in one run:
   - the big LAS (``--points``, default 20M): seconds, points/s and peak RSS of the tiled PCA run;
-  - a ``--small`` cloud (default 2M) cut from the same terrain: untiled vs tiled PCA points/s (the ratio is
-    the tiling overhead: halo reads and the halo check);
-  - CMG-Net ``--views 1`` tiled on ``--cmgnet-points`` (default 2M; slow on a CPU): points/s.
+  - a ``--small`` cloud (default 2M) from the same terrain: PCA in memory (read, estimate, write) vs tiled
+    (the ratio is the tiling overhead: halo reads and the halo check);
+  - CMG-Net ``--views 1`` tiled (about 8 tiles) on ``--cmgnet-points`` (default 2M; slow on a CPU):
+    points/s.
 
     python benchmarks/tiled_normals.py [--points 20000000] [--small 2000000] [--cmgnet-points 2000000]
         [--tile-points 1000000] [--workers 1] [--keep DIR]
@@ -58,14 +59,14 @@ def child(args) -> None:
     """Run one normals job here (a child process) and print its figures as JSON."""
     from cmgpipe.app.tiles import normals_in_tiles
     from cmgpipe.core.executors import make_executor
-    from cmgpipe.core.io import read_cloud
+    from cmgpipe.core.io import read_cloud, write_cloud
     from cmgpipe.stages.normals import build_estimator
 
     params = json.loads(args.params)
     t0 = time.perf_counter()
-    if args.untiled:
+    if args.untiled:  # the same work in memory: read, estimate, write the LAS copy with normals
         c = read_cloud(args.input)
-        build_estimator(args.method, params).estimate(c.points)
+        write_cloud(args.output, c.replace(normals=build_estimator(args.method, params).estimate(c.points)))
         n, tiles = len(c), 1
     else:
         with make_executor(args.workers) as ex:
@@ -127,7 +128,8 @@ def main() -> None:
         if not cm.exists():
             write_las(cm, args.cmgnet_points)
         params = {"views": 1, "device": "cpu"}
-        r = run_child(cm, work / "cmgnet_normals.las", "cmgnet", params, args.tile_points, args.workers)
+        tile = min(args.tile_points, max(1000, args.cmgnet_points // 8))  # about 8 tiles
+        r = run_child(cm, work / "cmgnet_normals.las", "cmgnet", params, tile, args.workers)
         rows.append(("cmgnet views=1, tiled", r))
         print(json.dumps(r), flush=True)
     print("\n| run | points | tiles | seconds | points/s | peak RSS (GB) |\n|---|---|---|---|---|---|")

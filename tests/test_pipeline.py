@@ -49,7 +49,12 @@ def test_pipeline_named_steps_slicing_and_report():
     assert report.seed == 3 and "numpy" in report.versions
     assert report.metrics["normal_cnd_deg"] < 3
     d = report.to_dict()
-    assert d["stages"][1]["params"] == {"method": "pca", "params": {"k": 12}, "queries_only": False}
+    assert d["stages"][1]["params"] == {
+        "method": "pca",
+        "params": {"k": 12},
+        "queries_only": False,
+        "tile_points": None,
+    }
     assert all(s["seconds"] >= 0 for s in d["stages"])
 
 

@@ -136,6 +136,22 @@ def test_executors_return_results_and_failures(cluster):
     assert os.getpid() not in pids  # the cluster's tasks ran in worker processes
 
 
+def _loaded_model(_):
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+
+    time.sleep(0.2)  # let both workers take tasks
+    return os.getpid(), id(CMGNetEstimator(device="cpu").load()[0])
+
+
+def test_workers_load_cmgnet_weights_once_per_process(cluster):
+    got = [v for _, ok, v in cluster.map_unordered(_loaded_model, {i: (i,) for i in range(8)}) if ok]
+    assert len(got) == 8
+    per_worker = {}
+    for pid, model in got:
+        per_worker.setdefault(pid, set()).add(model)
+    assert all(len(models) == 1 for models in per_worker.values())
+
+
 def test_make_executor_reads_the_scheduler_environment(monkeypatch):
     from cmgpipe.core.errors import ConfigError
 
@@ -222,6 +238,36 @@ def test_batch_resumes_after_the_client_is_killed(tmp_path):
     assert [r["status"] for r in rows] == ["ok"] * 4
     for name, mtime in done.items():  # finished scans were not run again
         assert (rows_dir / name).stat().st_mtime_ns == mtime
+
+
+def _spawned_children(pid: int):
+    """Worker processes a local Dask cluster spawned from process ``pid``."""
+    out = subprocess.run(["pgrep", "-P", str(pid), "-f", "spawn_main"], capture_output=True, text=True)
+    return [int(x) for x in out.stdout.split()]
+
+
+def test_batch_survives_a_killed_worker(tmp_path):
+    if subprocess.run(["which", "pgrep"], capture_output=True).returncode != 0:
+        pytest.skip("pgrep is not installed")
+    scans, pattern = make_scans(tmp_path, ("sphere", "torus", "box", "star"), n=40_000)
+    cmd = [str(BIN / "cmgpipe"), "--quiet", "batch", str(scans), "--gt-pattern", pattern, *BATCH_OPTS]
+    proc = subprocess.Popen(
+        [*cmd, "--workers", "2", "-o", str(tmp_path / "o")], stderr=subprocess.PIPE, text=True
+    )
+    deadline, workers = time.time() + 120, []
+    while time.time() < deadline and len(workers) < 2:
+        time.sleep(0.2)
+        workers = _spawned_children(proc.pid)
+    assert len(workers) == 2
+    time.sleep(1.5)  # the workers are busy with scans
+    rows_dir = tmp_path / "o" / "rows"
+    before = len(list(rows_dir.glob("*.json"))) if rows_dir.exists() else 0
+    assert proc.poll() is None and before < 4
+    os.kill(workers[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    rows = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert [r["status"] for r in rows] == ["ok"] * 4
 
 
 def test_batch_reruns_a_scan_whose_input_changed(tmp_path):
@@ -441,3 +487,63 @@ def test_e57_scans_bring_their_scanner_positions(tmp_path):
     out = read_cloud(tmp_path / "o.ply")
     toward = c.origin - out.points  # same order as the input
     assert ((out.normals * toward).sum(1) > 0).mean() > 0.99
+
+
+@pytest.mark.parametrize(
+    "method,params",
+    [("bilateral", {"sigma_spatial": 0.004, "iterations": 2}), ("laplacian", {"iterations": 2, "k": 12})],
+)
+def test_tiled_denoising_equals_the_untiled_run(method, params):
+    from cmgpipe.core.registry import DENOISERS
+    from cmgpipe.stages.tiled import tiled_denoise
+
+    m = make_shape("fandisk")
+    p = noisy_shape("fandisk", 24_000, sigma=0.004)
+    n = build_estimator("pca", {"k": 16}).estimate(p)
+    whole_p, whole_n = DENOISERS.build(method, params).denoise(p, n, m.bbox_diagonal())
+    stats = {}
+    tiled_p, tiled_n = tiled_denoise(p, n, method, params, m.bbox_diagonal(), tile_points=3000, stats=stats)
+    assert stats["tiles"] >= 8
+    assert np.abs(tiled_p - whole_p).max() <= 1e-6 and np.abs(tiled_p - p).max() > 1e-4  # it did move
+    assert unoriented_gap(tiled_n, whole_n) <= 1e-6
+
+
+def test_reconstruct_in_tiles_keeps_the_normal_metrics(tmp_path):
+    base = [
+        "--quiet",
+        "reconstruct",
+        "--shape",
+        "torus",
+        "--points",
+        "30000",
+        "--noise",
+        "0.004",
+        "--depth",
+        "6",
+    ]
+    for name, extra in (("whole", []), ("tiled", ["--tile-points", "4000"])):
+        assert run_cli([*base, *extra, "--json", "-o", str(tmp_path / name)]).exit_code == 0
+    whole, tiled = (json.loads((tmp_path / d / "report.json").read_text()) for d in ("whole", "tiled"))
+    assert whole["metrics"]["normal_cnd_deg"] == tiled["metrics"]["normal_cnd_deg"]
+    assert abs(whole["metrics"]["smd"] - tiled["metrics"]["smd"]) < 0.1 * whole["metrics"]["smd"]
+    assert [
+        s["params"].get("tile_points") for s in tiled["stages"] if s["type"] in ("normals", "denoise")
+    ] == [
+        4000,
+        4000,
+    ]
+
+
+def test_poisson_point_budget_voxel_downsamples():
+    from cmgpipe.geometry.sampling import voxel_budget
+
+    m = make_shape("sphere")
+    p, n, _ = sample_mesh(m, 200_000, np.random.default_rng(0))
+    q, qn = voxel_budget(p, n, 20_000)
+    assert 15_000 <= len(q) <= 20_000
+    assert np.allclose(np.linalg.norm(qn, axis=1), 1, atol=1e-5)
+    r = np.linalg.norm(q.astype(np.float64), axis=1)
+    assert np.abs(r - r.mean()).max() < 0.01 * m.bbox_diagonal()  # voxel means stay on the sphere
+    assert ((qn * q).sum(1) > 0).all()  # outward normals stay outward
+    same, _ = voxel_budget(p[:1000], n[:1000], 20_000)
+    assert len(same) == 1000

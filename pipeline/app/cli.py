@@ -117,6 +117,13 @@ def _opts():
     return click.get_current_context().obj
 
 
+def _announce(ex, o) -> None:
+    """Where the tasks run (logged), and the Dask dashboard's address (printed unless --quiet)."""
+    log.info(describe(ex))
+    if ex.dashboard_link and not o.quiet:
+        click.echo(f"Dask dashboard: {ex.dashboard_link}", err=True)
+
+
 def surface_options(f):
     """--orient, --denoise, --reconstructor, --depth and --trim (reconstruct and batch)."""
     for option in reversed(SURFACE_OPTIONS):
@@ -332,7 +339,7 @@ def _tiled_normals(input, out, estimator, estimator_params, tile_points, executo
         raise CmgpipeError(f"{input}: no such file")
     t0 = time.perf_counter()
     with executor() as ex:
-        log.info(describe(ex))
+        _announce(ex, o)
         stats = normals_in_tiles(
             input, out, estimator, estimator_params, tile_points, ex, o.device, progress=o.progress
         )
@@ -503,7 +510,7 @@ def compare(
         scan=scan or 0,
     )
     with executor() as ex:
-        log.info(describe(ex))
+        _announce(ex, o)
         rows = run_grid(grid.cells(), out_dir, executor=ex, progress=o.progress)
     write_tables(rows, out_dir)
     write_html(rows, make_plots(rows, out_dir), out_dir)
@@ -593,9 +600,7 @@ def batch(
     check_work(work)
     jobs = make_jobs(expand_inputs(inputs), work, o.seed_or(0), gt, gt_pattern)
     with executor() as ex:
-        log.info(describe(ex))
-        if ex.dashboard_link and not o.quiet:
-            click.echo(f"Dask dashboard: {ex.dashboard_link}", err=True)
+        _announce(ex, o)
         rows = run_batch(jobs, out_dir, executor=ex, progress=o.progress)
     write_results(rows, out_dir)
     bad = [r for r in rows if r["status"] != "ok"]

@@ -12,6 +12,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 from cmgpipe.core.data import Mesh, PointCloud, State
+from cmgpipe.geometry.neighbours import f32_tensor
 
 
 def raycasting_scene(mesh: Mesh):
@@ -31,10 +32,9 @@ def closest_on_mesh(mesh: Mesh, points: np.ndarray, scene=None) -> Tuple[np.ndar
     Returns:
         distances (N,) float64, face normals at the closest points (N, 3) float32, face ids (N,) int64.
     """
-    import open3d as o3d
 
     scene = scene if scene is not None else raycasting_scene(mesh)
-    q = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
+    q = f32_tensor(points)
     ans = scene.compute_closest_points(q)
     fid = ans["primitive_ids"].numpy().astype(np.int64)
     closest = ans["points"].numpy().astype(np.float64)

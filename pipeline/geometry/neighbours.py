@@ -5,15 +5,37 @@ from __future__ import annotations
 import numpy as np
 
 
+def f32_tensor(a: np.ndarray):
+    """An Open3D float32 tensor of ``a``. Arrays rebuilt on a buffer of another object (a Dask task's
+    arguments) export the format ``=f``, which Open3D refuses: those are copied first."""
+    import open3d as o3d
+
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    if memoryview(a).format != "f":
+        a = a.copy()
+    return o3d.core.Tensor(a)
+
+
 def knn(points: np.ndarray, query_points: np.ndarray, k: int) -> np.ndarray:
     """(Q, k) int64 indices of the k nearest ``points`` of each query (nearest first; a query
     that is in ``points`` finds itself first). Open3D's multithreaded NearestNeighborSearch."""
     import open3d as o3d
 
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(points, np.float32)))
+    nns = o3d.core.nns.NearestNeighborSearch(f32_tensor(points))
     nns.knn_index()
-    idx, _ = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(query_points, np.float32)), int(k))
+    idx, _ = nns.knn_search(f32_tensor(query_points), int(k))
     return idx.numpy().astype(np.int64).reshape(len(query_points), k)
+
+
+def kth_distance(points: np.ndarray, query_points: np.ndarray, k: int) -> np.ndarray:
+    """(Q,) float64 distance from each query to its k-th nearest of ``points`` (itself counted when it is
+    one of them); Open3D's multithreaded search, float32 arithmetic (relative error ~1e-7)."""
+    import open3d as o3d
+
+    nns = o3d.core.nns.NearestNeighborSearch(f32_tensor(points))
+    nns.knn_index()
+    _, d2 = nns.knn_search(f32_tensor(query_points), int(k))
+    return np.sqrt(d2.numpy().astype(np.float64).reshape(len(query_points), k)[:, -1])
 
 
 def smallest_eigvec(cov: np.ndarray) -> np.ndarray:

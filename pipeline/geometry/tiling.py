@@ -14,6 +14,8 @@ from typing import Iterator, Tuple
 
 import numpy as np
 
+from cmgpipe.geometry.neighbours import kth_distance
+
 
 @dataclass(frozen=True)
 class TileGrid:
@@ -133,14 +135,10 @@ def halo_shortfall(
         (shortfall, reach): 0 when every owned point's k nearest candidates are its k nearest in the whole
         cloud, else the width the halo lacks; reach = max k-th neighbour distance (float64).
     """
-    from scipy.spatial import cKDTree
-
     if len(owned) == 0:
         return 0.0, 0.0
     p = np.asarray(points, np.float64)
-    k = min(int(k), len(p))
-    d, _ = cKDTree(p).query(p[owned], k=k)
-    dk = d if d.ndim == 1 else d[:, -1]
+    dk = kth_distance(points, points[owned], min(int(k), len(p))) * (1 + 1e-5)  # float32 search: margin
     lo = np.where(box[0] <= bounds[0], -np.inf, box[0])
     hi = np.where(box[1] >= bounds[1], np.inf, box[1])
     q = p[owned]
@@ -161,14 +159,10 @@ def chain_shortfall(
     carry information ``hops`` neighbourhoods inwards, so the halo must be ``hops`` neighbourhood reaches
     wide. The reach R is the largest k-th neighbour distance among the candidates whose own
     neighbourhood is complete; returns (max(0, 1.1 · hops · R − halo width), R)."""
-    from scipy.spatial import cKDTree
-
     p = np.asarray(points, np.float64)
     if len(owned) == 0:
         return 0.0, 0.0
-    k = min(int(k), len(p))
-    d, _ = cKDTree(p).query(p, k=k)
-    dk = d if d.ndim == 1 else d[:, -1]
+    dk = kth_distance(points, points, min(int(k), len(p))) * (1 + 1e-5)
     lo = np.where(box[0] <= bounds[0], -np.inf, box[0])
     hi = np.where(box[1] >= bounds[1], np.inf, box[1])
     border = np.minimum(p - lo, hi - p).min(axis=1)
