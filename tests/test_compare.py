@@ -1,11 +1,14 @@
+import base64
 import csv
 import json
 import re
+from html.parser import HTMLParser
 
 import pytest
 
 import cmgpipe.app.compare as cmp
 from cmgpipe.app.plots import make_plots, write_html
+from cmgpipe.core.metric_table import METRICS
 from cmgpipe.core.specs import split_specs as split_estimators
 from tests.conftest import run_cli
 
@@ -78,11 +81,74 @@ def test_tables_schema_and_report_references_every_image(tmp_path):
     assert "| pca:k=12 |" in summary and "σ=0.01" in summary
     plots = make_plots(rows, tmp_path)
     html = write_html(rows, plots, tmp_path).read_text()
-    images = [n for group in plots.values() for n in group]
+    images = [n for group in plots.values() for n, _ in group]
     assert len(images) >= 5 and all((tmp_path / n).exists() for n in images)
-    assert all(f'alt="{n}"' in html for n in images)
-    assert len(re.findall(r'src="data:image/png;base64,', html)) == len(images)
+    assert len(re.findall(r'<img [^>]*src="data:image/png;base64,', html)) == len(images)
     assert 'src="http' not in html and 'src="images/' not in html  # self-contained
+
+
+class ReportParser(HTMLParser):
+    """Images (src, alt, the link around them), tables (rows of cell texts), headings, definitions."""
+
+    def __init__(self):
+        super().__init__()
+        self.images, self.tables, self.headings, self.defs, self.links = [], [], [], [], []
+        self._text, self._where = [], None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img":
+            self.images.append((a.get("src", ""), a.get("alt", ""), self.links[-1] if self.links else None))
+        elif tag == "a":
+            self.links.append(a.get("href"))
+        elif tag == "table":
+            self.tables.append([])
+        elif tag == "tr":
+            self.tables[-1].append([])
+        elif tag in ("td", "th", "h3", "p"):
+            self._where, self._text = (tag, a.get("class")), []
+
+    def handle_endtag(self, tag):
+        if tag == "a" and self.links:
+            self.links.pop()
+        if self._where and tag == self._where[0]:
+            text = "".join(self._text).strip()
+            if tag in ("td", "th"):
+                self.tables[-1][-1].append(text)
+            elif tag == "h3":
+                self.headings.append(text)
+            elif self._where[1] == "def":
+                self.defs.append(text)
+            self._where = None
+
+    def handle_data(self, data):
+        if self._where:
+            self._text.append(data)
+
+
+def test_report_html_has_every_image_table_definition_and_the_run(tmp_path):
+    cells = grid(["torus", "sphere"], [0.0, 0.01], ["pca:k=12", "jet"], points=2500, depth=5)
+    rows = cmp.run_grid(cells, tmp_path, progress=False)
+    info = cmp.run_info(cmp.Grid(("torus", "sphere"), (0.0, 0.01), ("pca:k=12", "jet"), points=2500, depth=5))
+    html = write_html(rows, make_plots(rows, tmp_path), tmp_path, info).read_text()
+    doc = ReportParser()
+    doc.feed(html)
+    for src, alt, link in doc.images:
+        assert base64.b64decode(src.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
+        assert alt and not re.fullmatch(r"[0-9a-f]{16}", alt)  # captions in words, not hashes
+        assert link and (tmp_path / link).exists()  # full size one click away
+    assert sum("per shape" in alt for _, alt, _ in doc.images) == len(cmp.SHAPE_METRICS)
+    shown = [t[0][0] for t in doc.tables]  # each table's corner cell names its metric
+    for metric in shown:
+        assert metric in METRICS
+    assert {"smd", "hausdorff", "fscore_t002", "normal_cnd_deg"} <= set(shown)
+    assert len(doc.defs) == len(doc.tables) and all(d.endswith("is better).") for d in doc.defs)
+    for table in doc.tables:  # one best value per column, in bold
+        assert len({len(r) for r in table}) == 1
+    assert html.count("<b>") >= len(doc.tables)
+    assert "points per cloud: 2500" in html and "numpy" in html and "Poisson depth: 5" in html
+    assert html.count('class="plotly-graph-div"') == 2  # a 3D view per shape
+    assert "<script src=" not in html  # plotly.js inlined: one self-contained file
 
 
 def test_cli_compare_exit_codes(tmp_path):

@@ -15,8 +15,8 @@ from pathlib import Path
 import click
 
 from cmgpipe.app import recipes
-from cmgpipe.app.compare import Grid, run_grid, write_tables
-from cmgpipe.app.options import RegistryChoice, SharedGroup, SpecType, group_callback
+from cmgpipe.app.compare import Grid, run_grid, run_info, write_tables
+from cmgpipe.app.options import RegistryChoice, SharedGroup, SpecType, command_line, group_callback
 from cmgpipe.app.plots import make_plots, write_html
 from cmgpipe.app.train import train
 from cmgpipe.core.composition import Pipeline
@@ -512,8 +512,9 @@ def compare(
     with executor() as ex:
         _announce(ex, o)
         rows = run_grid(grid.cells(), out_dir, executor=ex, progress=o.progress)
-    write_tables(rows, out_dir)
-    write_html(rows, make_plots(rows, out_dir), out_dir)
+    info = run_info(grid, command_line(click.get_current_context()))
+    write_tables(rows, out_dir, info)
+    write_html(rows, make_plots(rows, out_dir), out_dir, info)
     bad = [r for r in rows if r["status"] != "ok"]
     if not o.quiet:
         click.echo((Path(out_dir) / "summary.md").read_text())

@@ -39,7 +39,7 @@ from cmgpipe.geometry.shapes import SHAPES
 log = logging.getLogger(__name__)
 PGP_CURVE = list(range(0, 31))
 NORMAL_KEYS = tuple(by_family("normals"))
-SURFACE_KEYS = ("cd", "smd", "hausdorff", "fscore", "orientation_error_rate")
+SURFACE_KEYS = ("cd", "smd", "hausdorff", "fscore", "fscore_t005", "fscore_t002", "orientation_error_rate")
 TABLE_METRICS = (
     "normal_cnd_deg",
     "normal_rmse_deg",
@@ -50,8 +50,11 @@ TABLE_METRICS = (
     "cd",
     "hausdorff",
     "fscore",
+    "fscore_t005",
+    "fscore_t002",
     "normals_seconds",
 )
+SHAPE_METRICS = ("normal_cnd_deg", "smd", "fscore_t002")  # per-shape tables and heatmaps
 
 
 def depth_params(reconstructor: str, depth: int) -> dict:
@@ -235,6 +238,7 @@ def run_cell(cell: Cell, out_dir: str) -> dict:
     }
     t0 = time.perf_counter()
     try:
+        warm_up(cell.estimator)
         state, rep = cell.pipeline().run()
         c = state.cloud
         arrays = {"points": c.points}
@@ -265,6 +269,19 @@ def run_cell(cell: Cell, out_dir: str) -> dict:
     row["versions"] = package_versions()
     write_text(out / "cells" / f"{cell.key}.json", json.dumps(row, indent=1))
     return row
+
+
+def warm_up(spec: str) -> None:
+    """Run the estimator once on 512 points of a sphere, untimed, so that ``normals_seconds`` leaves out
+    first-call costs (imports, weight loading, native kernel builds)."""
+    from cmgpipe.stages.normals import build_estimator
+
+    name, params = parse_spec(spec)
+    est = build_estimator(name, params, "cpu" if "device" not in params else None)
+    if getattr(est, "needs_reference", False):
+        return
+    p = np.random.default_rng(0).normal(size=(512, 3))
+    est.estimate((p / np.linalg.norm(p, axis=1, keepdims=True)).astype(np.float32))
 
 
 def finished(out: Path, cell: Cell) -> Optional[dict]:
@@ -330,8 +347,9 @@ CSV_COLUMNS = [
 ]
 
 
-def write_tables(rows: List[dict], out_dir) -> None:
-    """results.csv, results.json and summary.md (paper-style tables)."""
+def write_tables(rows: List[dict], out_dir, info: Optional[dict] = None) -> None:
+    """results.csv, results.json, summary.md (the run's header, then paper-style tables) and run.json
+    (``info``: what was run)."""
     out = Path(out_dir)
     with atomic_path(out / "results.csv") as tmp:
         with open(tmp, "w", newline="") as fh:
@@ -340,7 +358,62 @@ def write_tables(rows: List[dict], out_dir) -> None:
             for r in rows:
                 w.writerow({k: r.get(k, "") for k in CSV_COLUMNS})
     write_text(out / "results.json", json.dumps(rows, indent=1))
-    write_text(out / "summary.md", summary_markdown(rows))
+    write_text(out / "run.json", json.dumps(info or {}, indent=1))
+    write_text(out / "summary.md", summary_markdown(rows, info))
+
+
+def run_info(grid: "Grid", command: Optional[List[str]] = None) -> dict:
+    """What a comparison ran: the command, the date, the grid's axes and settings, the versions."""
+    import datetime
+    import shlex
+
+    return {
+        "command": shlex.join(command) if command else "",
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "shapes": [Path(s).name for s in grid.shapes],
+        "points": grid.points,
+        "noises": list(grid.noises),
+        "densities": [d or "none" for d in grid.densities],
+        "outliers": list(grid.outliers),
+        "scan_views": grid.scan,
+        "estimators": list(grid.estimators),
+        "orientation": list(grid.orients),
+        "denoise": ["on" if d else "off" for d in grid.denoise],
+        "reconstructor": grid.reconstructor if grid.downstream else "none",
+        "depth": grid.depth,
+        "seed": grid.seed,
+        "versions": package_versions(),
+    }
+
+
+def header_lines(info: Optional[dict]) -> List[str]:
+    """``- key: value`` lines of the run's header (empty without info)."""
+    if not info:
+        return []
+    keys = [
+        ("command", "command"),
+        ("date", "date"),
+        ("shapes", "shapes"),
+        ("points", "points per cloud"),
+        ("noises", "noise σ (fraction of diagonal)"),
+        ("densities", "density"),
+        ("outliers", "outliers (fraction)"),
+        ("scan_views", "simulated scanners (0: area samples)"),
+        ("estimators", "estimators"),
+        ("orientation", "orientation"),
+        ("denoise", "denoising"),
+        ("reconstructor", "reconstructor"),
+        ("depth", "Poisson depth"),
+        ("seed", "seed"),
+    ]
+    out = []
+    for key, label in keys:
+        if key in info:
+            v = info[key]
+            out.append(f"- {label}: {', '.join(map(str, v)) if isinstance(v, list) else v}")
+    if info.get("versions"):
+        out.append("- versions: " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()))
+    return out
 
 
 def _mean(vals):
@@ -354,45 +427,88 @@ def series_label(rows: List[dict]):
     return lambda r: f"{r['estimator']} | {r.get('orient')}" if several else r["estimator"]
 
 
+def _best(values: List[float], better: str) -> Optional[int]:
+    finite = [(v, i) for i, v in enumerate(values) if v == v]
+    if len(finite) < 2 or better not in ("lower", "higher"):
+        return None
+    return (min if better == "lower" else max)(finite)[1]
+
+
+def marked_table(
+    title: str, columns: List[str], series: List[str], grid: List[List[float]], metric: str
+) -> str:
+    """A markdown table (``series`` × ``columns`` of values, plus their mean) with the best value of each
+    column in bold."""
+    m = METRICS[metric]
+    body = [row + [_mean(row)] for row in grid]
+    cols = columns + ["mean"]
+    best = [_best([row[j] for row in body], m.better) for j in range(len(cols))]
+    lines = [f"| {title} | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
+    for i, (name, row) in enumerate(zip(series, body)):
+        cells = [f"**{m.format(v)}**" if best[j] == i else m.format(v) for j, v in enumerate(row)]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def paper_table(rows: List[dict], metric: str) -> str:
-    """Rows: estimators (× orientations); columns: noise levels; cell = mean of ``metric`` over shapes."""
-    fmt = METRICS[metric].fmt
+    """Rows: estimators (× orientations); columns: noise levels; cell = mean of ``metric`` over shapes;
+    the best of each column in bold."""
     label = series_label(rows)
     ok = [r for r in rows if r["status"] == "ok"]
     ests = list(dict.fromkeys(label(r) for r in rows))
     noises = sorted({r["noise"] for r in rows})
-    head = f"| {metric} | " + " | ".join(f"σ={n:g}" for n in noises) + " | mean |"
-    lines = [head, "|" + "---|" * (len(noises) + 2)]
-    for e in ests:
-        vals = [_mean([r.get(metric) for r in ok if label(r) == e and r["noise"] == n]) for n in noises]
-        lines.append(
-            f"| {e} | " + " | ".join(fmt.format(v) for v in vals) + f" | {fmt.format(_mean(vals))} |"
-        )
-    return "\n".join(lines)
+    grid = [
+        [_mean([r.get(metric) for r in ok if label(r) == e and r["noise"] == n]) for n in noises]
+        for e in ests
+    ]
+    return marked_table(metric, [f"σ={n:g}" for n in noises], ests, grid, metric)
 
 
-def summary_markdown(rows: List[dict]) -> str:
+def shape_table(rows: List[dict], metric: str) -> str:
+    """Rows: estimators; columns: shapes; cell = mean of ``metric`` over the noise levels; best in bold."""
+    label = series_label(rows)
+    ok = [r for r in rows if r["status"] == "ok"]
+    ests = list(dict.fromkeys(label(r) for r in rows))
+    shapes = list(dict.fromkeys(r["shape_name"] for r in rows))
+    grid = [
+        [_mean([r.get(metric) for r in ok if label(r) == e and r["shape_name"] == s]) for s in shapes]
+        for e in ests
+    ]
+    return marked_table(metric, shapes, ests, grid, metric)
+
+
+def metric_heading(metric: str) -> str:
+    """``label (key)``, its definition, unit and better direction, as a paragraph."""
+    m = METRICS[metric]
+    unit = f"{m.unit}; " if m.unit else ""
+    return f"{m.definition} ({unit}{m.better} is better)."
+
+
+def summary_markdown(rows: List[dict], info: Optional[dict] = None) -> str:
     ok = [r for r in rows if r["status"] == "ok"]
     bad = [r for r in rows if r["status"] != "ok"]
     shapes = sorted({r["shape_name"] for r in rows})
     orient = sorted({r["orient"] for r in rows})
-    parts = [
-        f"# Normal estimator comparison\n\n{len(ok)} cells ok, {len(bad)} failed. "
-        f"Shapes: {', '.join(shapes)}. "
+    parts = ["# Normal estimator comparison\n", *header_lines(info), ""]
+    parts.append(
+        f"{len(ok)} cells ok, {len(bad)} failed. Shapes: {', '.join(shapes)}. "
         f"Orientation: {', '.join(orient)} (oracle = sign from ground truth, so downstream numbers "
-        "compare the "
-        "estimators' directions, not their orientation). Values are means over shapes.\n"
-    ]
+        "compare the estimators' directions, not their orientation). Angles are unoriented, in degrees; "
+        "lengths are fractions of the GT bounding-box diagonal. Tables by noise level are means over "
+        "shapes, tables by shape means over noise levels; the best value of each column is in bold. "
+        "normals_seconds leaves out a warm-up run of each estimator.\n"
+    )
     for metric in TABLE_METRICS:
         if any(metric in r for r in ok):
-            m = METRICS[metric]
             parts.append(
-                f"## {metric}: {m.label}\n\n{m.definition}"
-                + (f" ({m.unit}; {m.better} is better)." if m.unit else f" ({m.better} is better).")
-                + "\n\n"
+                f"## {metric}: {METRICS[metric].label}\n\n{metric_heading(metric)}\n\n"
                 + paper_table(rows, metric)
                 + "\n"
             )
+    if len(shapes) > 1:
+        for metric in SHAPE_METRICS:
+            if any(metric in r for r in ok):
+                parts.append(f"## {metric} by shape\n\n" + shape_table(rows, metric) + "\n")
     if bad:
         parts.append(
             "## Failed cells\n\n"

@@ -156,3 +156,36 @@ class SpecType(click.ParamType):
         except CmgpipeError as e:
             self.fail(str(e), param, ctx)
         return name, params
+
+
+def command_line(ctx: click.Context) -> list:
+    """The invocation as a command line: the command's path and every parameter given on the command line
+    or by the environment (defaults left out), e.g. ``["cmgpipe", "compare", "--shapes", "torus"]``."""
+    from click.core import ParameterSource
+
+    words = ctx.command_path.split()
+    for param in ctx.command.params:
+        source = ctx.get_parameter_source(param.name)
+        if source not in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
+            continue
+        value = ctx.params.get(param.name)
+        if isinstance(param, click.Argument):
+            words += [str(v) for v in (value if isinstance(value, (list, tuple)) else [value])]
+        elif getattr(param, "is_flag", False) and not param.secondary_opts:
+            words += [param.opts[0]] if value else []
+        elif getattr(param, "is_flag", False):
+            words += [param.opts[0] if value else param.secondary_opts[0]]
+        elif isinstance(value, (list, tuple)) and getattr(param, "multiple", False):
+            for v in value:
+                words += [param.opts[0], str(v)]
+        else:
+            words += [param.opts[0], _spec_text(value)]
+    return words
+
+
+def _spec_text(value) -> str:
+    """A parsed value back as text: an estimator spec (name, params) becomes ``name:k=v,…``."""
+    if isinstance(value, tuple) and len(value) == 2 and isinstance(value[1], dict):
+        name, params = value
+        return name + (":" + ",".join(f"{k}={v}" for k, v in params.items()) if params else "")
+    return str(value)

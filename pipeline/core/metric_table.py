@@ -9,6 +9,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Dict, List, Optional
 
+FSCORE_THRESHOLDS = (0.002, 0.005)  # besides ``fscore`` at its own tau (0.01 by default)
+
+
+def fscore_key(tau: float) -> str:
+    """The metric name of the F-score at a fixed threshold: 0.002 → ``fscore_t002``."""
+    return f"fscore_t{f'{tau:.3f}'.split('.')[1]}"
+
 
 @dataclass(frozen=True)
 class Metric:
@@ -93,6 +100,19 @@ METRICS: Dict[str, Metric] = {
             "surface",
         ),
         Metric("fscore_tau", "F-score tau", "the F-score threshold tau", "diag", "", "{:g}", "surface"),
+        *(
+            Metric(
+                fscore_key(t),
+                f"F-score at τ={t:g}",
+                f"F-score with tau = {t:g} of the GT diagonal (a tighter threshold separates "
+                "reconstructions that all score 1.000 at 0.01)",
+                "",
+                "higher",
+                "{:.4f}",
+                "surface",
+            )
+            for t in FSCORE_THRESHOLDS
+        ),
         Metric(
             "normal_rmse_deg",
             "normal RMSE",

@@ -23,6 +23,7 @@ import numpy as np
 
 from cmgpipe.core.data import Mesh, rng_for
 from cmgpipe.core.errors import InputError
+from cmgpipe.core.metric_table import FSCORE_THRESHOLDS, fscore_key
 from cmgpipe.geometry.closest import closest_on_mesh
 from cmgpipe.geometry.neighbours import tangent_neighbours
 from cmgpipe.geometry.sampling import sample_mesh
@@ -105,6 +106,10 @@ def surface_metrics(
     d_rg = distances_to(gt, rec_pts, gt_scene) / diag
     d_gr = distances_to(recon, gt_pts) / diag
     p, r = float(np.mean(d_rg < tau)), float(np.mean(d_gr < tau))
+    tight = {}
+    for t in FSCORE_THRESHOLDS:
+        pt, rt = float(np.mean(d_rg < t)), float(np.mean(d_gr < t))
+        tight[fscore_key(t)] = 2 * pt * rt / (pt + rt) if pt + rt > 0 else 0.0
     return {
         "cd": float(np.mean(d_rg**2) + np.mean(d_gr**2)),
         "smd": float(0.5 * (d_rg.mean() + d_gr.mean())),
@@ -113,6 +118,7 @@ def surface_metrics(
         "precision": p,
         "recall": r,
         "fscore_tau": float(tau),
+        **tight,
     }
 
 
