@@ -19,7 +19,9 @@ import numpy as np
 from cmgpipe.core.errors import ConfigError
 from cmgpipe.core.registry import DENOISERS
 from cmgpipe.geometry.neighbours import knn, pca_normals_from_neighbors
-from cmgpipe.geometry.points import normalize
+from cmgpipe.geometry.points import normalize, spatial_order
+
+CHUNK = 65_536  # points per block of a pass
 
 
 def auto_sigma_spatial(points: np.ndarray, idx: np.ndarray) -> float:
@@ -32,14 +34,7 @@ def bilateral_step(
     points: np.ndarray, normals: np.ndarray, idx: np.ndarray, sigma_s: float, sigma_n_deg: float
 ) -> np.ndarray:
     """One bilateral iteration. points, normals (N, 3); idx (N, k) neighbours → new (N, 3) points."""
-    d = points[idx] - points[:, None, :]  # (N, k, 3)
-    h = np.einsum("nkd,nd->nk", d, normals)
-    ws = np.exp(-np.einsum("nkd,nkd->nk", d, d) / (2.0 * sigma_s**2))
-    cos = np.abs(np.einsum("nkd,nd->nk", normals[idx], normals))
-    wn = np.exp(-(((1.0 - cos) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2))
-    w = ws * wn
-    delta = (w * h).sum(1) / np.maximum(w.sum(1), 1e-12)
-    return (points + delta[:, None] * normals).astype(np.float32)
+    return bilateral_step_rows(points, normals, idx, slice(0, len(points)), sigma_s, sigma_n_deg)
 
 
 def bilateral_filter(
@@ -54,27 +49,63 @@ def bilateral_filter(
 ) -> tuple:
     """Bilateral point filtering. points, normals (N, 3) → (points (N, 3), normals (N, 3)).
 
-    ``sigma_spatial`` is absolute (None: density-adaptive); normals may be unoriented.
+    ``sigma_spatial`` is absolute (None: density-adaptive); normals may be unoriented. Time and memory
+    grow linearly with N: the points are visited in Morton order (neighbourhood gathers stay in cache)
+    and each pass runs over blocks of ``CHUNK`` points (temporaries of CHUNK × k, not N × k).
     """
-    p = np.asarray(points, np.float32)
-    n = normalize(np.asarray(normals, np.float32))
+    order = spatial_order(points)
+    p = np.asarray(points, np.float32)[order]
+    n = normalize(np.asarray(normals, np.float32)[order])
     for _ in range(int(iterations)):
         idx = knn(p, p, k)
         s = sigma_spatial if sigma_spatial else auto_sigma_spatial(p, idx)
-        p = bilateral_step(p, n, idx, s, sigma_normal_deg)
+        moved = np.empty_like(p)
+        for b in range(0, len(p), CHUNK):
+            blk = slice(b, b + CHUNK)
+            moved[blk] = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg)
+        p = moved
+        del idx
         if reestimate_normals:
-            new = pca_normals_from_neighbors(p[knn(p, p, normal_k)])
-            n = np.where((np.sum(new * n, axis=1) < 0)[:, None], -new, new)
-    return p, n
+            nb = knn(p, p, normal_k)
+            for b in range(0, len(p), CHUNK):
+                blk = slice(b, b + CHUNK)
+                new = pca_normals_from_neighbors(p[nb[blk]])
+                n[blk] = np.where((np.sum(new * n[blk], axis=1) < 0)[:, None], -new, new)
+    back = np.empty_like(order)
+    back[order] = np.arange(len(order))
+    return p[back], n[back]
+
+
+def bilateral_step_rows(
+    points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rows: slice, sigma_s: float, sigma_n_deg: float
+) -> np.ndarray:
+    """``bilateral_step`` for the points ``rows`` only (their (R, k) neighbours ``idx``) → (R, 3)."""
+    d = points[idx] - points[rows, None, :]
+    nr = normals[rows]
+    h = np.einsum("nkd,nd->nk", d, nr)
+    ws = np.exp(-np.einsum("nkd,nkd->nk", d, d) / (2.0 * sigma_s**2))
+    cos = np.abs(np.einsum("nkd,nd->nk", normals[idx], nr))
+    wn = np.exp(-(((1.0 - cos) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2))
+    w = ws * wn
+    delta = (w * h).sum(1) / np.maximum(w.sum(1), 1e-12)
+    return (points[rows] + delta[:, None] * nr).astype(np.float32)
 
 
 def laplacian_smooth(points: np.ndarray, iterations: int = 3, k: int = 16, lam: float = 0.5) -> np.ndarray:
-    """Move each of (N, 3) points a fraction ``lam`` towards the mean of its k neighbours."""
-    p = np.asarray(points, np.float32)
+    """Move each of (N, 3) points a fraction ``lam`` towards the mean of its k neighbours (Morton order,
+    blocks of ``CHUNK`` points, as ``bilateral_filter``)."""
+    order = spatial_order(points)
+    p = np.asarray(points, np.float32)[order]
     for _ in range(int(iterations)):
         idx = knn(p, p, k)
-        p = ((1 - lam) * p + lam * p[idx].mean(axis=1)).astype(np.float32)
-    return p
+        moved = np.empty_like(p)
+        for b in range(0, len(p), CHUNK):
+            blk = slice(b, b + CHUNK)
+            moved[blk] = (1 - lam) * p[blk] + lam * p[idx[blk]].mean(axis=1)
+        p = moved
+    back = np.empty_like(order)
+    back[order] = np.arange(len(order))
+    return p[back]
 
 
 @DENOISERS.register("bilateral")

@@ -547,3 +547,31 @@ def test_poisson_point_budget_voxel_downsamples():
     assert ((qn * q).sum(1) > 0).all()  # outward normals stay outward
     same, _ = voxel_budget(p[:1000], n[:1000], 20_000)
     assert len(same) == 1000
+
+
+def test_json_output_of_normals_compare_and_batch(tmp_path):
+    scans, pattern = make_scans(tmp_path, ("sphere",), n=3000)
+    scan = scans / "sub" / "sphere.ply"
+    r = run_cli(["normals", str(scan), "--json", "-o", str(tmp_path / "n.ply")])
+    got = json.loads(r.stdout)
+    assert r.exit_code == 0 and got["points"] == got["normals"] == 3000 and got["output"].endswith("n.ply")
+    args = [
+        "compare",
+        "--shapes",
+        "torus",
+        "--noise",
+        "0.006",
+        "--estimators",
+        "pca:k=12,jet",
+        "--points",
+        "2000",
+    ]
+    r = run_cli([*args, "--no-downstream", "--json", "-o", str(tmp_path / "c")])
+    got = json.loads(r.stdout)
+    assert got["ok"] == 2 and set(got["means"]) == {"pca:k=12", "jet"}
+    assert 0 < got["means"]["jet"]["normal_cnd_deg"] < 30
+    r = run_cli(
+        ["batch", str(scan), "--gt-pattern", pattern, *BATCH_OPTS, "--json", "-o", str(tmp_path / "b")]
+    )
+    got = json.loads(r.stdout)
+    assert got["scans"] == 1 and got["failed"] == 0 and got["rows"][0]["fscore"] > 0.9

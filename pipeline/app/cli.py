@@ -15,7 +15,7 @@ from pathlib import Path
 import click
 
 from cmgpipe.app import recipes
-from cmgpipe.app.compare import Grid, run_grid, run_info, write_tables
+from cmgpipe.app.compare import Grid, run_grid, run_info, summary_json, write_tables
 from cmgpipe.app.options import RegistryChoice, SharedGroup, SpecType, command_line, group_callback
 from cmgpipe.app.plots import make_plots, write_html
 from cmgpipe.app.train import train
@@ -23,7 +23,7 @@ from cmgpipe.core.composition import Pipeline
 from cmgpipe.core.errors import CmgpipeError
 from cmgpipe.core.executors import SCHEDULER_ENV, describe, make_executor
 from cmgpipe.core.io import atomic_folder, write_cloud, write_mesh, write_normals, write_text
-from cmgpipe.core.metric_table import format_table
+from cmgpipe.core.metric_table import METRICS, format_table
 from cmgpipe.core.registry import DENOISERS, ESTIMATORS, ORIENTERS, RECONSTRUCTORS, STAGES
 from cmgpipe.core.specs import key_values
 from cmgpipe.geometry.shapes import SHAPES
@@ -306,7 +306,8 @@ def reconstruct(
     "output .las/.laz/.ply/.normals); results equal the untiled run's.",
 )
 @executor_options
-def normals(input, out_path, estimator, estimator_params, indices, orient, tile_points, executor):
+@click.option("--json", "as_json", is_flag=True, help="Print what was written as one JSON object.")
+def normals(input, out_path, estimator, estimator_params, indices, orient, tile_points, executor, as_json):
     """Estimate normals of a point cloud INPUT and write them to OUT."""
     o = _opts()
     out = Path(out_path)
@@ -317,7 +318,7 @@ def normals(input, out_path, estimator, estimator_params, indices, orient, tile_
             raise CmgpipeError(
                 "--tile-points computes unoriented normals of every point (no --indices/--orient)"
             )
-        _tiled_normals(input, out, estimator, estimator_params, tile_points, executor, o)
+        _tiled_normals(input, out, estimator, estimator_params, tile_points, executor, o, as_json)
         return
     pipe = recipes.normals_pipeline(
         input, estimator, estimator_params, orient, indices=indices, seed=o.seed_or(0)
@@ -328,11 +329,14 @@ def normals(input, out_path, estimator, estimator_params, indices, orient, tile_
         write_normals(out, c.normals[c.query_indices])
     else:
         write_cloud(out, c if c.indices is None else c.subset(c.indices))
-    if not o.quiet:
+    if as_json:
+        info = {"output": str(out), "points": len(c), "normals": len(c.query_indices)}
+        click.echo(json.dumps({**info, "seconds": round(report.total_seconds, 4)}))
+    elif not o.quiet:
         click.echo(f"wrote {len(c.query_indices)} normals to {out} ({report.total_seconds:.2f} s)")
 
 
-def _tiled_normals(input, out, estimator, estimator_params, tile_points, executor, o):
+def _tiled_normals(input, out, estimator, estimator_params, tile_points, executor, o, as_json=False):
     from cmgpipe.app.tiles import normals_in_tiles  # the tiled path's imports stay off the others
 
     if not Path(input).exists():
@@ -343,11 +347,11 @@ def _tiled_normals(input, out, estimator, estimator_params, tile_points, executo
         stats = normals_in_tiles(
             input, out, estimator, estimator_params, tile_points, ex, o.device, progress=o.progress
         )
-    if not o.quiet:
-        click.echo(
-            f"wrote {stats['points']} normals to {out} in {stats['tiles']} tiles "
-            f"({time.perf_counter() - t0:.1f} s)"
-        )
+    seconds = time.perf_counter() - t0
+    if as_json:
+        click.echo(json.dumps({"output": str(out), **stats, "seconds": round(seconds, 4)}))
+    elif not o.quiet:
+        click.echo(f"wrote {stats['points']} normals to {out} in {stats['tiles']} tiles ({seconds:.1f} s)")
 
 
 @cli.command()
@@ -475,6 +479,7 @@ def validate(pipeline_file):
     "--downstream/--no-downstream", default=True, show_default=True, help="Reconstruct and score surfaces."
 )
 @executor_options
+@click.option("--json", "as_json", is_flag=True, help="Print the summary (means per estimator) as JSON.")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False))
 def compare(
     shapes,
@@ -490,6 +495,7 @@ def compare(
     points,
     downstream,
     executor,
+    as_json,
     out_dir,
 ):
     """Compare normal estimators on normal accuracy and downstream reconstruction (resumable)."""
@@ -516,7 +522,9 @@ def compare(
     write_tables(rows, out_dir, info)
     write_html(rows, make_plots(rows, out_dir), out_dir, info)
     bad = [r for r in rows if r["status"] != "ok"]
-    if not o.quiet:
+    if as_json:
+        click.echo(json.dumps(summary_json(rows, out_dir)))
+    elif not o.quiet:
         click.echo((Path(out_dir) / "summary.md").read_text())
         click.echo(f"wrote {out_dir}/results.csv, results.json, summary.md, report.html")
     if bad:
@@ -552,6 +560,7 @@ def compare(
 @estimator_options
 @surface_options
 @executor_options
+@click.option("--json", "as_json", is_flag=True, help="Print the rows (status, error, metrics) as JSON.")
 @click.option(
     "-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder."
 )
@@ -571,6 +580,7 @@ def batch(
     max_points,
     tile_points,
     executor,
+    as_json,
     out_dir,
 ):
     """Reconstruct many scans: INPUTS are files, folders (recursive), globs or .lst files (a path per
@@ -605,7 +615,12 @@ def batch(
         rows = run_batch(jobs, out_dir, executor=ex, progress=o.progress)
     write_results(rows, out_dir)
     bad = [r for r in rows if r["status"] != "ok"]
-    if not o.quiet:
+    if as_json:
+        keep = ("name", "input", "status", "error", "points", "total_seconds", "peak_rss_mb")
+        metric_keys = [k for k in METRICS if any(k in r for r in rows)]
+        brief = [{k: r[k] for k in (*keep, *metric_keys) if k in r} for r in rows]
+        click.echo(json.dumps({"scans": len(rows), "failed": len(bad), "rows": brief}))
+    elif not o.quiet:
         click.echo((Path(out_dir) / "summary.md").read_text())
         click.echo(f"wrote {out_dir}/scans/, results.csv, results.json, summary.md, report.html")
     if bad:

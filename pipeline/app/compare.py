@@ -516,3 +516,26 @@ def summary_markdown(rows: List[dict], info: Optional[dict] = None) -> str:
             + "\n"
         )
     return "\n".join(parts)
+
+
+def summary_json(rows: List[dict], out_dir) -> dict:
+    """The comparison in one object: cell counts, the mean of every table metric per series, the files."""
+    label = series_label(rows)
+    ok = [r for r in rows if r["status"] == "ok"]
+    means = {
+        e: {
+            m: _mean([r.get(m) for r in ok if label(r) == e])
+            for m in TABLE_METRICS
+            if any(m in r for r in ok)
+        }
+        for e in dict.fromkeys(label(r) for r in rows)
+    }
+    means = {e: {m: (None if v != v else v) for m, v in ms.items()} for e, ms in means.items()}
+    files = ("results.csv", "results.json", "summary.md", "report.html", "run.json")
+    return {
+        "cells": len(rows),
+        "ok": len(ok),
+        "failed": len(rows) - len(ok),
+        "means": means,
+        "outputs": [str(Path(out_dir) / f) for f in files],
+    }

@@ -36,3 +36,19 @@ def normalize(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     """Row-normalise (..., 3) vectors; zero rows stay zero."""
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.maximum(n, eps)
+
+
+def spatial_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """(N,) int64 permutation that sorts (N, 3) points along a Morton (Z-order) curve on a 2^bits grid:
+    neighbours in space end up near each other in memory, so gathers of k-nearest neighbourhoods stay in
+    cache on large clouds."""
+    p = np.asarray(points, np.float64)
+    if len(p) == 0:
+        return np.zeros(0, np.int64)
+    lo, hi = p.min(0), p.max(0)
+    q = ((p - lo) / np.maximum(hi - lo, 1e-30).max() * (2**bits - 1)).astype(np.int64)
+    code = np.zeros(len(p), np.int64)
+    for b in range(bits):
+        for axis in range(3):
+            code |= ((q[:, axis] >> b) & 1) << (3 * b + axis)
+    return np.argsort(code, kind="stable")
