@@ -550,3 +550,18 @@ def test_estimator_refine_deg_defaults_to_the_weights_metadata(tmp_path):
     assert np.allclose(every, predict_cloud(m, pts, q, progress=False, views=4), atol=1e-5)
     with pytest.raises(ConfigError, match="refine_deg"):
         CMGNetEstimator(refine_deg=-2)
+
+
+def test_progress_meter_logs_rate_and_eta_without_a_terminal(caplog):
+    import logging
+
+    from cmgpipe.core.progress import Meter
+
+    caplog.set_level(logging.INFO, logger="cmgpipe.progress")
+    m = Meter(1000, "cmgnet", "patch", bar=False, interval=0.0)
+    for _ in range(4):
+        m.update(250)
+    m.close()
+    lines = [r.getMessage() for r in caplog.records if r.name == "cmgpipe.progress"]
+    assert lines[0].startswith("cmgnet: 250/1,000 patches (25%)") and "left" in lines[0]
+    assert lines[-1].startswith("cmgnet: done, 1,000/1,000 patches (100%)")

@@ -4,13 +4,13 @@ mode (network on a fraction of seed points, the rest from their nearest seeds)."
 from __future__ import annotations
 
 import logging
-import sys
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 
 from cmgpipe.core.errors import ConfigError, InputError
+from cmgpipe.core.progress import interactive
 from cmgpipe.core.registry import ESTIMATORS
 from cmgpipe.geometry.neighbours import knn
 from cmgpipe.geometry.points import check_points, normalize
@@ -142,7 +142,7 @@ class CMGNetEstimator:
                 len(pts),
                 cfg.neighbours_needed,
             )
-        progress = sys.stderr.isatty() and log.getEffectiveLevel() <= logging.WARNING
+        progress = interactive() and log.getEffectiveLevel() <= logging.WARNING  # else INFO lines
         kw = dict(precision=self.precision, progress=progress, views=views, refine_deg=refine)
         if self.seeds is None or self.seeds >= 1:
             return predict_cloud(model, pts, q, batch, **kw)

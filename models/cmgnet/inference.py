@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
 
 from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.progress import Meter
 from cmgpipe.models.cmgnet.network import CMGNet
 from cmgpipe.models.cmgnet.patches import PatchIndex, normalize_patches, select_ranks
 
@@ -38,9 +39,14 @@ def _autocast(device: torch.device, precision: str):
 
 @torch.inference_mode()
 def predict_patches(
-    model: CMGNet, patches: torch.Tensor, batch_size: int = 256, precision: str = "fp32"
+    model: CMGNet,
+    patches: torch.Tensor,
+    batch_size: int = 256,
+    precision: str = "fp32",
+    done: Optional[Callable[[int], None]] = None,
 ) -> torch.Tensor:
-    """(Q, N, 3) PCA-frame patches → (Q, 3) float32 normals in the PCA frame."""
+    """(Q, N, 3) PCA-frame patches → (Q, 3) float32 normals in the PCA frame (``done(n)`` after each
+    batch of n)."""
     dev = next(model.parameters()).device
     out = []
     for s in range(0, len(patches), batch_size):
@@ -48,6 +54,8 @@ def predict_patches(
         with _autocast(dev, precision):
             n = model.predict_pca_frame(x)
         out.append(torch.nn.functional.normalize(n.float(), dim=-1).cpu())
+        if done is not None:
+            done(len(x))
     return torch.cat(out) if out else torch.zeros((0, 3))
 
 
@@ -109,13 +117,19 @@ def _check_views(cfg, views: int, refine_deg: Optional[float] = None):
 
 
 def _view_normals(
-    model: CMGNet, index: PatchIndex, nb: np.ndarray, ranks: np.ndarray, batch_size: int, precision: str
+    model: CMGNet,
+    index: PatchIndex,
+    nb: np.ndarray,
+    ranks: np.ndarray,
+    batch_size: int,
+    precision: str,
+    done: Optional[Callable[[int], None]] = None,
 ) -> torch.Tensor:
-    """(Q, K) neighbour lists, nearest first → (Q, 3) world-frame normals of the patches at ``ranks``."""
+    """(Q, K) neighbour lists, nearest first → (Q, 3) world-frame normals of the patches at ``ranks``;
+    ``done(n)`` is called after each network batch of n patches."""
     patches, u = normalize_patches(torch.from_numpy(select_ranks(index.points, nb, ranks)), model.cfg.frame)
-    return (predict_patches(model, patches, batch_size, precision).unsqueeze(1) @ u.transpose(1, 2)).squeeze(
-        1
-    )
+    n = predict_patches(model, patches, batch_size, precision, done)
+    return (n.unsqueeze(1) @ u.transpose(1, 2)).squeeze(1)
 
 
 def predict_views(
@@ -169,8 +183,6 @@ def predict_cloud(
     (0: every view on every point, as with None; over 90: two views everywhere).
 
     ``stats``: a dict that receives ``passes`` (network passes per query point, averaged)."""
-    from tqdm.auto import tqdm
-
     cfg = model.cfg
     _check_views(cfg, views, refine_deg)
     model.eval()
@@ -179,36 +191,48 @@ def predict_cloud(
     rank_sets = _ordered_ranks(cfg, views)
     adaptive = refine_deg is not None and views > 2
     out = np.empty((len(q), 3), np.float32)
-    bar = tqdm(
-        total=len(q) * min(views, 2),
-        unit="patch",
-        desc="cmgnet",
-        disable=not progress,
-        leave=False,
-        mininterval=1.0,
-    )
-    refined = 0
-
-    def run(nb, ranks):
-        bar.update(len(nb))
-        return _view_normals(model, index, nb, ranks, batch_size, precision)
-
+    # phase 1: the first two views of every point (a fixed total, counted per network batch)
+    first_two = min(views, 2)
+    desc = "cmgnet" if views == 1 else "cmgnet views 1-2"
+    meter = Meter(len(q) * first_two, desc, "patch", bar=progress)
+    pairs = np.empty((len(q), 2, 3), np.float32) if views > 2 else None
     for s in range(0, len(q), chunk):
         sel = q[s : s + chunk]
         nb = index.neighbors(sel, cfg.neighbours_needed)  # every view's ranks lie below this
-        first = run(nb, rank_sets[0])
-        second = run(nb, rank_sets[1]) if views > 1 else first
-        acc = add_aligned(first, second) if views > 1 else first
-        if views > 2:  # the rest, on every point or (adaptive) where the first two disagree
-            rows = torch.nonzero(refined_rows(first, second, views, refine_deg)).squeeze(1)
-            bar.total += len(rows) * (views - 2)
-            sub, nb_sub = acc[rows], nb[rows.numpy()]
+        first = _view_normals(model, index, nb, rank_sets[0], batch_size, precision, meter.update)
+        second = (
+            _view_normals(model, index, nb, rank_sets[1], batch_size, precision, meter.update)
+            if views > 1
+            else first
+        )
+        out[s : s + len(sel)] = (add_aligned(first, second) if views > 1 else first).numpy()
+        if pairs is not None:
+            pairs[s : s + len(sel), 0], pairs[s : s + len(sel), 1] = first.numpy(), second.numpy()
+    meter.close()
+    refined = 0
+    if views > 2:  # phase 2: the other views, on every point or (adaptive) where the first two disagree
+        rows = np.flatnonzero(
+            refined_rows(
+                torch.from_numpy(pairs[:, 0]), torch.from_numpy(pairs[:, 1]), views, refine_deg
+            ).numpy()
+        )
+        refined = len(rows)
+        meter = Meter(
+            refined * (views - 2),
+            f"cmgnet views 3-{views}" if views > 3 else "cmgnet view 3",
+            "patch",
+            bar=progress and refined > 0,
+        )
+        for s in range(0, refined, chunk):
+            sub_rows = rows[s : s + chunk]
+            nb = index.neighbors(q[sub_rows], cfg.neighbours_needed)
+            acc = torch.from_numpy(out[sub_rows])
             for ranks in rank_sets[2:]:
-                sub = add_aligned(sub, run(nb_sub, ranks))
-            acc[rows] = sub
-            refined += len(rows)
-        out[s : s + len(sel)] = acc.numpy()
-    bar.close()
+                acc = add_aligned(
+                    acc, _view_normals(model, index, nb, ranks, batch_size, precision, meter.update)
+                )
+            out[sub_rows] = acc.numpy()
+        meter.close()
     if stats is not None:
         stats["passes"] = 2 + (views - 2) * refined / max(len(q), 1) if views > 2 else float(views)
     if adaptive:

@@ -183,7 +183,9 @@ def native_library():
             target = folder / f"kernels-{key}.so"
             try:
                 if target.exists() or _compile(cc, flags, target):
-                    return _load(target)
+                    lib = _load(target)
+                    log.info("native kernels in use (%s, %s)", target.name, " ".join(flags))
+                    return lib
             except (OSError, AttributeError) as e:  # AttributeError: a library without an expected symbol
                 log.debug("native kernels: cannot build or load %s: %s", target, e)
     log.info("native kernels unavailable (see debug log); using PyTorch")
