@@ -12,9 +12,19 @@ from cmgpipe.core.data import State
 from cmgpipe.core.errors import ConfigError, InputError
 from cmgpipe.core.registry import RECONSTRUCTORS, STAGES
 from cmgpipe.core.stage import Stage
+from cmgpipe.geometry.neighbours import knn
 from cmgpipe.geometry.sampling import voxel_budget
 
 log = logging.getLogger(__name__)
+
+
+def transfer_colors(points: np.ndarray, colors: np.ndarray, vertices: np.ndarray, k: int = 4) -> np.ndarray:
+    """(V, 3) vertex colours: the inverse-distance mean colour of each vertex's ``k`` nearest points."""
+    k = min(k, len(points))
+    idx = knn(points, vertices, k)
+    d = np.linalg.norm(points[idx] - vertices[:, None, :], axis=2)
+    w = 1.0 / np.maximum(d, 1e-12)
+    return (np.einsum("vk,vkc->vc", w, colors[idx]) / w.sum(1, keepdims=True)).astype(np.float32)
 
 
 @STAGES.register("reconstruct")
@@ -48,6 +58,8 @@ class Reconstruct(Stage):
         mesh = backend.reconstruct(points, normals)
         if len(mesh.faces) == 0:
             raise InputError("reconstruct: Poisson produced an empty mesh")
+        if cloud.colors is not None:
+            mesh = mesh.replace(vertex_colors=transfer_colors(cloud.points, cloud.colors, mesh.vertices))
         return state.replace(mesh=mesh.replace(offset=cloud.offset) if cloud.offset is not None else mesh)
 
     def summary(self, state):

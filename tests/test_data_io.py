@@ -178,3 +178,33 @@ def test_output_sets_replace_each_other_whole(tmp_path):
     with atomic_folder(out, names) as tmp:
         (tmp / "a.txt").write_text("4")
     assert (out / "user.txt").read_text() == "keep" and (out / "a.txt").read_text() == "4"
+
+
+def test_ply_keeps_float32_float32_and_colours_and_doubles_only_with_an_offset(tmp_path):
+    p = sphere_points(500)
+    c = PointCloud(p, normals=p, colors=np.random.default_rng(0).random((500, 3)))
+    write_cloud(tmp_path / "a.ply", c)
+    head = (tmp_path / "a.ply").read_bytes().split(b"end_header")[0]
+    assert b"property float x" in head and b"uchar red" in head
+    assert (tmp_path / "a.ply").stat().st_size < len(head) + 500 * (24 + 3) + 64  # 4-byte coordinates
+    back = read_cloud(tmp_path / "a.ply")
+    assert np.array_equal(back.points, p) and np.abs(back.colors - c.colors).max() <= 0.5 / 255 + 1e-6
+    far = PointCloud(p, offset=[512_000.0, 4_100_000.0, 0.0])
+    write_cloud(tmp_path / "b.ply", far)
+    assert b"property double x" in (tmp_path / "b.ply").read_bytes()[:400]
+    assert np.abs(read_cloud(tmp_path / "b.ply").world_points() - far.world_points()).max() < 1e-6
+
+
+def test_point_colours_reach_the_poisson_mesh(tmp_path):
+    from cmgpipe.core.data import State
+    from cmgpipe.stages.reconstruct import Reconstruct
+
+    p = sphere_points(6000)
+    colours = np.where(p[:, 2:3] > 0, [[1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]])  # red north, blue south
+    state = State(cloud=PointCloud(p, normals=p, colors=colours))
+    mesh = Reconstruct(params={"depth": 5}).apply(state).mesh
+    v, col = mesh.vertices, mesh.vertex_colors
+    far = np.abs(v[:, 2]) > 0.3
+    assert np.all(col[far & (v[:, 2] > 0), 0] > 0.9) and np.all(col[far & (v[:, 2] < 0), 2] > 0.9)
+    write_mesh(tmp_path / "m.ply", mesh)
+    assert b"uchar red" in (tmp_path / "m.ply").read_bytes()[:600]

@@ -145,6 +145,7 @@ class Mesh:
         vertex_values: (V,) float32 per-vertex scalar (e.g. Poisson density), or None.
         meta: free-form metadata.
         offset: (3,) float64 added to ``vertices`` for world coordinates, or None.
+        vertex_colors: (V, 3) float32 in [0, 1], or None.
     """
 
     vertices: np.ndarray
@@ -152,9 +153,17 @@ class Mesh:
     vertex_values: Optional[np.ndarray] = None
     meta: dict = field(default_factory=dict)
     offset: Optional[np.ndarray] = None
+    vertex_colors: Optional[np.ndarray] = None
 
     def __post_init__(self):
         object.__setattr__(self, "vertices", _as_points(self.vertices, "vertices"))
+        if self.vertex_colors is not None:
+            c = _as_points(self.vertex_colors, "vertex_colors")
+            if len(c) != len(self.vertices):
+                raise InputError(
+                    f"vertex_colors has {len(c)} rows but there are {len(self.vertices)} vertices"
+                )
+            object.__setattr__(self, "vertex_colors", c)
         object.__setattr__(self, "offset", _as_offset(self.offset))
         f = np.asarray(self.faces, dtype=np.int64).reshape(-1, 3)
         if f.size and (f.min() < 0 or f.max() >= len(self.vertices)):
@@ -190,6 +199,8 @@ class Mesh:
             o3d.utility.Vector3iVector(self.faces.astype(np.int32)),
         )
         m.compute_vertex_normals()
+        if self.vertex_colors is not None:
+            m.vertex_colors = o3d.utility.Vector3dVector(self.vertex_colors.astype(np.float64))
         return m
 
     @classmethod

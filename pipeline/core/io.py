@@ -24,7 +24,7 @@ from typing import Iterable, Iterator, Optional
 
 import numpy as np
 
-from cmgpipe.core.data import Mesh, PointCloud, local_offset
+from cmgpipe.core.data import Mesh, PointCloud, local_offset, world
 from cmgpipe.core.errors import InputError
 from cmgpipe.core.registry import Registry
 
@@ -423,7 +423,44 @@ def write_table_cloud(path: Path, cloud: PointCloud) -> None:
     np.savetxt(path, np.concatenate(cols, axis=1), fmt="%.6f")
 
 
+def _ply_header(elements: list) -> bytes:
+    lines = ["ply", "format binary_little_endian 1.0", "comment written by cmgpipe"]
+    for name, count, props in elements:
+        lines.append(f"element {name} {count}")
+        lines += [f"property {p}" for p in props]
+    return ("\n".join(lines + ["end_header"]) + "\n").encode("ascii")
+
+
+def _vertex_record(points: np.ndarray, offset, normals=None, colors=None):
+    """(structured rows, PLY property lines): float x y z (double when there is an offset), float
+    normals, uchar colours."""
+    coord = ("<f8", "double") if offset is not None else ("<f4", "float")
+    fields, props = [("p", coord[0], 3)], [f"{coord[1]} {a}" for a in "xyz"]
+    if normals is not None:
+        fields.append(("n", "<f4", 3))
+        props += [f"float n{a}" for a in "xyz"]
+    if colors is not None:
+        fields.append(("c", "u1", 3))
+        props += [f"uchar {c}" for c in ("red", "green", "blue")]
+    rec = np.empty(len(points), np.dtype(fields))
+    rec["p"] = world(points, offset) if offset is not None else points
+    if normals is not None:
+        rec["n"] = normals
+    if colors is not None:
+        rec["c"] = np.clip(np.round(np.asarray(colors, np.float64) * 255), 0, 255)
+    return rec, props
+
+
 @CLOUD_WRITERS.register("ply")
+def write_ply_cloud(path: Path, cloud: PointCloud) -> None:
+    """Binary PLY: float32 coordinates (double for a georeferenced cloud, world coordinates), float32
+    normals, uchar colours."""
+    rec, props = _vertex_record(cloud.points, cloud.offset, cloud.normals, cloud.colors)
+    with open(path, "wb") as fh:
+        fh.write(_ply_header([("vertex", len(rec), props)]))
+        fh.write(rec.tobytes())
+
+
 @CLOUD_WRITERS.register("pcd")
 def write_open3d_cloud(path: Path, cloud: PointCloud) -> None:
     import open3d as o3d
@@ -444,6 +481,22 @@ def write_mesh(path: os.PathLike, mesh: Mesh) -> None:
 
 
 @MESH_WRITERS.register("ply")
+def write_ply_mesh(path: Path, mesh: Mesh) -> None:
+    """Binary PLY: float32 vertices (double with an offset), uchar vertex colours when the mesh has them,
+    int32 triangles."""
+    rec, props = _vertex_record(mesh.vertices, mesh.offset, None, mesh.vertex_colors)
+    faces = np.empty(len(mesh.faces), np.dtype([("n", "u1"), ("v", "<i4", 3)]))
+    faces["n"], faces["v"] = 3, mesh.faces
+    with open(path, "wb") as fh:
+        fh.write(
+            _ply_header(
+                [("vertex", len(rec), props), ("face", len(faces), ["list uchar int vertex_indices"])]
+            )
+        )
+        fh.write(rec.tobytes())
+        fh.write(faces.tobytes())
+
+
 @MESH_WRITERS.register("obj")
 @MESH_WRITERS.register("off")
 @MESH_WRITERS.register("stl")
