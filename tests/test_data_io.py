@@ -208,3 +208,15 @@ def test_point_colours_reach_the_poisson_mesh(tmp_path):
     assert np.all(col[far & (v[:, 2] > 0), 0] > 0.9) and np.all(col[far & (v[:, 2] < 0), 2] > 0.9)
     write_mesh(tmp_path / "m.ply", mesh)
     assert b"uchar red" in (tmp_path / "m.ply").read_bytes()[:600]
+
+
+def test_a_short_binary_pcd_is_an_error_not_a_crash(tmp_path):
+    p = sphere_points(64)
+    write_cloud(tmp_path / "a.pcd", PointCloud(p, normals=p))
+    data = (tmp_path / "a.pcd").read_bytes()
+    (tmp_path / "short.pcd").write_bytes(data[: len(data) // 2])  # Open3D's reader ran past the end here
+    with pytest.raises(InputError, match="promises 64 points"):
+        read_cloud(tmp_path / "short.pcd")
+    (tmp_path / "odd.pcd").write_bytes(data.replace(b"SIZE 4 4 4", b"SIZE 4 4 3", 1))
+    with pytest.raises(InputError, match="invalid SIZE"):
+        read_cloud(tmp_path / "odd.pcd")

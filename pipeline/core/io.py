@@ -105,10 +105,23 @@ def _check_file(path: Path, suffixes: tuple, what: str) -> str:
     return suf
 
 
+COORDINATE_LIMIT = 1e18  # float32 squared distances overflow past ~1.8e19
+
+
 def _finite_or_fail(points: np.ndarray, path: Path) -> None:
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise InputError(f"{path}: {int(bad.sum())} points have NaN/Inf coordinates")
+
+
+def _in_range_or_fail(local: np.ndarray, path: Path) -> None:
+    """Local (offset-free) coordinates must fit float32 arithmetic."""
+    big = float(np.abs(local).max()) if len(local) else 0.0
+    if big > COORDINATE_LIMIT:
+        raise InputError(
+            f"{path}: coordinates span up to {big:.3g} around their centre, beyond the ±{COORDINATE_LIMIT:g} "
+            "float32 geometry can hold (corrupt data, or units far too small)"
+        )
 
 
 def _load_table(path: Path) -> np.ndarray:
@@ -144,6 +157,7 @@ def read_cloud(path: os.PathLike, offset: Optional[np.ndarray] = None) -> PointC
     if offset is not None:
         pts = pts - offset
         origin = None if origin is None else np.asarray(origin, np.float64) - offset
+    _in_range_or_fail(pts, path)
     normals = raw.get("normals")
     if normals is not None:
         ln = np.linalg.norm(normals, axis=1, keepdims=True)
@@ -251,6 +265,8 @@ def read_open3d_cloud(path: Path) -> dict:
     suf = path.suffix.lower()
     if suf == ".ply":
         check_ply(path)
+    else:
+        check_pcd(path)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         pc = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
     pts = np.asarray(pc.points)
@@ -271,6 +287,80 @@ def read_open3d_cloud(path: Path) -> dict:
             for key in ("points", "normals", "colors"):
                 out[key] = out[key][good] if out[key] is not None else None
     return out
+
+
+PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
+
+
+def check_pcd(path: Path) -> None:
+    """Check a PCD header for consistency and the data for the length it promises, before Open3D reads it
+    (its reader runs past the end of a short binary file)."""
+    with open(path, "rb") as fh:
+        head = fh.read(65536)
+    fields: dict = {}
+    offset = 0
+    for raw in head.split(b"\n"):
+        offset += len(raw) + 1
+        line = raw.decode("latin-1").strip()
+        if not line or line.startswith("#"):
+            continue
+        key, *vals = line.split()
+        if key not in PCD_KEYS:
+            raise InputError(f"{path}: not a PCD header line: {line[:40]!r}")
+        fields[key] = vals
+        if key == "DATA":
+            break
+    else:
+        raise InputError(f"{path}: not a PCD file (no DATA line in its header)")
+    try:
+        names, sizes, counts = (
+            fields["FIELDS"],
+            [int(v) for v in fields["SIZE"]],
+            [int(v) for v in fields["COUNT"]],
+        )
+        types = fields["TYPE"]
+        n = (
+            int(fields["POINTS"][0])
+            if "POINTS" in fields
+            else int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
+        )
+        data = fields["DATA"][0].lower()
+    except (KeyError, IndexError, ValueError):
+        raise InputError(
+            f"{path}: PCD header lacks FIELDS/SIZE/TYPE/COUNT/POINTS/DATA or has a bad number"
+        ) from None
+    if not (len(names) == len(sizes) == len(types) == len(counts)) or n < 0:
+        raise InputError(f"{path}: PCD header fields, sizes, types and counts do not match")
+    if (
+        any(s not in (1, 2, 4, 8) for s in sizes)
+        or any(t not in ("F", "I", "U") for t in types)
+        or min(counts) < 1
+    ):
+        raise InputError(f"{path}: PCD header has an invalid SIZE, TYPE or COUNT")
+    row = sum(s * c for s, c in zip(sizes, counts))
+    rest = path.stat().st_size - offset
+    if data == "binary":
+        if rest < n * row:
+            raise InputError(
+                f"{path}: the header promises {n} points, the file holds data for {max(rest, 0) // row}"
+            )
+    elif data == "binary_compressed":
+        with open(path, "rb") as fh:
+            fh.seek(offset)
+            sizes8 = fh.read(8)
+        if len(sizes8) < 8:
+            raise InputError(f"{path}: compressed PCD data missing")
+        packed, unpacked = np.frombuffer(sizes8, "<u4")
+        if packed > rest - 8 or unpacked != n * row:
+            raise InputError(f"{path}: compressed PCD data does not match its header ({n} points)")
+    elif data == "ascii":
+        with open(path, "rb") as fh:
+            fh.seek(offset)
+            have = sum(1 for line in fh if line.strip())
+        if have < n:
+            raise InputError(f"{path}: the header promises {n} points, the file holds {have} rows")
+    else:
+        raise InputError(f"{path}: unknown PCD DATA type {data!r} (ascii, binary, binary_compressed)")
 
 
 def _pcd_viewpoint(path: Path) -> Optional[np.ndarray]:
@@ -362,7 +452,9 @@ def read_mesh(path: os.PathLike, offset: Optional[np.ndarray] = None) -> Mesh:
     v = np.asarray(v, np.float64)
     _finite_or_fail(v, path)
     offset = local_offset(v) if offset is None else np.asarray(offset, np.float64)
-    return Mesh(v if offset is None else v - offset, f, meta={"source": str(path)}, offset=offset)
+    v = v if offset is None else v - offset
+    _in_range_or_fail(v, path)
+    return Mesh(v, f, meta={"source": str(path)}, offset=offset)
 
 
 @MESH_READERS.register("ply")
