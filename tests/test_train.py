@@ -122,15 +122,18 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     cmd = meta["training"]["command"]
     assert cmd.startswith("cmgpipe train --data builtin:box --val builtin:sphere") and "--quiet" in cmd
     assert "--patch-support 300" in cmd and meta["config"]["patch_support"] == 300
+    assert "--phase-jitter" not in cmd and "--half" not in cmd  # only what was given
     assert meta["training"]["train_clouds"] == ["box@0", "box@0.01"]
     assert meta["training"]["val_clouds"] == ["sphere@0.02"]  # --val-noise, not --noise
     r = run_cli(["train", "--data", "builtin:box", "--patch-support", "-1", "-o", str(tmp_path / "bad")])
     assert r.exit_code == 2 and "--patch-support -1" in r.stderr
     r = run_cli(["train", "--data", "builtin:box", "--val-noise", "0,-0.1", "-o", str(tmp_path / "bad")])
     assert r.exit_code == 2 and "--val-noise" in r.stderr and not (tmp_path / "bad").exists()
+    (run / "log.csv").write_text("")  # as a kill right after creating it leaves it
     r = run_cli(
         ["train", "--quiet", "--resume", str(run), "--export", str(tmp_path / "last.pt"), "--select", "last"]
     )
+    assert (run / "log.csv").read_text().startswith("epoch,step,")
     assert r.exit_code == 0 and "val_cnd" in r.stdout  # already finished: resumes at the end, exports again
     assert json.loads((tmp_path / "last.json").read_text())["training"]["selected"] == "last"
     r = run_cli(args)

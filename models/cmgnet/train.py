@@ -187,11 +187,12 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         csv_path = self.run_dir / "log.csv"
         fields = ["epoch", "step", "lr", "loss", "normal", "weight", "ortho", "zdir", "samples_per_s"]
-        new_csv = not csv_path.exists()
+        new_csv = not csv_path.exists() or csv_path.stat().st_size == 0  # a kill can leave it empty
         fh = open(csv_path, "a", newline="")
         writer = csv.DictWriter(fh, fieldnames=fields + ["val_cnd"], extrasaction="ignore")
         if new_csv:
             writer.writeheader()
+            fh.flush()
         last_ckpt = time.time()
         total_steps = cfg.epochs * cfg.iters_per_epoch
         bar = tqdm(

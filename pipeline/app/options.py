@@ -163,7 +163,11 @@ def command_line(ctx: click.Context) -> list:
     or by the environment (defaults left out), e.g. ``["cmgpipe", "compare", "--shapes", "torus"]``."""
     from click.core import ParameterSource
 
-    words = ctx.command_path.split()
+    names, c = [], ctx
+    while c.parent is not None:  # the subcommands' names; the program is cmgpipe however it was started
+        names.append(c.info_name)
+        c = c.parent
+    words = ["cmgpipe", *reversed(names)]
     for param in ctx.command.params:
         source = ctx.get_parameter_source(param.name)
         if source not in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
@@ -171,15 +175,16 @@ def command_line(ctx: click.Context) -> list:
         value = ctx.params.get(param.name)
         if isinstance(param, click.Argument):
             words += [str(v) for v in (value if isinstance(value, (list, tuple)) else [value])]
-        elif getattr(param, "is_flag", False) and not param.secondary_opts:
-            words += [param.opts[0]] if value else []
+        name = max(param.opts, key=len)  # --quiet rather than -q
+        if getattr(param, "is_flag", False) and not param.secondary_opts:
+            words += [name] if value else []
         elif getattr(param, "is_flag", False):
-            words += [param.opts[0] if value else param.secondary_opts[0]]
+            words += [name if value else max(param.secondary_opts, key=len)]
         elif isinstance(value, (list, tuple)) and getattr(param, "multiple", False):
             for v in value:
-                words += [param.opts[0], str(v)]
+                words += [name, str(v)]
         else:
-            words += [param.opts[0], _spec_text(value)]
+            words += [name, _spec_text(value)]
     return words
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import click
 
+from cmgpipe.app.options import command_line
 from cmgpipe.core.errors import CmgpipeError
 from cmgpipe.core.io import write_text
 from cmgpipe.core.specs import number_list
@@ -226,18 +227,5 @@ def _levels(option: str, text: str) -> tuple:
 
 
 def _command_line(ctx: click.Context) -> str:
-    """The canonical ``cmgpipe train …`` line for this run (every option not at its default)."""
-    parts = ["cmgpipe", "train"]
-    for p in ctx.command.params:
-        if not isinstance(p, click.Option):
-            continue
-        value = ctx.params.get(p.name)
-        if value is None or value == p.default or (p.multiple and not value):
-            continue
-        flag = max(p.opts, key=len)
-        if p.is_flag:
-            parts.append(flag)
-            continue
-        for v in value if p.multiple else [value]:
-            parts += [flag, str(v)]
-    return shlex.join(parts)
+    """The ``cmgpipe train …`` line of this run: the options given, none added (``options.command_line``)."""
+    return shlex.join(command_line(ctx))
