@@ -227,3 +227,17 @@ def test_phase_jitter_draws_seeded_phases_of_the_same_support(tmp_path):
     assert np.array_equal(tr._batch_ranks(), draws[2])  # and are reproducible (exact resume)
     plain = Trainer(config(model_config={**TINY.to_dict(), "patch_support": 160}), train, val, tmp_path / "p")
     assert np.array_equal(plain._batch_ranks(), plain.model.cfg.patch_ranks())
+
+
+def test_two_runs_of_the_same_seeded_command_give_identical_weights(tmp_path):
+    import torch
+
+    from tests.conftest import run_cli
+
+    base = ["train", "--quiet", "--data", "builtin:box", "--preset", "fast", "--epochs", "1"]
+    base += ["--iters-per-epoch", "3", "--batch-size", "4", "--points", "2000", "--noise", "0,0.01"]
+    for name in ("a", "b"):
+        r = run_cli([*base, "-o", str(tmp_path / name), "--export", str(tmp_path / f"{name}.pt")])
+        assert r.exit_code == 0, r.output
+    a, b = (torch.load(tmp_path / f"{n}.pt", weights_only=True) for n in "ab")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
