@@ -19,3 +19,12 @@ def test_notebook_runs(name, tmp_path):
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert not [o for o in outputs if o.output_type == "error"]
     assert any(o.output_type == "stream" for o in outputs)
+    assert any("image/png" in o.get("data", {}) for o in outputs)  # at least one picture each
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in EXAMPLES.glob("*.ipynb")))
+def test_notebooks_are_committed_executed(name):
+    nbformat = pytest.importorskip("nbformat")
+    nb = nbformat.read(EXAMPLES / name, as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(c.get("execution_count") for c in code)  # outputs visible on the repository page
