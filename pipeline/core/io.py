@@ -227,17 +227,21 @@ def check_ply(path: Path) -> None:
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
         raise InputError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
-    header_len = head.index(b"\n", end) + 1
+    nl = head.find(b"\n", end)
+    if nl < 0:
+        raise InputError(f"{path}: the PLY header is cut off (no data after end_header)")
+    header_len = nl + 1
     lines = head[:header_len].decode("latin-1").splitlines()
-    fmt = next((ln.split()[1] for ln in lines if ln.startswith("format")), "")
+    fmt = next((ln.split()[1] for ln in lines if ln.startswith("format") and len(ln.split()) > 1), "")
     elements, current = [], None
     for ln in lines:
         words = ln.split()
         if words[:1] == ["element"] and len(words) == 3:
-            current = [words[1], int(words[2]) if words[2].isdigit() else -1, 0]
+            count = words[2]
+            current = [words[1], int(count) if count.isascii() and count.isdigit() else -1, 0]
             elements.append(current)
         elif words[:1] == ["property"] and current is not None:
-            size = PLY_SIZES.get(words[1]) if words[1] != "list" else None
+            size = PLY_SIZES.get(words[1]) if len(words) > 1 and words[1] != "list" else None
             current[2] = current[2] + size if size is not None and current[2] is not None else None
     if not elements or elements[0][0] != "vertex" or elements[0][1] < 0:
         return  # nothing to hold against the data
