@@ -51,11 +51,16 @@ def pca_normals_from_neighbors(nbrs: np.ndarray) -> np.ndarray:
     return smallest_eigvec(cov).astype(np.float32)
 
 
-def edge_rise(points: np.ndarray, normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
+def edge_rise(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, chunk: int = 65_536) -> np.ndarray:
     """(N, K) how steeply each edge to a neighbour leaves the point's tangent plane,
-    |<p_j − p_i, n_i>| / |p_j − p_i|, for (N, K) neighbour indices ``idx`` (sign-free in the normals)."""
-    d = points[idx] - points[:, None, :]
-    return np.abs(np.sum(d * normals[:, None, :], axis=2)) / np.maximum(np.linalg.norm(d, axis=2), 1e-30)
+    |<p_j − p_i, n_i>| / |p_j − p_i|, for (N, K) neighbour indices ``idx`` (sign-free in the normals);
+    computed in blocks of ``chunk`` points (temporaries of chunk × K × 3)."""
+    out = np.empty(idx.shape, np.float32)
+    for s in range(0, len(idx), chunk):
+        d = points[idx[s : s + chunk]] - points[s : s + chunk, None, :]
+        rise = np.abs(np.sum(d * normals[s : s + chunk, None, :], axis=2))
+        out[s : s + chunk] = rise / np.maximum(np.linalg.norm(d, axis=2), 1e-30)
+    return out
 
 
 def tangent_neighbours(points: np.ndarray, normals: np.ndarray, k: int = 16, max_rise: float = 0.5):
