@@ -82,6 +82,8 @@ class DaskExecutor:
             from distributed import Client, LocalCluster
         except ImportError:  # pragma: no cover
             raise ConfigError("a Dask executor needs the 'distributed' package") from None
+        # distributed sets its loggers to INFO on import; its chatter is shown only from warnings up
+        logging.getLogger("distributed").setLevel(logging.WARNING)
         self._cluster = None
         if address:
             try:
@@ -101,6 +103,8 @@ class DaskExecutor:
         self.dashboard_link = _dashboard(self.client)
 
     def submit(self, fn: Callable, *args):
+        """Large array arguments are scattered to the workers first (not embedded in the task graph)."""
+        args = [self.client.scatter(a, hash=False) if _large(a) else a for a in args]
         return self.client.submit(fn, *args, pure=False)
 
     def next_done(self, pending: set):
@@ -131,6 +135,12 @@ class DaskExecutor:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _large(a) -> bool:
+    import numpy as np
+
+    return isinstance(a, np.ndarray) and a.nbytes > 1_000_000
 
 
 def _dashboard(client) -> Optional[str]:
