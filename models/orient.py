@@ -27,6 +27,8 @@ from cmgpipe.geometry.metrics import orientation_uncertainty
 from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
 
 log = logging.getLogger(__name__)
+EDGE_BLOCK = 1 << 20  # edges per block of the tree's weight computation
+ROW_BLOCK = 1 << 16  # points per block of the sign vote
 
 
 def _mst(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray):
@@ -37,12 +39,18 @@ def _mst(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndar
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import minimum_spanning_tree
 
-    n = len(points)
-    rows = np.repeat(np.arange(n), idx.shape[1])
-    cols = idx.ravel()
-    cos = np.abs(np.sum(normals[rows] * normals[cols], axis=1))
-    length = np.linalg.norm(points[cols] - points[rows], axis=1)
+    n, k = idx.shape
+    index = np.int32 if n < 2**31 else np.int64
+    rows = np.repeat(np.arange(n, dtype=index), k)
+    cols = idx.ravel().astype(index)
+    cos = np.empty(n * k, np.float32)
+    length = np.empty(n * k, np.float32)
+    for s in range(0, n * k, EDGE_BLOCK):  # blocks: temporaries of EDGE_BLOCK × 3, not N·K × 3
+        r, c = rows[s : s + EDGE_BLOCK], cols[s : s + EDGE_BLOCK]
+        cos[s : s + EDGE_BLOCK] = np.abs(np.sum(normals[r] * normals[c], axis=1))
+        length[s : s + EDGE_BLOCK] = np.linalg.norm(points[c] - points[r], axis=1)
     w = (1.0 - cos) + rise.ravel() + 1e-6 + 1e-3 * length / max(length.max(), 1e-30)
+    del cos, length
     g = coo_matrix((w, (rows, cols)), shape=(n, n)).tocsr()
     tree = minimum_spanning_tree(g.maximum(g.T))
     return tree.maximum(tree.T).tocsr()
@@ -100,8 +108,17 @@ def sign_vote(
     times or until none flips: removes isolated sign errors. (N, 3) → (N, 3)."""
     idx, near = neighbours if neighbours is not None else tangent_neighbours(points, normals, k)
     out = normals.astype(np.float32).copy()
-    for _ in range(rounds):
-        flip = (np.einsum("nd,nkd->nk", out, out[idx]) * near).sum(1) < 0
+    for _ in range(rounds if len(out) else 0):
+        flip = np.concatenate(
+            [
+                (
+                    np.einsum("nd,nkd->nk", out[s : s + ROW_BLOCK], out[idx[s : s + ROW_BLOCK]])
+                    * near[s : s + ROW_BLOCK]
+                ).sum(1)
+                < 0
+                for s in range(0, len(out), ROW_BLOCK)
+            ]
+        )
         if not flip.any():
             break
         out[flip] = -out[flip]

@@ -139,7 +139,9 @@ def orientation_uncertainty(
     oriented surface. (N,) bool with ``per_point``. ``neighbours``: ``tangent_neighbours``' result when the
     caller has it (it does not change when signs flip)."""
     idx, near = neighbours if neighbours is not None else tangent_neighbours(points, normals, k)
-    dots = np.einsum("nd,nkd->nk", normals, normals[idx]) * near
-    agree = dots.sum(1) / np.maximum(np.abs(dots).sum(1), 1e-12)
-    bad = agree < 0.5
+    bad = np.zeros(len(normals), bool)
+    for s in range(0, len(normals), 1 << 16):  # blocks: temporaries of 65k × k × 3
+        blk = slice(s, s + (1 << 16))
+        dots = np.einsum("nd,nkd->nk", normals[blk], normals[idx[blk]]) * near[blk]
+        bad[blk] = dots.sum(1) / np.maximum(np.abs(dots).sum(1), 1e-12) < 0.5
     return bad if per_point else float(bad.mean())
