@@ -30,13 +30,6 @@ def auto_sigma_spatial(points: np.ndarray, idx: np.ndarray) -> float:
     return float(np.median(far)) / 2.0
 
 
-def bilateral_step(
-    points: np.ndarray, normals: np.ndarray, idx: np.ndarray, sigma_s: float, sigma_n_deg: float
-) -> np.ndarray:
-    """One bilateral iteration. points, normals (N, 3); idx (N, k) neighbours → new (N, 3) points."""
-    return bilateral_step_rows(points, normals, idx, slice(0, len(points)), sigma_s, sigma_n_deg)
-
-
 def bilateral_filter(
     points: np.ndarray,
     normals: np.ndarray,
@@ -71,15 +64,21 @@ def bilateral_filter(
                 blk = slice(b, b + CHUNK)
                 new = pca_normals_from_neighbors(p[nb[blk]])
                 n[blk] = np.where((np.sum(new * n[blk], axis=1) < 0)[:, None], -new, new)
-    back = np.empty_like(order)
-    back[order] = np.arange(len(order))
-    return p[back], n[back]
+    return _unsorted(p, order), _unsorted(n, order)
+
+
+def _unsorted(a: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """Rows of ``a`` (in the ``order`` permutation) back in their original order."""
+    out = np.empty_like(a)
+    out[order] = a
+    return out
 
 
 def bilateral_step_rows(
     points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rows: slice, sigma_s: float, sigma_n_deg: float
 ) -> np.ndarray:
-    """``bilateral_step`` for the points ``rows`` only (their (R, k) neighbours ``idx``) → (R, 3)."""
+    """One bilateral iteration (module docstring) for the points ``rows`` only. points, normals (N, 3);
+    idx (R, k) the rows' neighbours → their new (R, 3) points."""
     d = points[idx] - points[rows, None, :]
     nr = normals[rows]
     h = np.einsum("nkd,nd->nk", d, nr)
@@ -103,9 +102,7 @@ def laplacian_smooth(points: np.ndarray, iterations: int = 3, k: int = 16, lam: 
             blk = slice(b, b + CHUNK)
             moved[blk] = (1 - lam) * p[blk] + lam * p[idx[blk]].mean(axis=1)
         p = moved
-    back = np.empty_like(order)
-    back[order] = np.arange(len(order))
-    return p[back]
+    return _unsorted(p, order)
 
 
 @DENOISERS.register("bilateral")

@@ -108,17 +108,11 @@ def sign_vote(
     times or until none flips: removes isolated sign errors. (N, 3) → (N, 3)."""
     idx, near = neighbours if neighbours is not None else tangent_neighbours(points, normals, k)
     out = normals.astype(np.float32).copy()
-    for _ in range(rounds if len(out) else 0):
-        flip = np.concatenate(
-            [
-                (
-                    np.einsum("nd,nkd->nk", out[s : s + ROW_BLOCK], out[idx[s : s + ROW_BLOCK]])
-                    * near[s : s + ROW_BLOCK]
-                ).sum(1)
-                < 0
-                for s in range(0, len(out), ROW_BLOCK)
-            ]
-        )
+    flip = np.zeros(len(out), bool)
+    for _ in range(rounds):
+        for s in range(0, len(out), ROW_BLOCK):  # blocks: temporaries of ROW_BLOCK × k × 3
+            blk = slice(s, s + ROW_BLOCK)
+            flip[blk] = (np.einsum("nd,nkd->nk", out[blk], out[idx[blk]]) * near[blk]).sum(1) < 0
         if not flip.any():
             break
         out[flip] = -out[flip]

@@ -22,14 +22,15 @@ def estimate_tile(
     method: str,
     params: dict,
     device: Optional[str],
+    k: int,
     points: np.ndarray,
     owned: np.ndarray,
     box: np.ndarray,
     bounds: np.ndarray,
-    k: int,
 ) -> dict:
-    """One tile's task. points: (M, 3) float32 candidates; owned: (m,) positions in them → {"normals":
-    (m, 3) float32, "reach"} or, when the halo is too narrow, {"short": width lacking, "reach"}."""
+    """One tile's task (``k``: the estimator's ``support()``). points: (M, 3) float32 candidates; owned: (m,)
+    positions in them → {"normals": (m, 3) float32, "reach"} or, when the halo is too narrow, {"short":
+    width lacking, "reach"}."""
     short, reach = halo_shortfall(points, owned, box, bounds, k)
     if short > 0:
         return {"short": short, "reach": reach}
@@ -138,15 +139,10 @@ def tiled_normals(
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
     out = np.zeros((len(points), 3), np.float32) if out is None else out
-    task_args = (method, params, device)
-    for owned, res in run_tiles(points, _normals_task, task_args, k, tile_points, executor, progress, stats):
+    task_args = (method, params, device, k)
+    for owned, res in run_tiles(points, estimate_tile, task_args, k, tile_points, executor, progress, stats):
         out[owned] = res["normals"]
     return out
-
-
-def _normals_task(method, params, device, points, owned, box, bounds):
-    k = build_estimator(method, params, device).support()
-    return estimate_tile(method, params, device, points, owned, box, bounds, k)
 
 
 def denoise_tile(

@@ -7,7 +7,6 @@ sha256 of the ``.pt`` file. A mismatch between metadata and the built model is a
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pickle
 from collections import OrderedDict
@@ -17,7 +16,7 @@ from typing import Dict, Optional, Tuple
 import torch
 
 from cmgpipe.core.errors import InputError
-from cmgpipe.core.io import atomic_path, write_text
+from cmgpipe.core.io import atomic_path, file_sha256, write_text
 from cmgpipe.models.cmgnet import official
 from cmgpipe.models.cmgnet.config import CMGNetConfig
 from cmgpipe.models.cmgnet.network import CMGNet, count_parameters
@@ -25,12 +24,7 @@ from cmgpipe.models.cmgnet.network import CMGNet, count_parameters
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+sha256 = file_sha256  # the weights' digest (a module name, so tests can count the calls)
 
 
 def shipped_weights(preset: str) -> Optional[Path]:

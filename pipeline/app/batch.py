@@ -23,12 +23,13 @@ from typing import Dict, List, Optional, Sequence
 from cmgpipe.app import recipes
 from cmgpipe.core.composition import Pipeline
 from cmgpipe.core.errors import CmgpipeError, ConfigError
-from cmgpipe.core.executors import InProcess
+from cmgpipe.core.executors import run_pending
 from cmgpipe.core.io import (
     CLOUD_READERS,
     MESH_READERS,
     atomic_folder,
     atomic_path,
+    file_sha256,
     suffixes,
     write_cloud,
     write_mesh,
@@ -118,16 +119,13 @@ def gt_for(scan: Path, gt: Optional[str], pattern: Optional[str]) -> Optional[st
     return gt
 
 
-def file_sha256(path: Path, cache: Dict[str, str]) -> str:
-    """sha256 of a file's bytes, remembered in ``cache`` by (path, size, mtime)."""
+def cached_sha256(path: Path, cache: Dict[str, str]) -> str:
+    """``file_sha256``, remembered in ``cache`` by (path, size, mtime): a GT mesh shared by many scans is
+    hashed once."""
     st = path.stat()
     tag = f"{path}:{st.st_size}:{st.st_mtime_ns}"
     if tag not in cache:
-        h = hashlib.sha256()
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 22), b""):
-                h.update(block)
-        cache[tag] = h.hexdigest()
+        cache[tag] = file_sha256(path)
     return cache[tag]
 
 
@@ -173,9 +171,9 @@ def make_jobs(
     jobs = []
     for path, name in zip(paths, scan_names(paths)):
         g = gt_for(path, gt, gt_pattern)
-        gt_hash = file_sha256(Path(g), cache) if g and Path(g).is_file() else str(g)
+        gt_hash = cached_sha256(Path(g), cache) if g and Path(g).is_file() else str(g)
         blob = json.dumps({"work": work, "seed": seed, "gt": gt_hash}, sort_keys=True)
-        key = file_sha256(path, cache)[:16] + hashlib.sha256(blob.encode()).hexdigest()[:16]
+        key = cached_sha256(path, cache)[:16] + hashlib.sha256(blob.encode()).hexdigest()[:16]
         jobs.append(ScanJob(str(path), name, g, work, seed, key))
     return jobs
 
@@ -231,21 +229,16 @@ def finished(out: Path, job: ScanJob) -> Optional[dict]:
 
 def run_batch(jobs: List[ScanJob], out_dir, executor=None, progress: bool = True) -> List[dict]:
     """Run every scan not finished yet → rows in input order."""
-    from tqdm.auto import tqdm
-
     out = Path(out_dir)
     (out / "rows").mkdir(parents=True, exist_ok=True)
     rows = {j.name: finished(out, j) for j in jobs}
     todo = {j.name: (j, str(out)) for j in jobs if rows[j.name] is None}
     log.info("%d scans, %d already finished", len(jobs), len(jobs) - len(todo))
-    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), unit="scan", disable=not progress)
-    for name, ok, row in (executor or InProcess()).map_unordered(run_scan, todo):
+    for name, ok, row in run_pending(run_scan, todo, len(jobs), "scan", executor, progress):
         if not ok:  # the worker was lost (run_scan records its own errors)
             job = todo[name][0]
             row = {"name": name, "input": job.path, "key": job.key, "status": "error", "error": _line(row)}
         rows[name] = row
-        bar.update(1)
-    bar.close()
     return [rows[j.name] for j in jobs]
 
 

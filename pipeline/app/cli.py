@@ -131,6 +131,10 @@ def surface_options(f):
     return f
 
 
+out_folder_option = click.option(
+    "-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder."
+)
+
 SURFACE_OPTIONS = [
     click.option(
         "--orient",
@@ -227,9 +231,7 @@ def cli(**shared):
 @estimator_options
 @surface_options
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as one JSON object.")
-@click.option(
-    "-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder."
-)
+@out_folder_option
 def reconstruct(
     input,
     shape,
@@ -480,7 +482,7 @@ def validate(pipeline_file):
 )
 @executor_options
 @click.option("--json", "as_json", is_flag=True, help="Print the summary (means per estimator) as JSON.")
-@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False))
+@out_folder_option
 def compare(
     shapes,
     noise,
@@ -561,9 +563,7 @@ def compare(
 @surface_options
 @executor_options
 @click.option("--json", "as_json", is_flag=True, help="Print the rows (status, error, metrics) as JSON.")
-@click.option(
-    "-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder."
-)
+@out_folder_option
 def batch(
     inputs,
     gt,

@@ -26,7 +26,7 @@ from cmgpipe.app import recipes
 from cmgpipe.core import pcpnet
 from cmgpipe.core.composition import Pipeline
 from cmgpipe.core.errors import CmgpipeError, ConfigError
-from cmgpipe.core.executors import InProcess
+from cmgpipe.core.executors import run_pending
 from cmgpipe.core.io import MESH_READERS, atomic_path, suffixes, write_mesh, write_text
 from cmgpipe.core.metric_table import METRICS, by_family
 from cmgpipe.core.registry import ESTIMATORS, ORIENTERS, RECONSTRUCTORS, parameter_names
@@ -297,19 +297,14 @@ def finished(out: Path, cell: Cell) -> Optional[dict]:
 
 def run_grid(cells: List[Cell], out_dir, executor=None, progress: bool = True) -> List[dict]:
     """Run every cell not finished yet (on ``executor``, default this process) → all rows in grid order."""
-    from tqdm.auto import tqdm
-
     out = Path(out_dir)
     (out / "cells").mkdir(parents=True, exist_ok=True)
     (out / "meshes").mkdir(parents=True, exist_ok=True)
     rows = {c.key: finished(out, c) for c in cells}
     todo = {c.key: (c, str(out)) for c in cells if rows[c.key] is None}
     log.info("%d cells, %d already finished", len(cells), len(cells) - len(todo))
-    bar = tqdm(total=len(cells), initial=len(cells) - len(todo), unit="cell", disable=not progress)
-    for key, ok, row in (executor or InProcess()).map_unordered(run_cell, todo):
+    for key, ok, row in run_pending(run_cell, todo, len(cells), "cell", executor, progress):
         rows[key] = row if ok else _lost_row(todo[key][0], row)
-        bar.update(1)
-    bar.close()
     return [rows[c.key] for c in cells]
 
 

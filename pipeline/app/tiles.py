@@ -40,7 +40,9 @@ def normals_in_tiles(
         raise CmgpipeError(f"{out}: a tiled run writes {', '.join(OUTPUT_SUFFIXES)}")
     if out.suffix.lower() in (".las", ".laz") and not is_las(src):
         cloud, stats = read_cloud(src), {}
-        normals = _normals(cloud.points, method, params, tile_points, executor, device, progress, stats)
+        normals = tiled_normals(
+            cloud.points, method, params, tile_points, executor, device, progress=progress, stats=stats
+        )
         write_cloud(out, cloud.replace(normals=normals))
         return {"points": len(cloud), **stats}
     work = Path(
@@ -58,7 +60,7 @@ def normals_in_tiles(
             points, offset = cloud.points, cloud.offset
         normals = np.lib.format.open_memmap(work / "normals.npy", "w+", np.float32, (len(points), 3))
         stats = {}
-        _normals(points, method, params, tile_points, executor, device, progress, stats, out=normals)
+        tiled_normals(points, method, params, tile_points, executor, device, normals, progress, stats)
         suffix = out.suffix.lower()
         if suffix in (".las", ".laz"):
             write_las_like(src, out, normals)
@@ -78,9 +80,3 @@ def _world_chunks(src: Path, points: np.ndarray, offset, chunk: int = 1_000_000)
         return
     for s in range(0, len(points), chunk):
         yield world(points[s : s + chunk], offset)
-
-
-def _normals(points, method, params, tile_points, executor, device, progress, stats, out=None):
-    return tiled_normals(
-        points, method, params, tile_points, executor, device=device, out=out, progress=progress, stats=stats
-    )

@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 import os
 from collections import deque
-from typing import Any, Callable, Dict, Iterable, Iterator, Optional, Tuple
+from typing import Any, Callable, Dict, Iterator, Optional, Tuple
 
 from cmgpipe.core.errors import ConfigError
 
@@ -22,25 +22,12 @@ log = logging.getLogger(__name__)
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
 
 
-class InProcess:
-    """Runs each task here, one after the other (the default for one job)."""
+class _Executor:
+    """What every executor shares: ``map_unordered`` over ``submit``/``next_done``/``outcome``, and use as a
+    context manager."""
 
-    name = "in-process"
-    dashboard_link: Optional[str] = None
     workers = 1
-
-    def submit(self, fn: Callable, *args) -> "_Deferred":
-        return _Deferred(fn, args)
-
-    def next_done(self, pending: set) -> "_Deferred":
-        """Runs the oldest pending task and returns it."""
-        task = min(pending, key=lambda t: t.order)
-        task.run()
-        return task
-
-    @staticmethod
-    def outcome(task) -> Tuple[bool, Any]:
-        return task.ok, task.value
+    dashboard_link: Optional[str] = None
 
     def map_unordered(self, fn: Callable, items: Dict[Any, tuple], window: int = 0):
         return _map_unordered(self, fn, items, window)
@@ -55,12 +42,32 @@ class InProcess:
         self.close()
 
 
-class _Deferred:
-    _count = 0
+class InProcess(_Executor):
+    """Runs each task here, one after the other (the default for one job)."""
 
-    def __init__(self, fn, args):
-        _Deferred._count += 1
-        self.order, self.fn, self.args = _Deferred._count, fn, args
+    name = "in-process"
+
+    def __init__(self):
+        self._submitted = 0
+
+    def submit(self, fn: Callable, *args) -> "_Deferred":
+        self._submitted += 1
+        return _Deferred(self._submitted, fn, args)
+
+    def next_done(self, pending: set) -> "_Deferred":
+        """Runs the oldest pending task and returns it."""
+        task = min(pending, key=lambda t: t.order)
+        task.run()
+        return task
+
+    @staticmethod
+    def outcome(task) -> Tuple[bool, Any]:
+        return task.ok, task.value
+
+
+class _Deferred:
+    def __init__(self, order: int, fn, args):
+        self.order, self.fn, self.args = order, fn, args
         self.ok, self.value = None, None
 
     def run(self):
@@ -70,7 +77,7 @@ class _Deferred:
             self.ok, self.value = False, e
 
 
-class DaskExecutor:
+class DaskExecutor(_Executor):
     """Tasks on a Dask cluster: a ``LocalCluster`` of ``workers`` single-threaded processes, or the
     scheduler at ``address`` (``tcp://HOST:PORT``). Workers keep their imports and caches (CMG-Net weights
     load once per worker process)."""
@@ -122,19 +129,10 @@ class DaskExecutor:
         except Exception as e:  # a cancelled future raises here
             return False, e
 
-    def map_unordered(self, fn: Callable, items: Dict[Any, tuple], window: int = 0):
-        return _map_unordered(self, fn, items, window)
-
     def close(self) -> None:
         self.client.close()
         if self._cluster is not None:
             self._cluster.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def _large(a) -> bool:
@@ -167,6 +165,22 @@ def _map_unordered(ex, fn: Callable, items: Dict[Any, tuple], window: int = 0) -
         yield key, ok, value
 
 
+def run_pending(
+    fn: Callable, todo: Dict[Any, tuple], total: int, unit: str, executor=None, progress: bool = False
+) -> Iterator[tuple]:
+    """``map_unordered(fn, todo)`` with one progress meter over ``total`` items, of which ``total −
+    len(todo)`` are done already (a resumed run) → (key, ok, value) as each finishes."""
+    from cmgpipe.core.progress import Meter
+
+    meter = Meter(total, f"{unit}s", unit, bar=progress, done=total - len(todo))
+    try:
+        for key, ok, value in (executor or InProcess()).map_unordered(fn, todo):
+            meter.update(1)
+            yield key, ok, value
+    finally:
+        meter.close()
+
+
 def make_executor(workers: int = 1, scheduler: Optional[str] = None):
     """The executor the options ask for: ``scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``) → that cluster;
     ``workers`` > 1 → a local Dask cluster of that many processes; else in-process."""
@@ -185,8 +199,3 @@ def describe(ex) -> str:
     where = ex.client.scheduler.address if ex.client.scheduler else "?"
     line = f"running on Dask at {where} ({ex.workers} workers)"
     return line + (f"; dashboard {ex.dashboard_link}" if ex.dashboard_link else "")
-
-
-def iter_keys(items: Iterable) -> Dict[Any, tuple]:
-    """{item: (item,)}: the ``items`` argument of ``map_unordered`` for one-argument tasks."""
-    return {i: (i,) for i in items}

@@ -14,6 +14,7 @@ reader returns a dict of arrays (``points`` and optionally ``normals``, ``colors
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
 import shutil
@@ -85,6 +86,15 @@ def atomic_folder(folder: os.PathLike, names: tuple) -> Iterator[Path]:
                 os.replace(p, folder / p.name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def file_sha256(path: os.PathLike) -> str:
+    """Hex sha256 of a file's bytes, read in 4 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def write_text(path: os.PathLike, text: str) -> None:
@@ -608,16 +618,12 @@ def write_ply_points(path: os.PathLike, xyz_chunks: Iterable[np.ndarray], normal
     e.g. read straight from a LAS) and float normals from the matching rows of (N, 3) ``normals`` (an array
     or a memmap); for clouds larger than memory. Atomic."""
     n = len(normals)
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {n}\n"
-        "property double x\nproperty double y\nproperty double z\n"
-        "property float nx\nproperty float ny\nproperty float nz\nend_header\n"
-    )
+    props = ["double x", "double y", "double z", "float nx", "float ny", "float nz"]
+    header = _ply_header([("vertex", n, props)])
     row = np.dtype([("p", "<f8", 3), ("n", "<f4", 3)])
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            fh.write(header.encode("ascii"))
+            fh.write(header)
             s = 0
             for xyz in xyz_chunks:
                 rec = np.empty(len(xyz), row)

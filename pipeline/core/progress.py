@@ -20,15 +20,19 @@ class Meter:
     """Counts ``unit`` items of a fixed ``total``: a tqdm bar when ``bar`` is true, else a log line every
     ``interval`` seconds (rate and ETA) and one at the end. ``update(n)`` after the items are done."""
 
-    def __init__(self, total: int, desc: str, unit: str, bar: bool = False, interval: float = 30.0):
+    def __init__(
+        self, total: int, desc: str, unit: str, bar: bool = False, interval: float = 30.0, done: int = 0
+    ):
         self.total, self.desc, self.unit, self.interval = int(total), desc, unit, interval
-        self.done, self.t0 = 0, time.perf_counter()
-        self._last = self.t0
+        self.done, self.t0 = int(done), time.perf_counter()  # ``done``: finished before (a resumed run)
+        self._first, self._last = self.done, self.t0
         self._bar = None
         if bar:
             from tqdm.auto import tqdm
 
-            self._bar = tqdm(total=self.total, desc=desc, unit=unit, leave=False, mininterval=0.5)
+            self._bar = tqdm(
+                total=self.total, initial=self.done, desc=desc, unit=unit, leave=False, mininterval=0.5
+            )
 
     def update(self, n: int) -> None:
         self.done += int(n)
@@ -42,7 +46,7 @@ class Meter:
 
     def line(self, now: Optional[float] = None) -> str:
         dt = (now or time.perf_counter()) - self.t0
-        rate = self.done / dt if dt > 0 else 0.0
+        rate = (self.done - self._first) / dt if dt > 0 else 0.0
         eta = (self.total - self.done) / rate if rate > 0 else float("inf")
         pct = 100.0 * self.done / self.total if self.total else 100.0
         left = f", {eta / 60:.1f} min left" if eta != float("inf") and self.done < self.total else ""
@@ -52,7 +56,7 @@ class Meter:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
-        elif self.done and time.perf_counter() - self.t0 >= self.interval:
+        elif self.done > self._first and time.perf_counter() - self.t0 >= self.interval:
             log.info("%s: done, %s", self.desc, self.line())
 
     def __enter__(self):

@@ -106,20 +106,23 @@ def surface_metrics(
     d_rg = distances_to(gt, rec_pts, gt_scene) / diag
     d_gr = distances_to(recon, gt_pts) / diag
     p, r = float(np.mean(d_rg < tau)), float(np.mean(d_gr < tau))
-    tight = {}
-    for t in FSCORE_THRESHOLDS:
-        pt, rt = float(np.mean(d_rg < t)), float(np.mean(d_gr < t))
-        tight[fscore_key(t)] = 2 * pt * rt / (pt + rt) if pt + rt > 0 else 0.0
+    tight = {
+        fscore_key(t): _fscore(float(np.mean(d_rg < t)), float(np.mean(d_gr < t))) for t in FSCORE_THRESHOLDS
+    }
     return {
         "cd": float(np.mean(d_rg**2) + np.mean(d_gr**2)),
         "smd": float(0.5 * (d_rg.mean() + d_gr.mean())),
         "hausdorff": float(max(d_rg.max(), d_gr.max())),
-        "fscore": 2 * p * r / (p + r) if p + r > 0 else 0.0,
+        "fscore": _fscore(p, r),
         "precision": p,
         "recall": r,
         "fscore_tau": float(tau),
         **tight,
     }
+
+
+def _fscore(precision: float, recall: float) -> float:
+    return 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
 
 
 def orientation_error_rate(normals: np.ndarray, reference: np.ndarray) -> float:

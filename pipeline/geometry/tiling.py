@@ -122,6 +122,14 @@ class TileIndex:
         return cand, np.searchsorted(cand, owned), box
 
 
+def border_distance(p: np.ndarray, box: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """(M,) distance from each of (M, 3) points to the nearest face of the halo ``box`` (2, 3) that counts:
+    faces on the cloud's ``bounds`` (2, 3) have nothing beyond them and are infinitely far."""
+    lo = np.where(box[0] <= bounds[0], -np.inf, box[0])
+    hi = np.where(box[1] >= bounds[1], np.inf, box[1])
+    return np.minimum(p - lo, hi - p).min(axis=1)
+
+
 def halo_shortfall(
     points: np.ndarray, owned: np.ndarray, box: np.ndarray, bounds: np.ndarray, k: int
 ) -> Tuple[float, float]:
@@ -139,11 +147,7 @@ def halo_shortfall(
         return 0.0, 0.0
     p = np.asarray(points, np.float64)
     dk = kth_distance(points, points[owned], min(int(k), len(p))) * (1 + 1e-5)  # float32 search: margin
-    lo = np.where(box[0] <= bounds[0], -np.inf, box[0])
-    hi = np.where(box[1] >= bounds[1], np.inf, box[1])
-    q = p[owned]
-    border = np.minimum(q - lo, hi - q).min(axis=1)
-    short = dk - border
+    short = dk - border_distance(p[owned], box, bounds)
     return float(max(0.0, short.max())), float(dk.max())
 
 
@@ -163,9 +167,7 @@ def chain_shortfall(
     if len(owned) == 0:
         return 0.0, 0.0
     dk = kth_distance(points, points, min(int(k), len(p))) * (1 + 1e-5)
-    lo = np.where(box[0] <= bounds[0], -np.inf, box[0])
-    hi = np.where(box[1] >= bounds[1], np.inf, box[1])
-    border = np.minimum(p - lo, hi - p).min(axis=1)
+    border = border_distance(p, box, bounds)
     reach = float(dk[dk <= border].max()) if (dk <= border).any() else float(dk.max())
     width = float(border[owned].min())  # the owned points' nearest border that counts
     return max(0.0, 1.1 * hops * reach - width), reach
