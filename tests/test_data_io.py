@@ -220,3 +220,15 @@ def test_a_short_binary_pcd_is_an_error_not_a_crash(tmp_path):
     (tmp_path / "odd.pcd").write_bytes(data.replace(b"SIZE 4 4 4", b"SIZE 4 4 3", 1))
     with pytest.raises(InputError, match="invalid SIZE"):
         read_cloud(tmp_path / "odd.pcd")
+
+
+def test_an_all_zero_las_rgb_is_no_colour_not_a_black_cloud(tmp_path):
+    laspy = pytest.importorskip("laspy")
+    las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+    p = sphere_points(100).astype(np.float64)
+    las.x, las.y, las.z = p[:, 0], p[:, 1], p[:, 2]
+    las.write(str(tmp_path / "zero.las"))  # point format 3 carries RGB, all zero here
+    assert read_cloud(tmp_path / "zero.las").colors is None
+    las.red = np.full(100, 65535, np.uint16)
+    las.write(str(tmp_path / "red.las"))
+    assert np.allclose(read_cloud(tmp_path / "red.las").colors, [1, 0, 0])
