@@ -7,12 +7,15 @@ GFLOP per patch (FlopCounterMode on the literal concatenate-then-GEMM form, i.e.
 achieved GFLOPS (nominal GFLOP × patches/s), and efficiency = achieved ÷ fp32 GFLOPS of a 4096×4096
 matmul measured in the same run (the faster of one measurement before and one after the table). The
 network runs its factorised form, which computes the same function with fewer operations, so
-efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all points, and
-``--seeds 0.1``; one view), the CND cost of each seed fraction, bf16's mean angle change, and the
-time and CND of 1, 2 and 4 test-time views on 10k of the cloud's points, and of the weights'
-default (adaptive views, ``inference.refine_deg``).
+efficiency > 1 is possible. Also: seconds for a 100k-point cloud with ``fast`` (all points, one view),
+sparse inference on it (seed fractions 1/32 and 1/16 with the weights' refinement rule: seconds,
+CND, the fraction of points that ran the network), bf16's mean angle change, the time and CND of 1,
+2 and 4 test-time views on 10k of the cloud's points and of the weights' default views, and the
+default (``--normals cmgnet`` as shipped) on a 1M-point cloud: seconds, network fraction, and its
+CND minus that of the network on every point (default views) at 4,000 random points
+(``default_1m_*``; ``--no-million`` skips it).
 
-    python benchmarks/cmgnet_speed.py [--json] [--quick] [--weights-fast PATH]
+    python benchmarks/cmgnet_speed.py [--json] [--quick] [--no-million] [--weights-fast PATH]
 """
 
 from __future__ import annotations
@@ -59,18 +62,50 @@ def patches_per_s(model, batch, precision, min_patches) -> float:
     return n / (time.perf_counter() - t)
 
 
+def million(wpath, batch) -> dict:
+    """The shipped default on 1M points of fandisk (noise 0.006): seconds, network fraction, and CND
+    against the network on every point with the default views, both at 4,000 random points."""
+    from cmgpipe.core.data import State
+    from cmgpipe.geometry.closest import reference_normals
+    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.stages.corrupt import Corrupt
+    from cmgpipe.stages.load import LoadShape
+
+    s = Corrupt(noise=0.006).apply(LoadShape("fandisk", 1_000_000).apply(State(seed=0)))
+    pts, ref = s.cloud.points, reference_normals(s)
+    q = np.sort(np.random.default_rng(3).choice(len(pts), 4000, replace=False))
+    st = {}
+    t = time.perf_counter()
+    n = CMGNetEstimator(weights=str(wpath), device="cpu").estimate(pts, stats=st)
+    seconds = time.perf_counter() - t
+    t = time.perf_counter()
+    dense = CMGNetEstimator(weights=str(wpath), device="cpu", seeds=1.0).estimate(pts, q)
+    dense_seconds = time.perf_counter() - t
+    cnd, cnd_dense = rms(unoriented_angles_deg(n[q], ref[q])), rms(unoriented_angles_deg(dense, ref[q]))
+    return {
+        "default_1m_seconds": seconds,
+        "default_1m_network_fraction": st["network_fraction"],
+        "default_1m_cnd_deg": cnd,
+        "all_points_1m_cnd_deg": cnd_dense,
+        "default_1m_cnd_delta_deg": cnd - cnd_dense,
+        "all_points_1m_seconds_estimate": dense_seconds * len(pts) / len(q),
+    }
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quick", action="store_true", help="fewer patches per timing, 20k-point cloud")
     ap.add_argument("--weights-fast", default=None)
+    ap.add_argument("--no-million", action="store_true", help="skip the 1M-point default run")
     a = ap.parse_args()
 
     from cmgpipe.core.data import State
     from cmgpipe.geometry.closest import reference_normals
     from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.models.cmgnet.config import get_preset
-    from cmgpipe.models.cmgnet.estimator import auto_batch_size, choose_seeds, spread_from_seeds
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator, auto_batch_size
     from cmgpipe.models.cmgnet.inference import predict_cloud
     from cmgpipe.models.cmgnet.network import CMGNet
     from cmgpipe.models.cmgnet.runtime import tune_allocator
@@ -141,21 +176,18 @@ def main():
     full = predict_cloud(model, pts, batch_size=bs, progress=False)
     res["fast_100k_seconds" if n_pts == 100_000 else "fast_20k_seconds"] = time.perf_counter() - t
     res["fast_all_points_cnd_deg"] = rms(unoriented_angles_deg(full, ref))
-    res["seed_fractions"] = {}
-    for frac in (0.05, 0.1, 0.25, 0.5):
+    res["sparse"] = {}
+    for label, seeds in (("seeds 1/32", 1 / 32), ("seeds 1/16", 1 / 16)) if wpath else ():
+        est, st = CMGNetEstimator(weights=str(wpath), device="cpu", seeds=seeds), {}
         t = time.perf_counter()
-        seeds = choose_seeds(pts, frac, "adaptive", np.random.default_rng(0))
-        n = spread_from_seeds(
-            pts, seeds, predict_cloud(model, pts, seeds, bs, progress=False), np.arange(len(pts))
-        )
-        dt = time.perf_counter() - t
-        res["seed_fractions"][str(frac)] = {
-            "seconds": dt,
-            "cnd_deg": rms(unoriented_angles_deg(n, ref)),
-            "cnd_cost_deg": rms(unoriented_angles_deg(n, ref)) - res["fast_all_points_cnd_deg"],
+        n = est.estimate(pts, stats=st)
+        cnd = rms(unoriented_angles_deg(n, ref))
+        res["sparse"][label] = {
+            "setting": est.sparse_settings(meta, len(pts)),
+            "seconds": time.perf_counter() - t,
+            "network_fraction": st["network_fraction"],
+            "cnd_deg": cnd,
         }
-        if frac == 0.1:
-            res["fast_100k_seeds_seconds" if n_pts == 100_000 else "fast_20k_seeds_seconds"] = dt
     q = np.random.default_rng(1).choice(len(pts), 2000, replace=False)
     n32 = predict_cloud(model, pts, q, bs, progress=False)
     n16 = predict_cloud(model, pts, q, bs, precision="bf16", progress=False)
@@ -177,6 +209,8 @@ def main():
             "passes_per_point": st["passes"],
             "cnd_deg": rms(unoriented_angles_deg(n, ref[qv])),
         }
+    if wpath and not a.no_million:
+        res.update(million(wpath, bs))
     if a.json:
         print(json.dumps(res))
         return
@@ -191,10 +225,14 @@ def main():
             f"{r['gflop_per_patch']:>9.3f}{r['achieved_gflops']:>9.1f}{r['efficiency']:>8.3f}"
         )
     for k, v in res.items():
-        if k not in ("table", "seed_fractions", "views") and not isinstance(v, dict):
+        if k not in ("table", "sparse", "views") and not isinstance(v, (dict, list)):
             print(f"{k}: {v if isinstance(v, str) else round(v, 4)}")
-    for f, v in res["seed_fractions"].items():
-        print(f"seeds {f}: {v['seconds']:.1f} s, CND {v['cnd_deg']:.2f} deg (cost {v['cnd_cost_deg']:+.2f})")
+    for f, v in res["sparse"].items():
+        print(
+            f"sparse {f} (stride, refine deg, rel: {v['setting']}) on {n_pts} points: {v['seconds']:.1f} s, "
+            f"network on {100 * v['network_fraction']:.1f}% of the points, CND {v['cnd_deg']:.2f} deg "
+            f"({v['cnd_deg'] - res['fast_all_points_cnd_deg']:+.2f} vs one view on every point)"
+        )
     for v, r in res["views"].items():
         print(
             f"views {v}: {r['seconds']:.1f} s for {r['queries']} query points "

@@ -348,17 +348,95 @@ def test_cli_refine_deg_reaches_the_estimator(tmp_path):
     assert unoriented_angles_deg(out["default"], out["every"]).max() > 0.1
 
 
-def test_budget_mode_spreads_seed_normals():
-    from cmgpipe.models.cmgnet.estimator import choose_seeds, spread_from_seeds
+def _box_surface(n, seed=0):
+    """(n, 3) points on the surface of the cube [-1, 1]³ and their exact (face) normals."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-1, 1, (n, 3))
+    axis, side = rng.integers(0, 3, n), rng.choice([-1.0, 1.0], n)
+    p[np.arange(n), axis] = side
+    normals = np.zeros((n, 3), np.float32)
+    normals[np.arange(n), axis] = side
+    return p.astype(np.float32), normals
 
-    pts = sphere_points(4000)
-    rng = np.random.default_rng(0)
-    for strategy in ("uniform", "adaptive"):
-        seeds = choose_seeds(pts, 0.1, strategy, rng)
-        assert len(seeds) == 400 and len(np.unique(seeds)) == 400
-        n = spread_from_seeds(pts, seeds, pts[seeds], np.arange(4000))
-        a = unoriented_angles_deg(n, pts)
-        assert np.median(a) < 4 and np.percentile(a, 95) < 8.5
+
+def test_lattice_seeds_cover_the_cloud_evenly():
+    from cmgpipe.geometry.neighbours import kth_distance
+    from cmgpipe.models.cmgnet.sparse import lattice_seeds
+
+    pts = sphere_points(20_000)
+    seeds = lattice_seeds(pts, 32)
+    assert len(seeds) == int(np.ceil(20_000 / 32)) and len(np.unique(seeds)) == len(seeds)
+    far = kth_distance(pts[seeds], pts, 1)  # every point's distance to its nearest seed
+    rnd = np.random.default_rng(0).choice(20_000, len(seeds), replace=False)
+    rnd_far = kth_distance(pts[rnd], pts, 1)  # a random choice of the same size leaves larger holes
+    assert np.percentile(far, 99) < 0.9 * np.percentile(rnd_far, 99) and far.max() < rnd_far.max()
+
+
+def test_sparse_fill_on_a_sphere_stays_within_its_seeds_cap_and_keeps_seed_normals():
+    from cmgpipe.geometry.neighbours import kth_distance
+    from cmgpipe.models.cmgnet.sparse import FILL_K, fill_from_seeds, lattice_seeds
+
+    pts = sphere_points(20_000)
+    seeds = lattice_seeds(pts, 16)
+    n, spread = fill_from_seeds(pts, seeds, pts[seeds], np.arange(len(pts)))
+    a = unoriented_angles_deg(n, pts)
+    # a positive mean of unit normals of a spherical cap lies in that cap: the error is at most the arc
+    # to the farthest seed averaged, and the spread at most twice that
+    cap = np.degrees(2 * np.arcsin(np.minimum(kth_distance(pts[seeds], pts, FILL_K) / 2, 1)))
+    assert (a <= cap + 1e-3).all() and (spread <= 2 * cap + 1e-3).all()
+    assert np.median(a) < 0.25 * np.median(cap)  # the weighted mean is far better than the bound
+    assert a[seeds].max() < 1e-3 and spread[seeds].max() == 0
+
+
+def test_sparse_inference_refines_where_seeds_disagree_so_edges_stay_sharp():
+    from cmgpipe.models.cmgnet.sparse import predict_sparse
+
+    pts, exact = _box_surface(30_000)
+    calls = []
+
+    def oracle(idx):  # a perfect "network": the exact face normals
+        calls.append(len(idx))
+        return exact[idx]
+
+    stats = {}
+    n = predict_sparse(oracle, pts, np.arange(len(pts)), 32, 12.0, 0.0, 1.0, stats)
+    a = unoriented_angles_deg(n, exact)
+    # filled points near an edge would mix two faces: they were refined. Left: points whose nearest
+    # seeds all lie across an edge (they agree), documented; at most 1 in 5,000 here
+    assert (a > 0.5).mean() < 2e-4
+    assert 0 < stats["refined"] < 0.5 * len(pts) and stats["seeds"] == calls[0] == int(np.ceil(30_000 / 32))
+    assert stats["network_fraction"] == pytest.approx((stats["seeds"] + stats["refined"]) / len(pts))
+    # without refinement (a threshold above any spread) the edges are blurred
+    n_fill = predict_sparse(oracle, pts, np.arange(len(pts)), 32, 180.0, 0.0)
+    assert unoriented_angles_deg(n_fill, exact).max() > 20
+    # a refinement budget: at most that fraction, the largest spreads first
+    capped = {}
+    predict_sparse(oracle, pts, np.arange(len(pts)), 32, 12.0, 0.0, 0.05, capped)
+    assert 0.045 * len(pts) <= capped["refined"] <= 0.05 * len(pts) and capped["threshold_deg"] > 12.0
+
+
+def test_sparse_cmgnet_estimator_follows_the_weights_metadata_and_dense_on_request(tmp_path):
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+
+    m = CMGNet(get_preset("fast")).eval()
+    sparse = {"min_points": 2000, "stride": 20, "refine_deg": 8.0, "refine_rel": 2.0, "refine_max": 0.2}
+    meta = {"inference": {"views": 1, "sparse": sparse}}
+    save_weights(tmp_path / "w.pt", m, "fast", meta)
+    pts = sphere_points(3000)
+    q = np.arange(0, 3000, 7)
+    st = {}
+    est = CMGNetEstimator(weights=str(tmp_path / "w.pt"), device="cpu")
+    assert est.sparse_settings(meta, 3000) == (20, 8.0, 2.0, 0.2)
+    assert est.sparse_settings(meta, 1999)[0] == 1  # small clouds: the network on every point
+    sparse = est.estimate(pts, q, stats=st)
+    assert st["seeds"] == 150 and st["threshold_deg"] >= 8.0 and st["refined"] <= 0.2 * len(q)
+    dense_est = CMGNetEstimator(weights=str(tmp_path / "w.pt"), device="cpu", seeds=1.0)
+    dense = dense_est.estimate(pts, q, stats=st)
+    assert st["network_fraction"] == 1.0
+    assert unoriented_angles_deg(dense, predict_cloud(m, pts, q, progress=False)).max() < 1e-3
+    assert sparse.shape == dense.shape and np.allclose(np.linalg.norm(sparse, axis=1), 1, atol=1e-5)
+    with pytest.raises(ConfigError):
+        CMGNetEstimator(refine_spread=-1.0)
 
 
 def test_shipped_fast_weights_load_and_predict_sensible_normals():

@@ -1,55 +1,21 @@
-"""The ``cmgnet`` normal estimator: shipped or user weights, device, precision and a CPU budget
-mode (network on a fraction of seed points, the rest from their nearest seeds)."""
+"""The ``cmgnet`` normal estimator: shipped or user weights, device, precision, test-time views and
+sparse inference (the network on a lattice of seed points and where those seeds disagree)."""
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 
 from cmgpipe.core.errors import ConfigError, InputError
 from cmgpipe.core.progress import interactive
 from cmgpipe.core.registry import ESTIMATORS
-from cmgpipe.geometry.neighbours import knn
-from cmgpipe.geometry.points import check_points, normalize
+from cmgpipe.geometry.points import check_points
 
 log = logging.getLogger(__name__)
-
-
-def choose_seeds(points: np.ndarray, fraction: float, strategy: str, rng: np.random.Generator) -> np.ndarray:
-    """(S,) sorted seed indices: ``uniform``, or ``adaptive`` (probability rising with PCA surface
-    variation λ₀/(λ₀+λ₁+λ₂) at k=16, so noisy or sharp regions get more seeds)."""
-    n = len(points)
-    s = max(1, int(round(fraction * n)))
-    if strategy == "uniform":
-        return np.sort(rng.choice(n, size=s, replace=False))
-    if strategy != "adaptive":
-        raise ConfigError(f"unknown seed strategy {strategy!r}; valid: uniform, adaptive")
-    nb = points[knn(points, points, 16)].astype(np.float64)
-    c = nb - nb.mean(axis=1, keepdims=True)
-    ev = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", c, c))
-    var = ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-30)
-    w = 0.5 / n + var / max(var.sum(), 1e-30)  # half uniform, half by variation
-    return np.sort(rng.choice(n, size=s, replace=False, p=w / w.sum()))
-
-
-def spread_from_seeds(
-    points: np.ndarray, seeds: np.ndarray, seed_normals: np.ndarray, query: np.ndarray, k: int = 3
-) -> np.ndarray:
-    """Normals at (Q,) ``query`` interpolated from the k nearest seeds ((S,) indices, (S, 3) normals):
-    inverse-square-distance weights, signs aligned to the nearest seed; a query that is a seed
-    keeps its own normal."""
-    k = min(k, len(seeds))
-    sp, qp = points[seeds], points[query]
-    near = knn(sp, qp, k)
-    d2 = ((sp[near] - qp[:, None]).astype(np.float64) ** 2).sum(-1)
-    w = 1.0 / np.maximum(d2, 1e-12 * max(float(d2.mean()), 1e-300))
-    w /= w.max(axis=1, keepdims=True)  # ∝ 1/d², largest weight 1 (a seed itself dominates)
-    nb = seed_normals[near]
-    nb = nb * np.sign(np.einsum("qkd,qd->qk", nb, nb[:, 0]) + 1e-12)[..., None]
-    return normalize(np.einsum("qk,qkd->qd", w, nb.astype(np.float64))).astype(np.float32)
+FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
@@ -70,9 +36,16 @@ class CMGNetEstimator:
         weights: a weights file (``.pt`` with ``.json`` metadata); None = the shipped ``preset``.
         preset: which shipped weights to use when ``weights`` is None (``fast`` or ``paper``).
         device: auto | cpu | cuda. precision: fp32 | bf16 (autocast).
-        seeds: None, or the fraction of points the network runs on (budget mode).
-        seed_strategy: uniform | adaptive. batch_size: patches per forward pass (0: ``auto_batch_size``,
-            which bounds one batch's largest edge tensor for any preset).
+        seeds: sparse inference (``models/cmgnet/sparse.py``): the network runs on this fraction of
+            the points, evenly spread (seeds), every other point takes the mean of its nearest seeds'
+            normals, and points whose seeds disagree by ``refine_spread`` degrees or more (or by
+            ``refine_rel`` × the cloud's median disagreement, whichever is larger; at most
+            ``refine_max`` of the points) get their own network pass. 1: the network on every point.
+            None: the weights' metadata ``inference.sparse`` (chosen on validation shapes) on clouds
+            of at least its ``min_points`` points, else 1.
+        refine_spread: the disagreement above (degrees); None: the weights' metadata, else 12.
+        batch_size: patches per forward pass (0: ``auto_batch_size``, which bounds one batch's
+            largest edge tensor for any preset).
         views: test-time ensemble size (each point's patch subsampled ``views`` ways from the same
             support, predictions averaged; ``views``× the network time). None: the weights'
             metadata ``inference.views`` (chosen on validation shapes), else 1.
@@ -87,7 +60,7 @@ class CMGNetEstimator:
     device: str = "auto"
     precision: str = "fp32"
     seeds: Optional[float] = None
-    seed_strategy: str = "adaptive"
+    refine_spread: Optional[float] = None
     batch_size: int = 0
     seed: int = 0
     views: Optional[int] = None
@@ -99,6 +72,12 @@ class CMGNetEstimator:
             raise ConfigError("cmgnet: precision must be fp32 or bf16")
         if self.seeds is not None and not 0 < self.seeds <= 1:
             raise ConfigError("cmgnet: seeds must be a fraction in (0, 1]")
+        if self.refine_spread is not None and (
+            not isinstance(self.refine_spread, (int, float)) or not self.refine_spread >= 0
+        ):
+            raise ConfigError(
+                f"cmgnet: refine_spread must be an angle >= 0 degrees, got {self.refine_spread!r}"
+            )
         if self.views is not None and (not isinstance(self.views, int) or self.views < 1):
             raise ConfigError(f"cmgnet: views must be a whole number >= 1, got {self.views!r}")
         if self.refine_deg is not None and (
@@ -123,9 +102,29 @@ class CMGNetEstimator:
         """Neighbours a patch spans (tiled runs size their halo by it)."""
         return int(self.load()[0].cfg.neighbours_needed)
 
-    def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None) -> np.ndarray:
-        """(N, 3) points → (Q, 3) float32 unit normals (unoriented)."""
+    def sparse_settings(self, meta: dict, n_points: int = 0) -> Tuple[int, float, float, float]:
+        """(stride, refine_deg, refine_rel, refine_max) of sparse inference on a cloud of ``n_points``;
+        stride 1: the network on every point. Without ``seeds``, the weights' ``inference.sparse``
+        applies to clouds of at least its ``min_points``."""
+        from cmgpipe.models.cmgnet.weights import default_sparse
+
+        d = default_sparse(meta)
+        if self.seeds is not None:
+            stride = round(1.0 / self.seeds)
+        elif d and n_points >= int(d.get("min_points", 0)):
+            stride = int(d.get("stride", 1))
+        else:
+            stride = 1
+        refine = self.refine_spread if self.refine_spread is not None else float(d.get("refine_deg", 12.0))
+        return max(1, stride), float(refine), float(d.get("refine_rel", 0.0)), float(d.get("refine_max", 1.0))
+
+    def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None, stats: Optional[dict] = None):
+        """(N, 3) points → (Q, 3) float32 unit normals (unoriented). ``stats`` receives
+        ``network_fraction`` (network runs per queried point), and with sparse inference ``seeds``,
+        ``refined`` and ``threshold_deg``."""
         from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used
+        from cmgpipe.models.cmgnet.patches import PatchIndex
+        from cmgpipe.models.cmgnet.sparse import predict_sparse
         from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
 
         model, meta = self.load()
@@ -143,9 +142,18 @@ class CMGNetEstimator:
                 cfg.neighbours_needed,
             )
         progress = interactive() and log.getEffectiveLevel() <= logging.WARNING  # else INFO lines
-        kw = dict(precision=self.precision, progress=progress, views=views, refine_deg=refine)
-        if self.seeds is None or self.seeds >= 1:
+        index = PatchIndex(pts)
+        kw = dict(precision=self.precision, progress=progress, views=views, refine_deg=refine, index=index)
+        stride, *refine_rule = self.sparse_settings(meta, len(pts))
+        if stride <= 1 or len(pts) < stride * FILL_MIN_SEEDS:
+            if stats is not None:
+                stats["network_fraction"] = 1.0
             return predict_cloud(model, pts, q, batch, **kw)
-        seeds = choose_seeds(pts, self.seeds, self.seed_strategy, np.random.default_rng(self.seed))
-        sn = predict_cloud(model, pts, seeds, batch, **kw)
-        return spread_from_seeds(pts, seeds, sn, q).astype(np.float32)
+        return predict_sparse(
+            lambda idx: predict_cloud(model, pts, idx, batch, **kw),
+            pts,
+            q,
+            stride,
+            *refine_rule,
+            stats=stats,
+        )

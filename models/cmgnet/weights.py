@@ -45,6 +45,12 @@ def default_refine_deg(meta: dict) -> Optional[float]:
     return None if v is None else float(v)
 
 
+def default_sparse(meta: dict) -> dict:
+    """Sparse inference an entry's metadata asks for (``inference.sparse``: ``stride``, ``refine_deg``,
+    ``refine_rel``, chosen on validation shapes); {} when it names none (the network on every point)."""
+    return dict(meta.get("inference", {}).get("sparse", {}))
+
+
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
     """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns
     the metadata."""

@@ -30,7 +30,7 @@ from cmgpipe.geometry.shapes import SHAPES
 
 log = logging.getLogger("cmgpipe")
 EXIT_USAGE = 2
-CMGNET_KEYS = ("weights", "preset", "precision", "seeds", "views", "refine_deg")
+CMGNET_KEYS = ("weights", "preset", "precision", "seeds", "refine_spread", "views", "refine_deg")
 
 
 def estimator_options(f):
@@ -56,7 +56,14 @@ def estimator_options(f):
     @click.option(
         "--seeds",
         type=click.FloatRange(min=0, max=1, min_open=True),
-        help="CMG-Net budget mode: run the network on this fraction of points.",
+        help="CMG-Net sparse inference: the network on this fraction of the points (evenly spread "
+        "seeds), the rest from their nearest seeds (default: the weights' own; 1: every point).",
+    )
+    @click.option(
+        "--refine-spread",
+        type=click.FloatRange(min=0),
+        help="CMG-Net sparse inference: a point whose nearest seeds disagree by at least this many "
+        "degrees gets its own network pass (default: the weights' own).",
     )
     @click.option(
         "--views",
