@@ -1,14 +1,17 @@
 """Choose CMG-Net's sparse-inference setting on large validation clouds (prints a table; ``--json``).
 
 Each validation shape (``heldout.val_specs``) is sampled to ``--points`` points at each ``--noise``
-level. The reference is the network on every point (the weights' default views) at 4,000 random
-points. For each seed stride the network runs once on the lattice seeds; then, for every refinement
-rule (``refine_deg``, ``refine_rel``, ``refine_max``), the CND at the same points and the fraction of
-points that ran the network (seeds + refined). Rule: the fewest network runs whose CND is no worse
-than the reference on every validation cloud. ``--update-metadata`` writes it into the weights'
-``inference.sparse`` (with ``min_points`` = ``--min-points``).
+level (by default the smallest clouds the setting applies to, ``min_points``, at PCPNet's noise
+levels: interpolating between seeds is hardest on the least dense clouds). The reference is the
+network on every point (the weights' default views) at 4,000 random points. For each seed stride the
+network runs once on the lattice seeds; then, for every refinement rule (``refine_deg``,
+``refine_rel``, ``refine_max``), the CND at the same points and the fraction of points that ran the
+network (seeds + refined). Rule: the fewest network runs whose CND is within ``--tolerance``
+(0.5°, the bound the setting is meant to keep on 1M-point scans) of the reference on every
+validation cloud. ``--update-metadata`` writes it into the weights' ``inference.sparse`` (with
+``min_points`` = ``--min-points``).
 
-    python benchmarks/select_sparse.py [--points 1000000] [--noise 0.006,0.012] [--update-metadata]
+    python benchmarks/select_sparse.py [--points 500000] [--noise 0,0.00125,0.006,0.012] [--update-metadata]
 """
 
 from __future__ import annotations
@@ -23,16 +26,29 @@ import numpy as np
 from heldout import VAL_SEED, val_specs
 
 STRIDES = (32, 64)
-REFINE_DEG = (8.0, 12.0, 16.0)
-REFINE_REL = (0.0, 1.5, 2.0)
-REFINE_MAX = (0.02, 0.03, 0.05, 0.1)
+REFINE_DEG = (4.0, 6.0, 8.0, 12.0)
+REFINE_REL = (0.0, 1.5, 2.0, 3.0)
+REFINE_MAX = (0.03, 0.1, 0.2, 0.3, 1.0)
+
+
+def choose(delta: np.ndarray, fraction: np.ndarray, tolerance: float) -> int:
+    """Index of the rule with the fewest network runs (mean fraction over clouds) whose CND is within
+    ``tolerance`` degrees of the reference on every cloud ((clouds, rules) arrays); if none is, the
+    rule with the smallest worst-case CND increase."""
+    ok = (delta <= tolerance).all(axis=0)
+    if not ok.any():
+        return int(np.argmin(delta.max(axis=0)))
+    return int(np.flatnonzero(ok)[np.argmin(fraction.mean(axis=0)[ok])])
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--points", type=int, default=1_000_000)
-    ap.add_argument("--noise", default="0.006,0.012")
+    ap.add_argument("--points", type=int, default=500_000)
+    ap.add_argument("--noise", default="0,0.00125,0.006,0.012")
     ap.add_argument("--min-points", type=int, default=500_000)
+    ap.add_argument(
+        "--tolerance", type=float, default=0.5, help="CND increase allowed on any validation cloud (deg)"
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true")
     a = ap.parse_args()
@@ -90,10 +106,7 @@ def main():
         result["network_fraction"].append(fractions)
         print(f"{c.name}: reference CND {ref:.2f}", file=sys.stderr, flush=True)
     d, f = np.array(result["delta_cnd"]), np.array(result["network_fraction"])
-    ok = (d <= 0).all(axis=0)
-    best = (
-        int(np.flatnonzero(ok)[np.argmin(f.mean(axis=0)[ok])]) if ok.any() else int(np.argmin(d.max(axis=0)))
-    )
+    best = choose(d, f, a.tolerance)
     stride, deg, rel, cap = rules[best]
     result["chosen"] = {
         "stride": stride,
@@ -120,8 +133,8 @@ def main():
             "min_points": a.min_points,
             **{k: result["chosen"][k] for k in ("stride", "refine_deg", "refine_rel", "refine_max")},
             "selected_by": "python benchmarks/select_sparse.py " + " ".join(sys.argv[1:]),
-            "rule": "fewest network runs with CND no worse than the network on every point, "
-            "on every validation cloud",
+            "rule": f"fewest network runs with CND within {a.tolerance:g} deg of the network on every "
+            "point, on every validation cloud",
             "validation": result["chosen"],
         }
         path.write_text(json.dumps(m, indent=2))

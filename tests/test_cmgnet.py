@@ -435,8 +435,12 @@ def test_sparse_cmgnet_estimator_follows_the_weights_metadata_and_dense_on_reque
     assert st["network_fraction"] == 1.0
     assert unoriented_angles_deg(dense, predict_cloud(m, pts, q, progress=False)).max() < 1e-3
     assert sparse.shape == dense.shape and np.allclose(np.linalg.norm(sparse, axis=1), 1, atol=1e-5)
+    capped = CMGNetEstimator(weights=str(tmp_path / "w.pt"), device="cpu", refine_max=0.01, refine_spread=3.0)
+    assert capped.sparse_settings(meta, 3000) == (20, 3.0, 2.0, 0.01)
     with pytest.raises(ConfigError):
         CMGNetEstimator(refine_spread=-1.0)
+    with pytest.raises(ConfigError):
+        CMGNetEstimator(refine_max=1.5)
 
 
 def test_shipped_fast_weights_load_and_predict_sensible_normals():

@@ -154,6 +154,10 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
             str(tmp_path / "w.pt"),
             "--seeds",
             "0.2",
+            "--refine-spread",
+            "10",
+            "--refine-max",
+            "0.1",
         ]
     )
     assert r.exit_code == 0, r.output

@@ -44,6 +44,8 @@ class CMGNetEstimator:
             None: the weights' metadata ``inference.sparse`` (chosen on validation shapes) on clouds
             of at least its ``min_points`` points, else 1.
         refine_spread: the disagreement above (degrees); None: the weights' metadata, else 12.
+        refine_max: at most this fraction of the points get their own pass (the largest spreads
+            first; a bound on the time); None: the weights' metadata, else no bound.
         batch_size: patches per forward pass (0: ``auto_batch_size``, which bounds one batch's
             largest edge tensor for any preset).
         views: test-time ensemble size (each point's patch subsampled ``views`` ways from the same
@@ -61,6 +63,7 @@ class CMGNetEstimator:
     precision: str = "fp32"
     seeds: Optional[float] = None
     refine_spread: Optional[float] = None
+    refine_max: Optional[float] = None
     batch_size: int = 0
     seed: int = 0
     views: Optional[int] = None
@@ -78,6 +81,10 @@ class CMGNetEstimator:
             raise ConfigError(
                 f"cmgnet: refine_spread must be an angle >= 0 degrees, got {self.refine_spread!r}"
             )
+        if self.refine_max is not None and (
+            not isinstance(self.refine_max, (int, float)) or not 0 <= self.refine_max <= 1
+        ):
+            raise ConfigError(f"cmgnet: refine_max must be a fraction in [0, 1], got {self.refine_max!r}")
         if self.views is not None and (not isinstance(self.views, int) or self.views < 1):
             raise ConfigError(f"cmgnet: views must be a whole number >= 1, got {self.views!r}")
         if self.refine_deg is not None and (
@@ -116,7 +123,8 @@ class CMGNetEstimator:
         else:
             stride = 1
         refine = self.refine_spread if self.refine_spread is not None else float(d.get("refine_deg", 12.0))
-        return max(1, stride), float(refine), float(d.get("refine_rel", 0.0)), float(d.get("refine_max", 1.0))
+        cap = self.refine_max if self.refine_max is not None else float(d.get("refine_max", 1.0))
+        return max(1, stride), float(refine), float(d.get("refine_rel", 0.0)), float(cap)
 
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None, stats: Optional[dict] = None):
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented). ``stats`` receives

@@ -30,7 +30,16 @@ from cmgpipe.geometry.shapes import SHAPES
 
 log = logging.getLogger("cmgpipe")
 EXIT_USAGE = 2
-CMGNET_KEYS = ("weights", "preset", "precision", "seeds", "refine_spread", "views", "refine_deg")
+CMGNET_KEYS = (
+    "weights",
+    "preset",
+    "precision",
+    "seeds",
+    "refine_spread",
+    "refine_max",
+    "views",
+    "refine_deg",
+)
 
 
 def estimator_options(f):
@@ -64,6 +73,12 @@ def estimator_options(f):
         type=click.FloatRange(min=0),
         help="CMG-Net sparse inference: a point whose nearest seeds disagree by at least this many "
         "degrees gets its own network pass (default: the weights' own).",
+    )
+    @click.option(
+        "--refine-max",
+        type=click.FloatRange(min=0, max=1),
+        help="CMG-Net sparse inference: at most this fraction of the points get their own pass, the "
+        "largest disagreements first (a bound on the time; default: the weights' own, none).",
     )
     @click.option(
         "--views",
