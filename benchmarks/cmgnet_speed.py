@@ -62,18 +62,24 @@ def patches_per_s(model, batch, precision, min_patches) -> float:
     return n / (time.perf_counter() - t)
 
 
-def million(wpath, batch) -> dict:
-    """The shipped default on 1M points of fandisk (noise 0.006): seconds, network fraction, and CND
-    against the network on every point with the default views, both at 4,000 random points."""
+def noisy_fandisk(n_points: int):
+    """((N, 3) points, (N, 3) reference normals) of the benchmark cloud: fandisk at noise 0.006."""
     from cmgpipe.core.data import State
     from cmgpipe.geometry.closest import reference_normals
-    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
-    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
     from cmgpipe.stages.corrupt import Corrupt
     from cmgpipe.stages.load import LoadShape
 
-    s = Corrupt(noise=0.006).apply(LoadShape("fandisk", 1_000_000).apply(State(seed=0)))
-    pts, ref = s.cloud.points, reference_normals(s)
+    s = Corrupt(noise=0.006).apply(LoadShape("fandisk", n_points).apply(State(seed=0)))
+    return s.cloud.points, reference_normals(s)
+
+
+def million(wpath) -> dict:
+    """The shipped default on 1M points of fandisk (noise 0.006): seconds, network fraction, and CND
+    against the network on every point with the default views, both at 4,000 random points."""
+    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+
+    pts, ref = noisy_fandisk(1_000_000)
     q = np.sort(np.random.default_rng(3).choice(len(pts), 4000, replace=False))
     st = {}
     t = time.perf_counter()
@@ -101,8 +107,6 @@ def main():
     ap.add_argument("--no-million", action="store_true", help="skip the 1M-point default run")
     a = ap.parse_args()
 
-    from cmgpipe.core.data import State
-    from cmgpipe.geometry.closest import reference_normals
     from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.models.cmgnet.config import get_preset
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator, auto_batch_size
@@ -110,8 +114,6 @@ def main():
     from cmgpipe.models.cmgnet.network import CMGNet
     from cmgpipe.models.cmgnet.runtime import tune_allocator
     from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views, load_weights, shipped_weights
-    from cmgpipe.stages.corrupt import Corrupt
-    from cmgpipe.stages.load import LoadShape
 
     torch.manual_seed(0)
     tune_allocator()  # what the product's inference does (models/cmgnet/runtime.py)
@@ -169,8 +171,7 @@ def main():
     model, meta = load_weights(wpath) if wpath else (CMGNet(get_preset("fast")).eval(), {})
     res["fast_weights"] = str(wpath) if wpath else "random init (no shipped weights)"
     n_pts = 20_000 if a.quick else 100_000
-    s = Corrupt(noise=0.006).apply(LoadShape("fandisk", n_pts).apply(State(seed=0)))
-    pts, ref = s.cloud.points, reference_normals(s)
+    pts, ref = noisy_fandisk(n_pts)
     bs = res["fast_cloud_batch_size"] = auto_batch_size(model.cfg)  # what `--normals cmgnet` uses
     t = time.perf_counter()
     full = predict_cloud(model, pts, batch_size=bs, progress=False)
@@ -210,7 +211,7 @@ def main():
             "cnd_deg": rms(unoriented_angles_deg(n, ref[qv])),
         }
     if wpath and not a.no_million:
-        res.update(million(wpath, bs))
+        res.update(million(wpath))
     if a.json:
         print(json.dumps(res))
         return
@@ -229,7 +230,8 @@ def main():
             print(f"{k}: {v if isinstance(v, str) else round(v, 4)}")
     for f, v in res["sparse"].items():
         print(
-            f"sparse {f} (stride, refine deg, rel: {v['setting']}) on {n_pts} points: {v['seconds']:.1f} s, "
+            f"sparse {f} (stride, refine deg, rel, max: {v['setting']}) on {n_pts} points: "
+            f"{v['seconds']:.1f} s, "
             f"network on {100 * v['network_fraction']:.1f}% of the points, CND {v['cnd_deg']:.2f} deg "
             f"({v['cnd_deg'] - res['fast_all_points_cnd_deg']:+.2f} vs one view on every point)"
         )

@@ -93,9 +93,7 @@ def main():
             seeds, sn = seeds[o], sn[o]
             nq, spread_q = fill_from_seeds(c.points, seeds, sn, q)
             _, spread_sub = fill_from_seeds(c.points, seeds, sn, sub)
-            for s_, deg, rel, cap in rules:
-                if s_ != stride:
-                    continue
+            for deg, rel, cap in itertools.product(REFINE_DEG, REFINE_REL, REFINE_MAX):  # ``rules`` order
                 thr = refine_threshold(spread_sub, deg, rel, cap)
                 hard = spread_q >= thr
                 n = np.where(hard[:, None], dense, nq)

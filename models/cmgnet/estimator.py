@@ -65,7 +65,6 @@ class CMGNetEstimator:
     refine_spread: Optional[float] = None
     refine_max: Optional[float] = None
     batch_size: int = 0
-    seed: int = 0
     views: Optional[int] = None
     refine_deg: Optional[float] = None
     name = "cmgnet"

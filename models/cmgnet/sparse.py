@@ -7,7 +7,8 @@ the spread reaches ``max(refine_deg, refine_rel × median spread)`` — an edge 
 the seeds, not just the seeds' own noise — the point gets its own network pass, the largest spreads
 first and at most a fraction ``refine_max`` of the points (a bound on the time). A point much
 closer to an edge than the seed spacing whose nearest seeds all lie across that edge takes their
-(agreeing) normal: rare (1 in 30,000 points of a sampled cube at 1 seed in 32), not detected.
+(agreeing) normal, undetected: 2 of 30,000 points of a sampled cube at 1 seed in 32 were off by more
+than 0.5°, one of them 0.0003 from the edge.
 """
 
 from __future__ import annotations

@@ -46,8 +46,9 @@ def default_refine_deg(meta: dict) -> Optional[float]:
 
 
 def default_sparse(meta: dict) -> dict:
-    """Sparse inference an entry's metadata asks for (``inference.sparse``: ``stride``, ``refine_deg``,
-    ``refine_rel``, chosen on validation shapes); {} when it names none (the network on every point)."""
+    """Sparse inference an entry's metadata asks for (``inference.sparse``: ``min_points``, ``stride``,
+    ``refine_deg``, ``refine_rel``, ``refine_max``, chosen on validation shapes); {} when it names none
+    (the network on every point)."""
     return dict(meta.get("inference", {}).get("sparse", {}))
 
 
