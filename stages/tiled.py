@@ -31,10 +31,12 @@ def estimate_tile(
     """One tile's task (``k``: the estimator's ``support()``). points: (M, 3) float32 candidates; owned: (m,)
     positions in them → {"normals": (m, 3) float32, "reach"} or, when the halo is too narrow, {"short":
     width lacking, "reach"}."""
-    short, reach = halo_shortfall(points, owned, box, bounds, k)
+    est = build_estimator(method, params, device)
+    # an estimator that reads its neighbours from a subsample (CMG-Net's support scale) names it
+    among = est.patch_index(points).kept if hasattr(est, "patch_index") else None
+    short, reach = halo_shortfall(points, owned, box, bounds, k, among)
     if short > 0:
         return {"short": short, "reach": reach}
-    est = build_estimator(method, params, device)
     return {"normals": est.estimate(points, owned), "reach": reach}
 
 

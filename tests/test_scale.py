@@ -94,9 +94,12 @@ def test_tiles_grow_their_halo_until_exact_on_uneven_density():
     assert unoriented_gap(tiled, build_estimator("pca", {"k": 16}).estimate(p)) <= 1e-6
 
 
-def test_tiled_cmgnet_gives_the_untiled_normals():
+@pytest.mark.parametrize("support_scale", [None, 3.0])
+def test_tiled_cmgnet_gives_the_untiled_normals(support_scale):
     p = noisy_shape("torus", 5000)
     params = {"views": 1, "device": "cpu"}
+    if support_scale:  # patches from a third of the points: the halo must hold their kept neighbours
+        params["support_scale"] = support_scale
     stats = {}
     tiled = tiled_normals(p, "cmgnet", params, tile_points=600, stats=stats)
     assert stats["tiles"] >= 8

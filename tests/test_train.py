@@ -198,9 +198,11 @@ def test_procedural_source_spec():
 
 def test_init_starts_from_an_entry_and_resume_keeps_its_record(tmp_path):
     train, val = clouds()
-    base = Trainer(config(epochs=1), train, val, tmp_path / "base")
+    base = Trainer(
+        config(epochs=1, model_config={**TINY.to_dict(), "patch_support": 160}), train, val, tmp_path / "base"
+    )
     base.fit(progress=False)
-    base.export(tmp_path / "base.pt")
+    base.export(tmp_path / "base.pt", meta={"inference": {"views": 3}})
     ft = Trainer(config(init=str(tmp_path / "base.pt")), train, val, tmp_path / "ft")
     for a, b in zip(base.model.state_dict().values(), ft.model.state_dict().values()):
         assert torch.equal(a, b)  # starts exactly where the entry ended
@@ -211,6 +213,46 @@ def test_init_starts_from_an_entry_and_resume_keeps_its_record(tmp_path):
     assert again.resume()
     info = again.export(tmp_path / "ft_w.pt")
     assert info["training"]["init"]["sha256"] == ft.init_meta["sha256"] and info["training"]["init"]["path"]
+    # the export keeps what was chosen for the init entry at inference: its patch support and settings
+    assert info["config"]["patch_support"] == 160 and info["inference"] == {"views": 3}
+    assert info["inherited_from_init"]["keys"] == ["inference"] and "inherit" not in info["training"]["init"]
+    assert load_weights(tmp_path / "ft_w.pt")[0].cfg.patch_support == 160
+
+
+def test_train_command_reports_its_epochs(tmp_path):
+    from tests.conftest import run_cli
+
+    args = ["train", "--data", "builtin:box", "--val", "builtin:sphere", "--epochs", "1"]
+    args += ["--iters-per-epoch", "2", "--batch-size", "4", "--points", "2000", "--noise", "0"]
+    r = run_cli(args + ["--val-noise", "0", "--val-queries", "5", "-o", str(tmp_path / "r")])
+    assert r.exit_code == 0, r.output
+    assert "epoch 0: {'val_cnd@0'" in r.stderr
+
+
+def test_fine_tune_keeps_the_init_entry_unless_an_epoch_validates_better(tmp_path):
+    train, val = clouds()
+    base = Trainer(config(epochs=1), train, val, tmp_path / "base")
+    base.fit(progress=False)
+    base.export(tmp_path / "base.pt")
+    before = base.validate()["val_cnd"]
+    ruin = Trainer(config(init=str(tmp_path / "base.pt"), lr=50.0), train, val, tmp_path / "ruin")
+    ruin.fit(progress=False)
+    assert ruin.history[0]["epoch"] == -1 and abs(ruin.history[0]["val_cnd"] - before) < 1e-6
+    assert all(not h["val_cnd"] < before for h in ruin.history[1:])  # lr 50 destroys the weights
+    info = ruin.export(tmp_path / "ruin.pt")
+    assert info["training"]["selected"].startswith("init")
+    assert info["training"]["samples_seen_total"] == 2 * 3 * 8 + 1 * 3 * 8
+    model, _ = load_weights(tmp_path / "ruin.pt")
+    for a, b in zip(base.model.state_dict().values(), model.state_dict().values()):
+        assert torch.equal(a.cpu(), b)
+
+
+def test_validation_reports_scans_apart():
+    train, _ = clouds()
+    val = load_sources(["builtin:sphere", "scan:builtin:sphere"], points=3000, noise_levels=(0.01,))
+    res = Trainer(config(), train, val, "unused").validate()
+    assert set(res) == {"val_cnd@0.01", "val_cnd_scan@0.01", "val_cnd"}
+    assert abs(res["val_cnd"] - (res["val_cnd@0.01"] + res["val_cnd_scan@0.01"]) / 2) < 1e-9
 
 
 def test_phase_jitter_draws_seeded_phases_of_the_same_support(tmp_path):

@@ -1,5 +1,6 @@
-"""The ``cmgnet`` normal estimator: shipped or user weights, device, precision, test-time views and
-sparse inference (the network on a lattice of seed points and where those seeds disagree)."""
+"""The ``cmgnet`` normal estimator: shipped or user weights, device, precision, test-time views,
+density-aware patch support and sparse inference (the network on a lattice of seed points and where
+those seeds disagree)."""
 
 from __future__ import annotations
 
@@ -46,6 +47,10 @@ class CMGNetEstimator:
         refine_spread: the disagreement above (degrees); None: the weights' metadata, else 12.
         refine_max: at most this fraction of the points get their own pass (the largest spreads
             first; a bound on the time); None: the weights' metadata, else no bound.
+        support_scale: patches from a subsample keeping 1/``support_scale`` of the points, so each covers
+            that many times the area (``models/cmgnet/support.py``); 1: from every point. None: the
+            weights' metadata ``inference.support``, which widens patches only on clouds whose patches
+            are noisier relative to their size than the validation clouds at the training density.
         batch_size: patches per forward pass (0: ``auto_batch_size``, which bounds one batch's
             largest edge tensor for any preset).
         views: test-time ensemble size (each point's patch subsampled ``views`` ways from the same
@@ -64,6 +69,7 @@ class CMGNetEstimator:
     seeds: Optional[float] = None
     refine_spread: Optional[float] = None
     refine_max: Optional[float] = None
+    support_scale: Optional[float] = None
     batch_size: int = 0
     views: Optional[int] = None
     refine_deg: Optional[float] = None
@@ -84,6 +90,10 @@ class CMGNetEstimator:
             not isinstance(self.refine_max, (int, float)) or not 0 <= self.refine_max <= 1
         ):
             raise ConfigError(f"cmgnet: refine_max must be a fraction in [0, 1], got {self.refine_max!r}")
+        if self.support_scale is not None and (
+            not isinstance(self.support_scale, (int, float)) or not 1 <= self.support_scale < float("inf")
+        ):
+            raise ConfigError(f"cmgnet: support_scale must be a number >= 1, got {self.support_scale!r}")
         if self.views is not None and (not isinstance(self.views, int) or self.views < 1):
             raise ConfigError(f"cmgnet: views must be a whole number >= 1, got {self.views!r}")
         if self.refine_deg is not None and (
@@ -108,6 +118,32 @@ class CMGNetEstimator:
         """Neighbours a patch spans (tiled runs size their halo by it)."""
         return int(self.load()[0].cfg.neighbours_needed)
 
+    def patch_index(self, points: np.ndarray, stats: Optional[dict] = None):
+        """The ``PatchIndex`` patches of (N, 3) ``points`` are drawn from: over every point, or over the
+        kept subsample when the support scale (given, or measured against the weights'
+        ``inference.support``) exceeds 1. ``stats`` receives ``support_scale`` (and ``noise_ratio``)."""
+        from cmgpipe.models.cmgnet.patches import PatchIndex
+        from cmgpipe.models.cmgnet.support import choose_scale, keep_mask, median_noise_ratio
+        from cmgpipe.models.cmgnet.weights import default_support
+
+        model, meta = self.load()
+        index = PatchIndex(points)
+        scale, rule = self.support_scale, default_support(meta)
+        if scale is None and rule and len(points) > model.cfg.neighbours_needed:
+            ratio = median_noise_ratio(index, model.cfg.neighbours_needed)
+            scale = choose_scale(
+                ratio, rule["noise_ratio_ref"], rule.get("max_scale", 16), rule.get("min_scale", 1.5)
+            )
+            if stats is not None:
+                stats["noise_ratio"] = ratio
+        scale = float(scale or 1.0)
+        if stats is not None:
+            stats["support_scale"] = scale
+        if scale <= 1:
+            return index
+        log.info("cmgnet: patches from 1/%.3g of the points (support scale)", scale)
+        return PatchIndex(points, keep=keep_mask(points, scale))
+
     def sparse_settings(self, meta: dict, n_points: int = 0) -> Tuple[int, float, float, float]:
         """(stride, refine_deg, refine_rel, refine_max) of sparse inference on a cloud of ``n_points``;
         stride 1: the network on every point. Without ``seeds``, the weights' ``inference.sparse``
@@ -127,10 +163,9 @@ class CMGNetEstimator:
 
     def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None, stats: Optional[dict] = None):
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented). ``stats`` receives
-        ``network_fraction`` (network runs per queried point), and with sparse inference ``seeds``,
-        ``refined`` and ``threshold_deg``."""
+        ``network_fraction`` (network runs per queried point), ``support_scale``, and with sparse
+        inference ``seeds``, ``refined`` and ``threshold_deg``."""
         from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used
-        from cmgpipe.models.cmgnet.patches import PatchIndex
         from cmgpipe.models.cmgnet.sparse import predict_sparse
         from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
 
@@ -149,7 +184,7 @@ class CMGNetEstimator:
                 cfg.neighbours_needed,
             )
         progress = interactive() and log.getEffectiveLevel() <= logging.WARNING  # else INFO lines
-        index = PatchIndex(pts)
+        index = self.patch_index(pts, stats)
         kw = dict(precision=self.precision, progress=progress, views=views, refine_deg=refine, index=index)
         stride, *refine_rule = self.sparse_settings(meta, len(pts))
         if stride <= 1 or len(pts) < stride * FILL_MIN_SEEDS:

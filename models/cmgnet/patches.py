@@ -3,32 +3,51 @@ rotated into the PCA frame (spec §1). Batched: one KD-tree query for a whole ch
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
 
 
 class PatchIndex:
-    """A KD-tree (scipy cKDTree, all cores) over one cloud's (N, 3) points.
+    """A KD-tree (scipy cKDTree, all cores) over one cloud's (N, 3) points, or over the points a
+    ``keep`` mask (N,) selects: each query's patch is then the query itself and its nearest kept
+    points (``support.py``: wider patches on dense noisy clouds).
 
     scipy rather than Open3D here: it answers CMG-Net's many-neighbour queries faster."""
 
-    def __init__(self, points: np.ndarray):
+    def __init__(self, points: np.ndarray, keep: Optional[np.ndarray] = None):
         from scipy.spatial import cKDTree
 
         self.points = np.ascontiguousarray(points, dtype=np.float32)
-        self._tree = cKDTree(self.points, balanced_tree=False, compact_nodes=False)
+        self.kept = None if keep is None else np.flatnonzero(keep)
+        tree_points = self.points if self.kept is None else self.points[self.kept]
+        self._tree = cKDTree(tree_points, balanced_tree=False, compact_nodes=False)
 
     def neighbors(self, query: np.ndarray, k: int) -> np.ndarray:
         """(Q,) query indices → (Q, k) int64 nearest-first neighbour indices (query first)."""
         query = np.asarray(query, np.int64)
-        k = min(int(k), len(self.points))
+        size = len(self.points) if self.kept is None else len(self.kept) + 1
+        k = min(int(k), size)
+        if self.kept is not None:
+            return self._kept_neighbors(query, k)
         _, idx = self._tree.query(self.points[query], k=max(k, 1), workers=-1)
         idx = np.asarray(idx, np.int64).reshape(len(query), -1)[:, :k]
         # a duplicate point may come before the query itself: put the query at rank 0
         idx[:, 0] = query
         return idx
+
+    def _kept_neighbors(self, query: np.ndarray, k: int) -> np.ndarray:
+        """The query, then its k − 1 nearest kept points other than itself."""
+        out = np.empty((len(query), k), np.int64)
+        out[:, 0] = query
+        if k > 1:
+            _, idx = self._tree.query(self.points[query], k=min(k, len(self.kept)), workers=-1)
+            idx = self.kept[np.asarray(idx, np.int64).reshape(len(query), -1)]
+            other = idx != query[:, None]  # a kept query is among its own neighbours once
+            order = np.argsort(~other, axis=1, kind="stable")
+            out[:, 1:] = np.take_along_axis(idx, order, axis=1)[:, : k - 1]
+        return out
 
 
 def normalize_patches(raw: torch.Tensor, frame: str = "canonical") -> Tuple[torch.Tensor, torch.Tensor]:

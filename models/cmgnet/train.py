@@ -28,6 +28,7 @@ from cmgpipe.models.cmgnet.network import CMGNet
 from cmgpipe.models.cmgnet.weights import load_weights, save_weights, sha256
 
 log = logging.getLogger(__name__)
+INHERITED = ("inference", "inference_patch_support")  # init-entry metadata a fine-tune's export keeps
 
 
 def lr_factor(epoch: int, epochs: int) -> float:
@@ -100,9 +101,15 @@ class Trainer:
             "path": str(path),
             "sha256": digest,
             "samples_seen": t.get("samples_seen"),
+            "samples_seen_total": t.get("samples_seen_total", t.get("samples_seen")),
             "command": t.get("command"),
             "recipe": t.get("recipe"),
             "init": t.get("init"),
+            # what the export carries over: inference settings chosen for these weights' architecture
+            "inherit": {
+                "patch_support": model.cfg.patch_support,
+                **{k: meta[k] for k in INHERITED if k in meta},
+            },
         }
 
     # --- state ---
@@ -153,17 +160,30 @@ class Trainer:
         return out
 
     def validate(self) -> dict:
-        """RMS unoriented angle to the CND targets (degrees), per noise level and overall."""
+        """RMS unoriented angle to the CND targets (degrees): ``val_cnd@S`` per noise level of sampled
+        clouds, ``val_cnd_scan@S`` of simulated scans (``scan:`` sources), ``val_cnd`` the mean of those."""
         if not self._val_sets:
             return {}
         per = {}
         for c, q in self._val_sets:
             n = predict_cloud(self.model, c.points, q, batch_size=128, progress=False, index=c.index)
-            per.setdefault(c.noise, []).append(rms(unoriented_angles_deg(n, c.cnd[q])))
+            kind = "_scan" if c.name.startswith("scan:") else ""
+            per.setdefault((kind, c.noise), []).append(rms(unoriented_angles_deg(n, c.cnd[q])))
         self.model.train()
-        res = {f"val_cnd@{k:g}": float(np.mean(v)) for k, v in sorted(per.items())}
+        res = {f"val_cnd{kind}@{s:g}": float(np.mean(v)) for (kind, s), v in sorted(per.items())}
         res["val_cnd"] = float(np.mean(list(res.values())))
         return res
+
+    def _validate_init(self):
+        """Before a fine-tune's first step: the init entry's validation, as epoch -1 and as the best so far,
+        so that the export keeps the init weights unless an epoch validates better."""
+        val = self.validate()
+        if not val:
+            return
+        self.history.append({"epoch": -1, "samples_seen": 0, **val})
+        self.best_val = val["val_cnd"]
+        torch.save(self.model.state_dict(), self.run_dir / "best.pt")
+        log.info("init entry: %s", val)
 
     def _batch_ranks(self) -> np.ndarray:
         """This step's patch ranks: the trained patch, or with ``phase_jitter`` a phase drawn from
@@ -202,6 +222,8 @@ class Trainer:
             unit="it",
             desc="train",
         )
+        if self.init_meta and not self.history and self.epoch == 0 and self.step_in_epoch == 0:
+            self._validate_init()
         self.model.train()
         while self.epoch < cfg.epochs:
             for g in self.opt.param_groups:
@@ -268,18 +290,38 @@ class Trainer:
         best = self.run_dir / "best.pt"
         if use_best and best.exists():
             self.model.load_state_dict(torch.load(best, map_location=self.device, weights_only=True))
+        init = dict(self.init_meta or {})
+        inherit = init.pop("inherit", None) or {}
+        model = self.model.cpu()
+        if inherit.get("patch_support", model.cfg.patch_support) != model.cfg.patch_support:
+            model = CMGNet(dataclasses.replace(model.cfg, patch_support=inherit["patch_support"]))
+            model.load_state_dict(self.model.state_dict())  # the support changes no weight
+        kept = {k: v for k, v in inherit.items() if k != "patch_support"}
+        if inherit:
+            kept["inherited_from_init"] = {"patch_support": inherit["patch_support"], "keys": sorted(kept)}
         info = {
             "training": {
                 "recipe": asdict(self.cfg),
                 "samples_seen": self.samples_seen,
+                "samples_seen_total": self.samples_seen
+                + int((self.init_meta or {}).get("samples_seen_total") or 0),
                 "epochs_done": self.epoch,
                 "train_clouds": [c.name for c in self.train_clouds],
                 "val_clouds": [c.name for c in self.val_clouds],
                 "history": self.history,
-                **({"init": self.init_meta} if self.init_meta else {}),
+                **({"init": init} if init else {}),
                 **({"command": command} if command else {}),
-                "selected": "best validation CND" if use_best and best.exists() else "last",
+                "selected": self._selected(use_best and best.exists()),
             },
+            **kept,
             **(meta or {}),
         }
-        return save_weights(path, self.model.cpu(), self.cfg.preset, info, half=half)
+        return save_weights(path, model, self.cfg.preset, info, half=half)
+
+    def _selected(self, best: bool) -> str:
+        if not best:
+            return "last"
+        scored = [h for h in self.history if "val_cnd" in h]
+        if scored and min(scored, key=lambda h: h["val_cnd"])["epoch"] == -1:
+            return "init (no epoch validated better)"
+        return "best validation CND"

@@ -52,6 +52,13 @@ def default_sparse(meta: dict) -> dict:
     return dict(meta.get("inference", {}).get("sparse", {}))
 
 
+def default_support(meta: dict) -> dict:
+    """Density-aware patch support an entry's metadata asks for (``inference.support``:
+    ``noise_ratio_ref``, ``max_scale``, ``min_scale``, chosen on validation shapes); {} when it names none
+    (patches always from every point)."""
+    return dict(meta.get("inference", {}).get("support", {}))
+
+
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
     """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns
     the metadata."""

@@ -37,6 +37,7 @@ CMGNET_KEYS = (
     "seeds",
     "refine_spread",
     "refine_max",
+    "support_scale",
     "views",
     "refine_deg",
 )
@@ -79,6 +80,12 @@ def estimator_options(f):
         type=click.FloatRange(min=0, max=1),
         help="CMG-Net sparse inference: at most this fraction of the points get their own pass, the "
         "largest disagreements first (a bound on the time; default: the weights' own, none).",
+    )
+    @click.option(
+        "--support-scale",
+        type=click.FloatRange(min=1),
+        help="CMG-Net patches from 1/F of the points, F times their area (default: the weights' own, "
+        "wider only on clouds noisier for their density than the training clouds; 1: every point).",
     )
     @click.option(
         "--views",

@@ -28,7 +28,7 @@ class RunOptions:
 
     seed: Optional[int] = None
     device: str = "auto"
-    log_level: str = "warning"
+    log_level: Optional[str] = None  # None: not given (warning; ``train`` reports its epochs at info)
     quiet: bool = False
 
     def seed_or(self, default: int) -> int:
@@ -80,7 +80,11 @@ def _merge(base: RunOptions, given: dict) -> RunOptions:
 def apply_runtime(opts: RunOptions) -> None:
     """Process-wide settings that belong to the application, not the library: logging, warnings and
     glibc's allocator thresholds for CMG-Net's activations (``CMGPIPE_NO_MALLOC_TUNING=1`` opts out)."""
-    level = logging.ERROR if opts.quiet else getattr(logging, opts.log_level.upper(), logging.WARNING)
+    level = (
+        logging.ERROR
+        if opts.quiet
+        else getattr(logging, (opts.log_level or "warning").upper(), logging.WARNING)
+    )
     logging.basicConfig(
         level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True
     )

@@ -10,7 +10,7 @@ Borders on the cloud's own bounding box do not count (nothing lies beyond them).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterator, Tuple
+from typing import Iterator, Optional, Tuple
 
 import numpy as np
 
@@ -131,14 +131,20 @@ def border_distance(p: np.ndarray, box: np.ndarray, bounds: np.ndarray) -> np.nd
 
 
 def halo_shortfall(
-    points: np.ndarray, owned: np.ndarray, box: np.ndarray, bounds: np.ndarray, k: int
+    points: np.ndarray,
+    owned: np.ndarray,
+    box: np.ndarray,
+    bounds: np.ndarray,
+    k: int,
+    among: Optional[np.ndarray] = None,
 ) -> Tuple[float, float]:
     """How far the halo falls short for k-nearest reads, and the largest k-th neighbour distance.
 
     Args:
         points: (M, 3) the candidates (a tile and its halo). owned: (m,) positions of the owned points.
         box: (2, 3) the halo box. bounds: (2, 3) the whole cloud's bounding box. k: neighbours read
-            (the point itself included).
+            (the point itself included). among: (M',) positions of the candidates neighbours are read
+            from (None: all of them).
     Returns:
         (shortfall, reach): 0 when every owned point's k nearest candidates are its k nearest in the whole
         cloud, else the width the halo lacks; reach = max k-th neighbour distance (float64).
@@ -146,7 +152,10 @@ def halo_shortfall(
     if len(owned) == 0:
         return 0.0, 0.0
     p = np.asarray(points, np.float64)
-    dk = kth_distance(points, points[owned], min(int(k), len(p))) * (1 + 1e-5)  # float32 search: margin
+    source = points if among is None else points[among]
+    if len(source) == 0:
+        return 0.0, 0.0
+    dk = kth_distance(source, points[owned], min(int(k), len(source))) * (1 + 1e-5)  # float32: margin
     short = dk - border_distance(p[owned], box, bounds)
     return float(max(0.0, short.max())), float(dk.max())
 

@@ -1,0 +1,59 @@
+"""Density-aware patch support.
+
+A CMG-Net patch is a fixed number of nearest neighbours, so on a cloud much denser than the training
+clouds it covers a smaller piece of surface, and a noisy surface fills it with more noise relative
+to its size than the network was trained on (at 500k points and σ = 1.2 % of the diagonal, 20.7°
+CND on a validation shape against 5.5° at 100k points). A patch's *noise ratio* measures that:
+λ3 / (λ1 + λ2 − 2λ3) of the neighbourhood's covariance eigenvalues (λ1 ≥ λ2 ≥ λ3), which is 2σ²/r²
+on a plane with noise σ and patch radius r (both tangent variances are r²/4 + σ², the normal one σ²),
+so it falls in proportion to the patch's area. When the cloud's median noise ratio exceeds the
+weights' reference (the noisiest validation clouds at the training density), patches are drawn from
+a subsample keeping 1/scale of the points, which widens each patch's area scale-fold and divides
+the ratio by about scale. Whether a point is kept is a hash of its coordinates, so every tile of a
+cloud keeps the same points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SAMPLE = 2000  # neighbourhoods measured per cloud
+
+
+def noise_ratio(points: np.ndarray, nb: np.ndarray) -> np.ndarray:
+    """(P, 3) points, (Q, K) neighbour indices → (Q,) λ3 / (λ1 + λ2 − 2λ3) of each neighbourhood's
+    covariance: 0 on a plane, 2σ²/r² on a plane with noise σ in a patch of radius r, infinite for an
+    isotropic ball."""
+    p = points[nb].astype(np.float64)
+    c = p - p.mean(axis=1, keepdims=True)
+    cov = np.einsum("qki,qkj->qij", c, c) / nb.shape[1]
+    ev = np.linalg.eigvalsh(cov)  # ascending
+    spread = ev[:, 1] + ev[:, 2] - 2 * ev[:, 0]
+    return np.where(spread > 1e-12 * ev[:, 2], ev[:, 0] / np.maximum(spread, 1e-300), np.inf)
+
+
+def median_noise_ratio(index, k: int, sample: int = SAMPLE, seed: int = 0) -> float:
+    """Median noise ratio of the k-neighbourhoods (``index.neighbors``) of ``sample`` random points."""
+    n = len(index.points)
+    pick = np.random.default_rng(seed).choice(n, size=min(sample, n), replace=False)
+    return float(np.median(noise_ratio(index.points, index.neighbors(pick, k))))
+
+
+def choose_scale(ratio: float, ref: float, max_scale: float, min_scale: float = 1.5) -> float:
+    """The subsampling factor: ratio / ref, 1 below ``min_scale`` (the cloud is within the reference),
+    at most ``max_scale``."""
+    scale = ratio / ref if ref > 0 else 1.0
+    return 1.0 if scale < min_scale else float(min(scale, max_scale))
+
+
+def keep_mask(points: np.ndarray, scale: float) -> np.ndarray:
+    """(N, 3) points → (N,) bool, True for about 1/scale of them: a hash of each point's float32
+    coordinate bits against 1/scale, so the same point is kept in any cloud or tile that holds it."""
+    bits = np.ascontiguousarray(points, np.float32).view(np.uint32).astype(np.uint64)
+    h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)
+    h ^= bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
+    h ^= bits[:, 2] * np.uint64(0x165667B19E3779F9)
+    h ^= h >> np.uint64(29)  # splitmix64's finaliser
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(32)
+    return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53) < 1.0 / scale
