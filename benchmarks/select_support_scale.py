@@ -84,6 +84,7 @@ def main():
         "reference_noise_ratio": ref,
         "k": k,
         "candidates": labels,
+        "factors": factors,
         "rows": rows,
         "mean_cnd": cnd.mean(axis=0).tolist(),
         "chosen": labels[best],
@@ -99,22 +100,32 @@ def main():
         print("| mean CND | | " + " | ".join(f"{v:.3f}" for v in cnd.mean(axis=0)) + " |")
         print(f"reference noise ratio {ref:.4g} (k = {k}); chosen: {labels[best]}")
     if a.update_metadata:
-        path = Path(weights).with_suffix(".json")
-        m = json.loads(path.read_text())
-        inference = m.setdefault("inference", {})
-        if best == 0:
-            inference.pop("support", None)
-        else:
-            inference["support"] = {
-                "noise_ratio_ref": ref * factors[best - 1],
-                "max_scale": MAX_SCALE,
-                "min_scale": MIN_SCALE,
-                "selected_by": "python benchmarks/select_support_scale.py " + " ".join(sys.argv[1:]),
-                "rule": "the largest median patch noise ratio of the validation clouds at 100k points × the "
-                f"factor with the lowest mean validation CND, no cloud worse by > {a.tolerance:g} deg",
-                "validation": {"mean_cnd": dict(zip(labels, result["mean_cnd"])), "chosen": labels[best]},
-            }
-        path.write_text(json.dumps(m, indent=2))
+        update_metadata(weights, result, a.tolerance, " ".join(sys.argv[1:]))
+
+
+def update_metadata(weights: str, result: dict, tolerance: float, args: str) -> None:
+    """Write ``result``'s choice into the weights' ``inference.support`` (none when no widening won)."""
+    path = Path(weights).with_suffix(".json")
+    m = json.loads(path.read_text())
+    inference = m.setdefault("inference", {})
+    best = result["candidates"].index(result["chosen"])
+    if best == 0:
+        inference.pop("support", None)
+    else:
+        inference["support"] = {
+            "noise_ratio_ref": result["reference_noise_ratio"] * result["factors"][best - 1],
+            "max_scale": MAX_SCALE,
+            "min_scale": MIN_SCALE,
+            "selected_by": f"python benchmarks/select_support_scale.py {args}".strip(),
+            "rule": "the largest median patch noise ratio of the validation clouds at 100k points × the "
+            f"factor with the lowest mean validation CND, no cloud worse by > {tolerance:g} deg",
+            "validation": {
+                "mean_cnd": dict(zip(result["candidates"], result["mean_cnd"])),
+                "chosen": result["chosen"],
+                "reference_noise_ratio": result["reference_noise_ratio"],
+            },
+        }
+    path.write_text(json.dumps(m, indent=2))
 
 
 if __name__ == "__main__":
