@@ -13,9 +13,10 @@ CND, the fraction of points that ran the network), bf16's mean angle change, the
 2 and 4 test-time views on 10k of the cloud's points and of the weights' default views, and the
 default (``--normals cmgnet`` as shipped) on a 1M-point cloud: seconds, network fraction, and its
 CND minus that of the network on every point (default views) at 4,000 random points
-(``default_1m_*``; ``--no-million`` skips it).
+(``default_1m_*``, with the support scale it chose; ``--no-million`` skips it, ``--million-only``
+runs only it).
 
-    python benchmarks/cmgnet_speed.py [--json] [--quick] [--no-million] [--weights-fast PATH]
+    python benchmarks/cmgnet_speed.py [--json] [--quick] [--no-million | --million-only] [--weights-fast PATH]
 """
 
 from __future__ import annotations
@@ -96,6 +97,7 @@ def million(wpath) -> dict:
         "all_points_1m_cnd_deg": cnd_dense,
         "default_1m_cnd_delta_deg": cnd - cnd_dense,
         "all_points_1m_seconds_estimate": dense_seconds * len(pts) / len(q),
+        "default_1m_support_scale": st["support_scale"],
     }
 
 
@@ -105,7 +107,16 @@ def main():
     ap.add_argument("--quick", action="store_true", help="fewer patches per timing, 20k-point cloud")
     ap.add_argument("--weights-fast", default=None)
     ap.add_argument("--no-million", action="store_true", help="skip the 1M-point default run")
+    ap.add_argument("--million-only", action="store_true", help="only the 1M-point default run")
     a = ap.parse_args()
+    if a.million_only:
+        from cmgpipe.models.cmgnet.runtime import tune_allocator
+        from cmgpipe.models.cmgnet.weights import shipped_weights
+
+        tune_allocator()
+        res = million(a.weights_fast or shipped_weights("fast"))
+        print(json.dumps(res) if a.json else "\n".join(f"{k}: {v:.4g}" for k, v in res.items()))
+        return
 
     from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.models.cmgnet.config import get_preset

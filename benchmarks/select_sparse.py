@@ -3,8 +3,8 @@
 Each validation shape (``heldout.val_specs``) is sampled to ``--points`` points at each ``--noise``
 level (by default the smallest clouds the setting applies to, ``min_points``, at PCPNet's noise
 levels: interpolating between seeds is hardest on the least dense clouds). The reference is the
-network on every point (the weights' default views) at 4,000 random points. For each seed stride the
-network runs once on the lattice seeds; then, for every refinement rule (``refine_deg``,
+network on every point (the weights' default views and patch support) at 4,000 random points. For
+each seed stride the network runs once on the lattice seeds; then, for every refinement rule (``refine_deg``,
 ``refine_rel``, ``refine_max``), the CND at the same points and the fraction of points that ran the
 network (seeds + refined). Rule: the fewest network runs whose CND is within ``--tolerance``
 (0.5°, the bound the setting is meant to keep on 1M-point scans) of the reference on every
@@ -49,6 +49,7 @@ def main():
     ap.add_argument(
         "--tolerance", type=float, default=0.5, help="CND increase allowed on any validation cloud (deg)"
     )
+    ap.add_argument("--weights", default=None, help="a weights entry (default: the shipped fast)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true")
     a = ap.parse_args()
@@ -58,13 +59,12 @@ def main():
     from cmgpipe.models.cmgnet.data import load_sources
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator, auto_batch_size
     from cmgpipe.models.cmgnet.inference import predict_cloud
-    from cmgpipe.models.cmgnet.patches import PatchIndex
     from cmgpipe.models.cmgnet.runtime import tune_allocator
     from cmgpipe.models.cmgnet.sparse import fill_from_seeds, refine_threshold
     from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views, shipped_weights
 
     tune_allocator()
-    weights = shipped_weights("fast")
+    weights = a.weights or shipped_weights("fast")
     model, meta = CMGNetEstimator(weights=str(weights), device="cpu").load()
     kw = dict(views=default_views(meta), refine_deg=default_refine_deg(meta), progress=False)
     bs = auto_batch_size(model.cfg)
@@ -72,8 +72,9 @@ def main():
     clouds = load_sources(val_specs(), a.points, noises, seed=VAL_SEED)
     rules = list(itertools.product(STRIDES, REFINE_DEG, REFINE_REL, REFINE_MAX))
     result = {"clouds": [], "rules": [list(r) for r in rules], "delta_cnd": [], "network_fraction": []}
+    est = CMGNetEstimator(weights=str(weights), device="cpu")
     for c in clouds:
-        index = PatchIndex(c.points)
+        index = est.patch_index(c.points)  # the weights' own patch support, widened where it applies
         q = np.sort(np.random.default_rng(3).choice(len(c.points), 4000, replace=False))
         dense = predict_cloud(model, c.points, q, bs, index=index, **kw)  # also the refined points' normals
         ref = rms(unoriented_angles_deg(dense, c.cnd[q]))

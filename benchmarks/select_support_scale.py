@@ -8,7 +8,10 @@ Candidates: that reference × each ``--factors`` value, and no widening. Each is
 the weights' default (every point on the network, default views) at ``--queries`` random points of the
 validation clouds at 100k and at ``--points`` points, every noise level. Rule: the lowest mean CND
 over those clouds among candidates no worse than no widening by more than ``--tolerance`` degrees
-on any cloud.
+on any cloud and, unless ``--allow-training-density``, leaving the clouds at the training density as
+they are (widening is for clouds denser or noisier than those the weights were validated on; the
+factor 0.5 also widened 100k-point clouds at σ = 0.012, where the two validation shapes disagreed,
+−0.86° and +0.49°, and the test table lost 0.37° CND).
 
     python benchmarks/select_support_scale.py [--points 500000] [--factors 0.5,1,2] [--update-metadata]
 """
@@ -35,6 +38,7 @@ def main():
     ap.add_argument("--queries", type=int, default=1500)
     ap.add_argument("--tolerance", type=float, default=0.5)
     ap.add_argument("--weights", default=None)
+    ap.add_argument("--allow-training-density", action="store_true")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true")
     a = ap.parse_args()
@@ -78,6 +82,9 @@ def main():
         )
     cnd = np.array([r["cnd"] for r in rows])  # (clouds, candidates)
     ok = (cnd - cnd[:, :1] <= a.tolerance).all(axis=0)
+    if not a.allow_training_density:
+        at_training = [i for i, (n, _) in enumerate(clouds) if n == TRAINING_POINTS]
+        ok &= (np.array([r["scale"] for r in rows])[at_training] == 1.0).all(axis=0)
     best = int(np.flatnonzero(ok)[np.argmin(cnd.mean(axis=0)[ok])])
     labels = ["no widening"] + [f"reference × {f:g}" for f in factors]
     result = {
@@ -88,6 +95,7 @@ def main():
         "rows": rows,
         "mean_cnd": cnd.mean(axis=0).tolist(),
         "chosen": labels[best],
+        "allow_training_density": a.allow_training_density,
     }
     if a.json:
         print(json.dumps(result))
@@ -118,7 +126,8 @@ def update_metadata(weights: str, result: dict, tolerance: float, args: str) -> 
             "min_scale": MIN_SCALE,
             "selected_by": f"python benchmarks/select_support_scale.py {args}".strip(),
             "rule": "the largest median patch noise ratio of the validation clouds at 100k points × the "
-            f"factor with the lowest mean validation CND, no cloud worse by > {tolerance:g} deg",
+            f"factor with the lowest mean validation CND, no cloud worse by > {tolerance:g} deg"
+            + ("" if result.get("allow_training_density") else ", the clouds at 100k points unchanged"),
             "validation": {
                 "mean_cnd": dict(zip(result["candidates"], result["mean_cnd"])),
                 "chosen": result["chosen"],
