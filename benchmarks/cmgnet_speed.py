@@ -114,7 +114,7 @@ def main():
         from cmgpipe.models.cmgnet.weights import shipped_weights
 
         tune_allocator()
-        res = million(a.weights_fast or shipped_weights("fast"))
+        res = {"matmul_gflops": matmul_gflops(), **million(a.weights_fast or shipped_weights("fast"))}
         print(json.dumps(res) if a.json else "\n".join(f"{k}: {v:.4g}" for k, v in res.items()))
         return
 

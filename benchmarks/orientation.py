@@ -9,6 +9,7 @@ scans (``bun.conf``, subsampled) when ``../shared`` is present. ``--million``: s
 each in its own process with a time limit.
 
     python benchmarks/orientation.py [--points 40000] [--noise 0.006] [--estimators pca,cmgnet] [--million]
+    python benchmarks/orientation.py --estimators "pca:k=64,cmgnet:views=1,cmgnet:weights=my.pt"
     python benchmarks/orientation.py --million --no-table
 """
 
@@ -54,16 +55,18 @@ def run(points: int, noise: float, estimators, orienters):
     from cmgpipe.core.composition import Pipeline
     from cmgpipe.core.data import State
     from cmgpipe.core.registry import ESTIMATORS
+    from cmgpipe.core.specs import parse_spec
     from cmgpipe.core.stage import stage_from_config as S
 
     rows = []
     for name, cloud, mesh in scans(points, noise):
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
         for est in estimators:
+            name, params = parse_spec(est)
             t = time.perf_counter()
-            normals = ESTIMATORS.build(est, {"device": "cpu"} if est == "cmgnet" else {}).estimate(
-                cloud.points
-            )
+            normals = ESTIMATORS.build(
+                name, {"device": "cpu", **params} if name == "cmgnet" else params
+            ).estimate(cloud.points)
             est_s = time.perf_counter() - t
             with_normals = base.replace(cloud=cloud.replace(normals=normals))
             for orient in orienters:
@@ -169,10 +172,11 @@ def main():
     ap.add_argument("--limit", type=float, default=600.0, help="seconds allowed per 1M-point orientation")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
+    from cmgpipe.core.specs import split_specs
     from cmgpipe.models.cmgnet.runtime import tune_allocator
 
     tune_allocator()
-    rows = [] if a.no_table else run(a.points, a.noise, a.estimators.split(","), a.orient.split(","))
+    rows = [] if a.no_table else run(a.points, a.noise, split_specs(a.estimators), a.orient.split(","))
     res = {"rows": rows}
     if a.million:
         res["million_seconds"] = million(a.limit)
