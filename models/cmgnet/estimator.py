@@ -127,20 +127,23 @@ class CMGNetEstimator:
         from cmgpipe.models.cmgnet.weights import default_support
 
         model, meta = self.load()
-        index = PatchIndex(points)
-        scale, rule = self.support_scale, default_support(meta)
-        if scale is None and rule and len(points) > model.cfg.neighbours_needed:
-            ratio = median_noise_ratio(index, model.cfg.neighbours_needed)
-            scale = choose_scale(
-                ratio, rule["noise_ratio_ref"], rule.get("max_scale", 16), rule.get("min_scale", 1.5)
-            )
-            if stats is not None:
-                stats["noise_ratio"] = ratio
-        scale = float(scale or 1.0)
+        k, rule = model.cfg.neighbours_needed, default_support(meta)
+        full = None
+        scale = self.support_scale
+        if scale is None:
+            scale = 1.0
+            if rule and len(points) > k:
+                full = PatchIndex(points)
+                ratio = median_noise_ratio(full, k)
+                scale = choose_scale(
+                    ratio, rule["noise_ratio_ref"], rule.get("max_scale", 16), rule.get("min_scale", 1.5)
+                )
+                if stats is not None:
+                    stats["noise_ratio"] = ratio
         if stats is not None:
-            stats["support_scale"] = scale
+            stats["support_scale"] = float(scale)
         if scale <= 1:
-            return index
+            return full or PatchIndex(points)
         log.info("cmgnet: patches from 1/%.3g of the points (support scale)", scale)
         return PatchIndex(points, keep=keep_mask(points, scale))
 
