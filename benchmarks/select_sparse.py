@@ -41,6 +41,17 @@ def choose(delta: np.ndarray, fraction: np.ndarray, tolerance: float) -> int:
     return int(np.flatnonzero(ok)[np.argmin(fraction.mean(axis=0)[ok])])
 
 
+def chosen_details(result: dict, best: int) -> dict:
+    """Per validation cloud: the network fraction, CND change and reference CND of rule ``best``."""
+    names = [c["name"] for c in result["clouds"]]
+    d, f = np.array(result["delta_cnd"]), np.array(result["network_fraction"])
+    return {
+        "network_fraction": dict(zip(names, f[:, best].tolist())),
+        "delta_cnd_deg": dict(zip(names, d[:, best].tolist())),
+        "reference_cnd_deg": {c["name"]: c["reference_cnd_deg"] for c in result["clouds"]},
+    }
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, default=500_000)
@@ -113,7 +124,7 @@ def main():
         "refine_rel": rel,
         "refine_max": cap,
         "mean_network_fraction": float(f[:, best].mean()),
-        "delta_cnd_deg": {c["name"]: float(x) for c, x in zip(result["clouds"], d[:, best])},
+        **chosen_details(result, best),
     }
     if a.json:
         print(json.dumps(result))
@@ -126,17 +137,22 @@ def main():
             print(f"| {s_} | {dg:g} | {rl:g} | {cp:g} | {f[:, i].mean():.3f} | {d[:, i].max():+.2f}{mark} |")
         print(json.dumps(result["chosen"]))
     if a.update_metadata:
-        path = Path(weights).with_suffix(".json")
-        m = json.loads(path.read_text())
-        m.setdefault("inference", {})["sparse"] = {
-            "min_points": a.min_points,
-            **{k: result["chosen"][k] for k in ("stride", "refine_deg", "refine_rel", "refine_max")},
-            "selected_by": "python benchmarks/select_sparse.py " + " ".join(sys.argv[1:]),
-            "rule": f"fewest network runs with CND within {a.tolerance:g} deg of the network on every "
-            "point, on every validation cloud",
-            "validation": result["chosen"],
-        }
-        path.write_text(json.dumps(m, indent=2))
+        update_metadata(weights, result, a.min_points, a.tolerance, " ".join(sys.argv[1:]))
+
+
+def update_metadata(weights, result: dict, min_points: int, tolerance: float, args: str) -> None:
+    """Write ``result``'s chosen rule into the weights' ``inference.sparse``."""
+    path = Path(weights).with_suffix(".json")
+    m = json.loads(path.read_text())
+    m.setdefault("inference", {})["sparse"] = {
+        "min_points": min_points,
+        **{k: result["chosen"][k] for k in ("stride", "refine_deg", "refine_rel", "refine_max")},
+        "selected_by": f"python benchmarks/select_sparse.py {args}".strip(),
+        "rule": f"fewest network runs with CND within {tolerance:g} deg of the network on every "
+        "point, on every validation cloud",
+        "validation": result["chosen"],
+    }
+    path.write_text(json.dumps(m, indent=2))
 
 
 if __name__ == "__main__":
