@@ -503,7 +503,7 @@ def test_bf16_keeps_local_feature_extraction_in_float32_on_cpu():
 def test_fused_linear_matches_linear_relu_and_only_runs_without_autograd():
     import torch.nn.functional as F
 
-    from cmgpipe.models.cmgnet.layers import fused_linear, fused_linear_applies
+    from cmgpipe.models.cmgnet.layers import fused_linear, fused_linear_applies, onednn_bf16
 
     if not torch.backends.mkldnn.is_available():
         pytest.skip("this PyTorch build has no oneDNN")
@@ -515,8 +515,9 @@ def test_fused_linear_matches_linear_relu_and_only_runs_without_autograd():
         assert torch.allclose(fused_linear(x, w, b, relu=True), ref, atol=1e-4)
         assert torch.allclose(fused_linear(x, w, b, relu=False), F.linear(x, w, b), atol=1e-4)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            assert fused_linear_applies(x[:100])
-            y = fused_linear(x, w, b, relu=True)
+            # bf16: fused wherever oneDNN has bf16 on this CPU (not on AVX2-only CPUs: F.linear's path)
+            assert fused_linear_applies(x[:100]) == fused_linear_applies(x) == onednn_bf16()
+            y = fused_linear(x, w, b, relu=True) if onednn_bf16() else F.relu(F.linear(x, w, b))
         assert y.dtype == torch.bfloat16 and torch.allclose(y.float(), ref, atol=0.1, rtol=0.02)
     assert not fused_linear_applies(x)  # autograd on: the plain path, which has a backward
 

@@ -144,8 +144,10 @@ def test_estimator_gives_the_authors_world_normals_on_armadillo(ref):
     assert (patches - ref["patches"]).abs().max() < 1e-4  # their preprocessing, their frame
     world = (ref["normal"].unsqueeze(1) @ ref["trans"].transpose(1, 2) @ u.transpose(1, 2)).squeeze(1).numpy()
     n = CMGNetEstimator(weights=str(CKPT), device="cpu").estimate(pts, q)
-    cos = np.abs((n * world).sum(1)) / np.linalg.norm(world, axis=1)
-    assert np.degrees(np.arccos(np.clip(cos, 0, 1))).max() < 0.01
+    n, world = n.astype(np.float64), world.astype(np.float64)
+    # the angle from sine and cosine: arccos of a float32 cosine cannot resolve angles below ~0.02°
+    sin, cos = np.linalg.norm(np.cross(n, world), axis=1), np.abs((n * world).sum(1))
+    assert np.degrees(np.arctan2(sin, cos)).max() < 0.01
 
 
 def test_convert_weights_writes_an_entry_that_loads_with_weights_only(ref, tmp_path):

@@ -9,6 +9,7 @@ channels-first (C, ...) and apply the same weights from the left (``Dense.finish
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import torch
 import torch.nn.functional as F
@@ -103,14 +104,25 @@ class Dense(nn.Module):
         return F.relu(y, inplace=True) if self.relu else y
 
 
+@functools.lru_cache(maxsize=None)
+def onednn_bf16() -> bool:
+    """Whether oneDNN runs bf16 inner products on this CPU (AVX-512 BF16 or AMX; not on AVX2-only CPUs,
+    where it cannot create the primitive and F.linear's own bf16 path is used)."""
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(check()) if check is not None else False
+
+
 def fused_linear_applies(x: torch.Tensor) -> bool:
     """Whether ``fused_linear`` should run on ``x`` (..., C_in): CPU, no autograd, oneDNN in this
-    PyTorch build, and either bf16 autocast or at least 2048 rows (below that, in float32, oneDNN's
-    per-call overhead loses to F.linear)."""
+    PyTorch build, and either bf16 autocast (where oneDNN has bf16 on this CPU) or at least 2048 rows
+    (below that, in float32, oneDNN's per-call overhead loses to F.linear)."""
     if x.device.type != "cpu" or torch.is_grad_enabled() or not torch.backends.mkldnn.is_available():
         return False
-    big = x.numel() >= 2048 * x.shape[-1]
-    return hasattr(torch.ops.mkldnn, "_linear_pointwise") and (big or torch.is_autocast_enabled("cpu"))
+    if not hasattr(torch.ops.mkldnn, "_linear_pointwise"):
+        return False
+    if torch.is_autocast_enabled("cpu"):
+        return torch.get_autocast_dtype("cpu") != torch.bfloat16 or onednn_bf16()
+    return x.numel() >= 2048 * x.shape[-1]
 
 
 def linear_relu(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) -> torch.Tensor:
