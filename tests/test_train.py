@@ -217,6 +217,14 @@ def test_init_starts_from_an_entry_and_resume_keeps_its_record(tmp_path):
     assert info["config"]["patch_support"] == 160 and info["inference"] == {"views": 3}
     assert info["inherited_from_init"]["keys"] == ["inference"] and "inherit" not in info["training"]["init"]
     assert load_weights(tmp_path / "ft_w.pt")[0].cfg.patch_support == 160
+    # and it validates at that support, as the exported entry will run
+    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
+    from cmgpipe.models.cmgnet.inference import predict_cloud
+
+    assert again._val_model().cfg.patch_support == 160 and again.model.cfg.patch_support != 160
+    c, q = again._val_sets[0]
+    n = predict_cloud(load_weights(tmp_path / "ft_w.pt")[0], c.points, q, progress=False)
+    assert abs(again.validate()["val_cnd"] - rms(unoriented_angles_deg(n, c.cnd[q]))) < 1e-4
 
 
 def test_train_command_reports_its_epochs(tmp_path):

@@ -164,15 +164,26 @@ class Trainer:
         clouds, ``val_cnd_scan@S`` of simulated scans (``scan:`` sources), ``val_cnd`` the mean of those."""
         if not self._val_sets:
             return {}
+        model = self._val_model()
         per = {}
         for c, q in self._val_sets:
-            n = predict_cloud(self.model, c.points, q, batch_size=128, progress=False, index=c.index)
+            n = predict_cloud(model, c.points, q, batch_size=128, progress=False, index=c.index)
             kind = "_scan" if c.name.startswith("scan:") else ""
             per.setdefault((kind, c.noise), []).append(rms(unoriented_angles_deg(n, c.cnd[q])))
         self.model.train()
         res = {f"val_cnd{kind}@{s:g}": float(np.mean(v)) for (kind, s), v in sorted(per.items())}
         res["val_cnd"] = float(np.mean(list(res.values())))
         return res
+
+    def _val_model(self) -> CMGNet:
+        """The model as validation runs it: a fine-tune validates at the init entry's inference
+        ``patch_support`` (what the exported entry will run at), other runs at the training support."""
+        support = ((self.init_meta or {}).get("inherit") or {}).get("patch_support")
+        if support is None or support == self.model.cfg.patch_support:
+            return self.model
+        view = CMGNet(dataclasses.replace(self.model.cfg, patch_support=support)).to(self.device)
+        view.load_state_dict(self.model.state_dict())  # the support changes no weight
+        return view
 
     def _validate_init(self):
         """Before a fine-tune's first step: the init entry's validation, as epoch -1 and as the best so far,
