@@ -9,7 +9,6 @@ neighbours form a patch and how many subsamplings are averaged change).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
 from heldout import VAL_SEED, val_specs
 
@@ -42,7 +41,7 @@ def main():
 
     from cmgpipe.app.evaluate import score_estimator
     from cmgpipe.models.cmgnet.data import load_sources
-    from cmgpipe.models.cmgnet.network import CMGNet
+    from cmgpipe.models.cmgnet.network import with_patch_support
     from cmgpipe.models.cmgnet.weights import load_weights, shipped_weights
 
     model, _ = load_weights(a.weights or shipped_weights("fast"))
@@ -51,8 +50,7 @@ def main():
     )  # eval_normals' clouds
     best = None
     for support in _ints(a.supports):
-        m = CMGNet(dataclasses.replace(model.cfg, patch_support=support)).eval()
-        m.load_state_dict(model.state_dict())
+        m = with_patch_support(model, support).eval()
         for views in _ints(a.views):
             res = score_estimator(_Model(m, views), val, a.queries)
             cnd = float(np.mean([v["cnd"] for v in res.values()]))

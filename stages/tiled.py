@@ -32,12 +32,14 @@ def estimate_tile(
     positions in them → {"normals": (m, 3) float32, "reach"} or, when the halo is too narrow, {"short":
     width lacking, "reach"}."""
     est = build_estimator(method, params, device)
-    # an estimator that reads its neighbours from a subsample (CMG-Net's support scale) names it
-    among = est.patch_index(points).kept if hasattr(est, "patch_index") else None
-    short, reach = halo_shortfall(points, owned, box, bounds, k, among)
+    # an estimator that reads its neighbours from a subsample (CMG-Net's support scale) names it; the
+    # index it builds for that serves the estimate too
+    index = est.patch_index(points) if hasattr(est, "patch_index") else None
+    short, reach = halo_shortfall(points, owned, box, bounds, k, None if index is None else index.kept)
     if short > 0:
         return {"short": short, "reach": reach}
-    return {"normals": est.estimate(points, owned), "reach": reach}
+    kw = {} if index is None else {"index": index}
+    return {"normals": est.estimate(points, owned, **kw), "reach": reach}
 
 
 def bounding_box(points: np.ndarray, chunk: int = 4_000_000) -> np.ndarray:

@@ -164,10 +164,17 @@ class CMGNetEstimator:
         cap = self.refine_max if self.refine_max is not None else float(d.get("refine_max", 1.0))
         return max(1, stride), float(refine), float(d.get("refine_rel", 0.0)), float(cap)
 
-    def estimate(self, points: np.ndarray, query: Optional[np.ndarray] = None, stats: Optional[dict] = None):
+    def estimate(
+        self,
+        points: np.ndarray,
+        query: Optional[np.ndarray] = None,
+        stats: Optional[dict] = None,
+        index=None,
+    ):
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented). ``stats`` receives
         ``network_fraction`` (network runs per queried point), ``support_scale``, and with sparse
-        inference ``seeds``, ``refined`` and ``threshold_deg``."""
+        inference ``seeds``, ``refined`` and ``threshold_deg``. ``index``: ``self.patch_index(points)``
+        when the caller already built it."""
         from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used
         from cmgpipe.models.cmgnet.sparse import predict_sparse
         from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
@@ -187,7 +194,7 @@ class CMGNetEstimator:
                 cfg.neighbours_needed,
             )
         progress = interactive() and log.getEffectiveLevel() <= logging.WARNING  # else INFO lines
-        index = self.patch_index(pts, stats)
+        index = index or self.patch_index(pts, stats)
         kw = dict(precision=self.precision, progress=progress, views=views, refine_deg=refine, index=index)
         stride, *refine_rule = self.sparse_settings(meta, len(pts))
         if stride <= 1 or len(pts) < stride * FILL_MIN_SEEDS:

@@ -10,6 +10,7 @@ stages semantic local features) → Position Feature Fusion (PFF) → Weighted N
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Tuple
 
 import torch
@@ -661,6 +662,17 @@ class CMGNet(nn.Module):
         """(B, N, 3) → (B, 3) unit normals in the input (PCA) frame: n'·Rᵀ."""
         n, _, r = self(p)
         return (n.unsqueeze(1) @ r.transpose(1, 2)).squeeze(1)
+
+
+def with_patch_support(model: "CMGNet", support: int) -> "CMGNet":
+    """``model`` drawing its patches from ``support`` neighbour ranks: itself when it already does, else
+    a copy with the same weights (the support changes no weight) on the same device."""
+    if support == model.cfg.patch_support:
+        return model
+    device = next(model.parameters()).device
+    view = CMGNet(dataclasses.replace(model.cfg, patch_support=support)).to(device)
+    view.load_state_dict(model.state_dict())
+    return view.train(model.training)
 
 
 def count_parameters(model: nn.Module) -> int:

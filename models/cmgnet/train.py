@@ -24,7 +24,7 @@ from cmgpipe.models.cmgnet.config import CMGNetConfig, get_preset
 from cmgpipe.models.cmgnet.data import PatchSampler, TrainingCloud
 from cmgpipe.models.cmgnet.inference import predict_cloud, resolve_device
 from cmgpipe.models.cmgnet.loss import cmgnet_loss
-from cmgpipe.models.cmgnet.network import CMGNet
+from cmgpipe.models.cmgnet.network import CMGNet, with_patch_support
 from cmgpipe.models.cmgnet.weights import load_weights, save_weights, sha256
 
 log = logging.getLogger(__name__)
@@ -179,11 +179,7 @@ class Trainer:
         """The model as validation runs it: a fine-tune validates at the init entry's inference
         ``patch_support`` (what the exported entry will run at), other runs at the training support."""
         support = ((self.init_meta or {}).get("inherit") or {}).get("patch_support")
-        if support is None or support == self.model.cfg.patch_support:
-            return self.model
-        view = CMGNet(dataclasses.replace(self.model.cfg, patch_support=support)).to(self.device)
-        view.load_state_dict(self.model.state_dict())  # the support changes no weight
-        return view
+        return self.model if support is None else with_patch_support(self.model, support)
 
     def _validate_init(self):
         """Before a fine-tune's first step: the init entry's validation, as epoch -1 and as the best so far,
@@ -303,10 +299,9 @@ class Trainer:
             self.model.load_state_dict(torch.load(best, map_location=self.device, weights_only=True))
         init = dict(self.init_meta or {})
         inherit = init.pop("inherit", None) or {}
-        model = self.model.cpu()
-        if inherit.get("patch_support", model.cfg.patch_support) != model.cfg.patch_support:
-            model = CMGNet(dataclasses.replace(model.cfg, patch_support=inherit["patch_support"]))
-            model.load_state_dict(self.model.state_dict())  # the support changes no weight
+        model = with_patch_support(
+            self.model.cpu(), inherit.get("patch_support", self.model.cfg.patch_support)
+        )
         kept = {k: v for k, v in inherit.items() if k != "patch_support"}
         if inherit:
             kept["inherited_from_init"] = {"patch_support": inherit["patch_support"], "keys": sorted(kept)}
