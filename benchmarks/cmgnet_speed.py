@@ -13,10 +13,12 @@ CND, the fraction of points that ran the network), bf16's mean angle change, the
 2 and 4 test-time views on 10k of the cloud's points and of the weights' default views, and the
 default (``--normals cmgnet`` as shipped) on a 1M-point cloud: seconds, network fraction, and its
 CND minus that of the network on every point (default views) at 4,000 random points
-(``default_1m_*``, with the support scale it chose; ``--no-million`` skips it, ``--million-only``
-runs only it).
+(``default_1m_*``, with the support scale and the sparse views it chose; ``--no-million`` skips it,
+``--million-only`` runs only it). ``--time-budget S`` adds the same cloud under
+``CMGNetEstimator(time_budget=S)`` (``budget_1m_*``; ``--no-default`` leaves out the default run).
 
-    python benchmarks/cmgnet_speed.py [--json] [--quick] [--no-million | --million-only] [--weights-fast PATH]
+    python benchmarks/cmgnet_speed.py [--json] [--quick] [--no-million | --million-only]
+        [--time-budget S] [--weights-fast PATH]
 """
 
 from __future__ import annotations
@@ -74,31 +76,52 @@ def noisy_fandisk(n_points: int):
     return s.cloud.points, reference_normals(s)
 
 
-def million(wpath) -> dict:
+def million(wpath, time_budget=None, default=True) -> dict:
     """The shipped default on 1M points of fandisk (noise 0.006): seconds, network fraction, and CND
-    against the network on every point with the default views, both at 4,000 random points."""
+    against the network on every point with the default views, both at 4,000 random points; with
+    ``time_budget`` the same under that budget (``budget_1m_*``; ``default=False``: only that)."""
     from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.weights import default_views
 
     pts, ref = noisy_fandisk(1_000_000)
     q = np.sort(np.random.default_rng(3).choice(len(pts), 4000, replace=False))
-    st = {}
-    t = time.perf_counter()
-    n = CMGNetEstimator(weights=str(wpath), device="cpu").estimate(pts, stats=st)
-    seconds = time.perf_counter() - t
     t = time.perf_counter()
     dense = CMGNetEstimator(weights=str(wpath), device="cpu", seeds=1.0).estimate(pts, q)
     dense_seconds = time.perf_counter() - t
-    cnd, cnd_dense = rms(unoriented_angles_deg(n[q], ref[q])), rms(unoriented_angles_deg(dense, ref[q]))
-    return {
-        "default_1m_seconds": seconds,
-        "default_1m_network_fraction": st["network_fraction"],
-        "default_1m_cnd_deg": cnd,
+    cnd_dense = rms(unoriented_angles_deg(dense, ref[q]))
+    res = {
         "all_points_1m_cnd_deg": cnd_dense,
-        "default_1m_cnd_delta_deg": cnd - cnd_dense,
         "all_points_1m_seconds_estimate": dense_seconds * len(pts) / len(q),
-        "default_1m_support_scale": st["support_scale"],
     }
+    runs = (["default"] if default else []) + (["budget"] if time_budget else [])
+    for run in runs:
+        est = CMGNetEstimator(
+            weights=str(wpath), device="cpu", time_budget=time_budget if run == "budget" else None
+        )
+        st = {}
+        t = time.perf_counter()
+        n = est.estimate(pts, stats=st)
+        seconds = time.perf_counter() - t
+        cnd = rms(unoriented_angles_deg(n[q], ref[q]))
+        meta = est.load()[1]
+        res.update(
+            {
+                f"{run}_1m_seconds": seconds,
+                f"{run}_1m_network_fraction": st["network_fraction"],
+                f"{run}_1m_cnd_deg": cnd,
+                f"{run}_1m_cnd_delta_deg": cnd - cnd_dense,
+                f"{run}_1m_support_scale": st["support_scale"],
+                f"{run}_1m_seed_views": est.sparse_views(meta, default_views(meta))[0],
+                f"{run}_1m_refine_views": est.sparse_views(meta, default_views(meta))[1],
+                **(
+                    {"budget_1m_time_budget": time_budget, "budget_1m_refine_skipped": st["refine_skipped"]}
+                    if run == "budget"
+                    else {}
+                ),
+            }
+        )
+    return res
 
 
 def main():
@@ -108,13 +131,18 @@ def main():
     ap.add_argument("--weights-fast", default=None)
     ap.add_argument("--no-million", action="store_true", help="skip the 1M-point default run")
     ap.add_argument("--million-only", action="store_true", help="only the 1M-point default run")
+    ap.add_argument("--time-budget", type=float, help="also the 1M-point cloud under this time budget (s)")
+    ap.add_argument("--no-default", action="store_true", help="with --time-budget: skip the 1M default run")
     a = ap.parse_args()
     if a.million_only:
         from cmgpipe.models.cmgnet.runtime import tune_allocator
         from cmgpipe.models.cmgnet.weights import shipped_weights
 
         tune_allocator()
-        res = {"matmul_gflops": matmul_gflops(), **million(a.weights_fast or shipped_weights("fast"))}
+        res = {
+            "matmul_gflops": matmul_gflops(),
+            **million(a.weights_fast or shipped_weights("fast"), a.time_budget, not a.no_default),
+        }
         print(json.dumps(res) if a.json else "\n".join(f"{k}: {v:.4g}" for k, v in res.items()))
         return
 
@@ -222,7 +250,7 @@ def main():
             "cnd_deg": rms(unoriented_angles_deg(n, ref[qv])),
         }
     if wpath and not a.no_million:
-        res.update(million(wpath))
+        res.update(million(wpath, a.time_budget, not a.no_default))
     if a.json:
         print(json.dumps(res))
         return

@@ -30,7 +30,12 @@ def estimate_tile(
 ) -> dict:
     """One tile's task (``k``: the estimator's ``support()``). points: (M, 3) float32 candidates; owned: (m,)
     positions in them → {"normals": (m, 3) float32, "reach"} or, when the halo is too narrow, {"short":
-    width lacking, "reach"}."""
+    width lacking, "reach"}. ``params["time_budget_per_point"]`` (from ``tiled_normals``) becomes the
+    tile's ``time_budget``: that many seconds per owned point."""
+    params = dict(params)
+    per_point = params.pop("time_budget_per_point", None)
+    if per_point:
+        params["time_budget"] = per_point * len(owned)
     est = build_estimator(method, params, device)
     # an estimator that reads its neighbours from a subsample (CMG-Net's support scale) names it; the
     # index it builds for that serves the estimate too
@@ -136,12 +141,18 @@ def tiled_normals(
     untiled run's.
 
     ``out``: an (N, 3) float32 array (e.g. a memmap) to write into. ``stats`` receives ``tiles``,
-    ``reruns`` (tasks rerun with a wider halo) and ``halo`` (the widest halo used)."""
+    ``reruns`` (tasks rerun with a wider halo) and ``halo`` (the widest halo used). An estimator's
+    ``time_budget`` is shared among the tiles by their owned points, as many at a time as the executor
+    has workers."""
     params = dict(params or {})
     est = build_estimator(method, params, device)
     if not hasattr(est, "support"):
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
+    if params.get("time_budget"):
+        executor = executor or InProcess()
+        budget = float(params.pop("time_budget"))
+        params["time_budget_per_point"] = budget * executor.workers / max(len(points), 1)
     out = np.zeros((len(points), 3), np.float32) if out is None else out
     task_args = (method, params, device, k)
     for owned, res in run_tiles(points, estimate_tile, task_args, k, tile_points, executor, progress, stats):

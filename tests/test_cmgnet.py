@@ -415,6 +415,49 @@ def test_sparse_inference_refines_where_seeds_disagree_so_edges_stay_sharp():
     assert 0.045 * len(pts) <= capped["refined"] <= 0.05 * len(pts) and capped["threshold_deg"] > 12.0
 
 
+def test_sparse_inference_under_a_deadline_refines_the_largest_spreads_first(monkeypatch):
+    from cmgpipe.models.cmgnet import sparse
+
+    pts, exact = _box_surface(30_000)
+    clock = [0.0]
+    monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
+
+    def oracle(idx):  # exact normals at 1 ms of (fake) time per point
+        clock[0] += 1e-3 * len(idx)
+        return exact[idx]
+
+    q = np.arange(len(pts))
+    free = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0)
+    seeds = sparse.lattice_seeds(pts, 32)
+    fill, spread = sparse.fill_from_seeds(pts, seeds, exact[seeds], q)
+    hard = np.flatnonzero(spread >= 12.0)
+    assert len(hard) > 1500  # more than the budget below affords
+    clock[0], st = 0.0, {}
+    n = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=len(seeds) * 1e-3 + 1.0)
+    assert clock[0] <= len(seeds) * 1e-3 + 1.0 + 1e-9 and 960 <= st["refined"] <= 1000
+    assert st["refine_skipped"] == len(hard) - st["refined"]
+    top = hard[np.argsort(-spread[hard], kind="stable")[: st["refined"]]]
+    rest = np.setdiff1d(q, np.concatenate([top, seeds]))
+    assert np.allclose(n[top], exact[top]) and np.allclose(n[rest], fill[rest])  # largest spreads refined
+    assert not np.allclose(n[hard], exact[hard], atol=1e-3)  # the rest kept their fill (edges blurred)
+    clock[0] = 0.0
+    late = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=0.5)  # the probe overran
+    coarsest = sparse.lattice_seeds(pts, st["stride"])
+    assert st["refined"] == 0 and len(coarsest) == st["seeds"] >= sparse.MIN_SEEDS and st["stride"] > 32 * 8
+    assert np.allclose(late, sparse.fill_from_seeds(pts, coarsest, exact[coarsest], q)[0], atol=1e-6)
+    clock[0] = 0.0
+    ample = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=1e9)
+    assert np.allclose(ample, free) and st["stride"] == 32  # a deadline never reached changes nothing
+    # seeds that would overrun: timing the first 512 says the other 426 need 0.426 s, more than the
+    # 0.388 s left, so every 2nd lattice point: 469 seeds, the 256 timed ones among them kept
+    clock[0] = 0.0
+    coarse = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=0.9)
+    assert st["stride"] == 64 and st["seeds"] == len(sparse.lattice_seeds(pts, 64))
+    assert clock[0] <= 0.9 + 1e-9 and st["network_fraction"] * len(pts) - st["seeds"] == st["refined"] > 0
+    s64 = sparse.lattice_seeds(pts, 64)
+    assert np.allclose(coarse[s64], exact[s64])  # the coarser lattice's seeds, each run once
+
+
 def test_sparse_cmgnet_estimator_follows_the_weights_metadata_and_dense_on_request(tmp_path):
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
 
@@ -437,6 +480,10 @@ def test_sparse_cmgnet_estimator_follows_the_weights_metadata_and_dense_on_reque
     assert sparse.shape == dense.shape and np.allclose(np.linalg.norm(sparse, axis=1), 1, atol=1e-5)
     capped = CMGNetEstimator(weights=str(tmp_path / "w.pt"), device="cpu", refine_max=0.01, refine_spread=3.0)
     assert capped.sparse_settings(meta, 3000) == (20, 3.0, 2.0, 0.01)
+    budget = CMGNetEstimator(weights=str(tmp_path / "w.pt"), device="cpu", time_budget=60.0)
+    assert budget.sparse_settings(meta, 1999)[0] == 20  # a time budget: sparse at any size
+    with pytest.raises(ConfigError, match="time_budget"):
+        CMGNetEstimator(time_budget=0)
     with pytest.raises(ConfigError):
         CMGNetEstimator(refine_spread=-1.0)
     with pytest.raises(ConfigError):
@@ -601,9 +648,10 @@ def test_adaptive_views_run_the_extra_views_only_where_the_first_two_disagree():
     gap = disagreement_deg(preds[0], preds[1]).numpy()
     tau = float(np.median(gap))
     assert gap.max() > 1 and 0.3 < (gap >= tau).mean() < 0.7  # a real mix of refined and kept points
-    st = {}
-    adaptive = predict_cloud(m, pts, q, progress=False, views=4, refine_deg=tau, stats=st)
+    st, pairs = {}, np.empty((len(q), 2, 3), np.float32)
+    adaptive = predict_cloud(m, pts, q, progress=False, views=4, refine_deg=tau, stats=st, view_pairs=pairs)
     assert st["passes"] == pytest.approx(2 + 2 * (gap >= tau).mean())
+    assert np.allclose(pairs, preds[:2].transpose(0, 1).numpy(), atol=1e-5)  # the first two views, as run
     acc, rows = combine_views(preds, tau)
     assert np.array_equal(rows.numpy(), gap >= tau)
     assert np.allclose(adaptive, torch.nn.functional.normalize(acc, dim=-1).numpy(), atol=1e-5)
@@ -615,6 +663,29 @@ def test_adaptive_views_run_the_extra_views_only_where_the_first_two_disagree():
     assert np.allclose(predict_cloud(m, pts, q, progress=False, views=4, refine_deg=180.0), two, atol=1e-5)
     with pytest.raises(ConfigError, match="refine_deg"):
         predict_cloud(m, pts, q, progress=False, views=4, refine_deg=-1.0)
+
+
+def test_sparse_inference_runs_the_metadata_views_on_seeds_and_on_refined_points(tmp_path):
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.sparse import lattice_seeds
+
+    torch.manual_seed(5)
+    m = CMGNet(STRIDED).eval()
+    sparse = {"min_points": 2000, "stride": 20, "refine_deg": 4.0, "refine_rel": 0.0, "seed_views": 1}
+    save_weights(tmp_path / "s.pt", m, "tiny", {"inference": {"views": 3, "sparse": sparse}})
+    pts = sphere_points(3000) * np.array([1.0, 0.6, 0.3], np.float32)
+    seeds = lattice_seeds(pts, 20)
+    est = CMGNetEstimator(weights=str(tmp_path / "s.pt"), device="cpu")
+    assert est.sparse_views(est.load()[1], 3) == (1, 3)
+    st = {}
+    n = est.estimate(pts, stats=st)
+    one, three = (predict_cloud(m, pts, progress=False, views=v) for v in (1, 3))
+    assert unoriented_angles_deg(one[seeds], three[seeds]).max() > 0.1  # the views differ: checks can fail
+    assert np.allclose(n[seeds], one[seeds], atol=1e-5)  # seeds: one view
+    refined = np.setdiff1d(np.flatnonzero(unoriented_angles_deg(n, three) < 1e-3), seeds)
+    assert 0 < len(refined) and len(refined) == st["refined"]  # refined points: the default three views
+    forced = CMGNetEstimator(weights=str(tmp_path / "s.pt"), device="cpu", views=3).estimate(pts, seeds)
+    assert np.allclose(forced, three[seeds], atol=1e-5)  # views given: everywhere
 
 
 def test_estimator_refine_deg_defaults_to_the_weights_metadata(tmp_path):

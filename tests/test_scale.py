@@ -94,6 +94,34 @@ def test_tiles_grow_their_halo_until_exact_on_uneven_density():
     assert unoriented_gap(tiled, build_estimator("pca", {"k": 16}).estimate(p)) <= 1e-6
 
 
+def test_tiled_runs_share_a_time_budget_among_their_tiles_by_points(monkeypatch):
+    from cmgpipe.stages import tiled
+
+    seen = []
+
+    class Clocked:  # records the budget each tile's estimator gets
+        def __init__(self, params):
+            self.params = params
+
+        def support(self):
+            return 8
+
+        def estimate(self, points, owned):
+            seen.append((self.params.get("time_budget"), len(owned)))
+            return np.tile(np.float32([0, 0, 1]), (len(owned), 1))
+
+    monkeypatch.setattr(tiled, "build_estimator", lambda method, params, device: Clocked(dict(params)))
+    pts = np.random.default_rng(0).random((20_000, 3)).astype(np.float32) * [1, 1, 0]
+    n = tiled_normals(pts, "cmgnet", {"time_budget": 40.0}, tile_points=5000)
+    assert len(seen) >= 4 and n.shape == (20_000, 3)
+    assert np.allclose([b / m for b, m in seen], 40.0 / 20_000)  # seconds in proportion to owned points
+    seen.clear()
+    two = InProcess()
+    two.workers = 2  # as a 2-worker cluster runs two tiles at a time, each may take twice as long
+    tiled_normals(pts, "cmgnet", {"time_budget": 40.0}, tile_points=5000, executor=two)
+    assert np.allclose([b / m for b, m in seen], 2 * 40.0 / 20_000)
+
+
 @pytest.mark.parametrize("support_scale", [None, 3.0])
 def test_tiled_cmgnet_gives_the_untiled_normals(support_scale):
     p = noisy_shape("torus", 5000)

@@ -158,6 +158,8 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
             "10",
             "--refine-max",
             "0.1",
+            "--time-budget",
+            "600",
         ]
     )
     assert r.exit_code == 0, r.output

@@ -5,6 +5,7 @@ those seeds disagree)."""
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -47,6 +48,10 @@ class CMGNetEstimator:
         refine_spread: the disagreement above (degrees); None: the weights' metadata, else 12.
         refine_max: at most this fraction of the points get their own pass (the largest spreads
             first; a bound on the time); None: the weights' metadata, else no bound.
+        time_budget: seconds for one ``estimate`` call (tiled runs share it among tiles): sparse inference
+            at any cloud size, the refined points largest spread first until the time is spent; the
+            rest keep their filled normals; a coarser seed lattice where timing the first seeds says
+            the lattice alone would take most of the budget.
         support_scale: patches from a subsample keeping 1/``support_scale`` of the points, so each covers
             that many times the area (``models/cmgnet/support.py``); 1: from every point. None: the
             weights' metadata ``inference.support``, which widens patches only on clouds whose patches
@@ -55,7 +60,8 @@ class CMGNetEstimator:
             largest edge tensor for any preset).
         views: test-time ensemble size (each point's patch subsampled ``views`` ways from the same
             support, predictions averaged; ``views``× the network time). None: the weights'
-            metadata ``inference.views`` (chosen on validation shapes), else 1.
+            metadata ``inference.views`` (chosen on validation shapes), else 1; with sparse
+            inference, its ``seed_views`` and ``refine_views`` where the metadata sets them.
         refine_deg: adaptive views (``views`` > 2): every point gets two views, the others only where
             those two disagree by at least this many degrees. None: the weights' metadata
             ``inference.refine_deg`` (chosen on validation shapes), else every view everywhere;
@@ -70,6 +76,7 @@ class CMGNetEstimator:
     refine_spread: Optional[float] = None
     refine_max: Optional[float] = None
     support_scale: Optional[float] = None
+    time_budget: Optional[float] = None
     batch_size: int = 0
     views: Optional[int] = None
     refine_deg: Optional[float] = None
@@ -94,6 +101,12 @@ class CMGNetEstimator:
             not isinstance(self.support_scale, (int, float)) or not 1 <= self.support_scale < float("inf")
         ):
             raise ConfigError(f"cmgnet: support_scale must be a number >= 1, got {self.support_scale!r}")
+        if self.time_budget is not None and (
+            not isinstance(self.time_budget, (int, float)) or not 0 < self.time_budget < float("inf")
+        ):
+            raise ConfigError(
+                f"cmgnet: time_budget must be a number of seconds > 0, got {self.time_budget!r}"
+            )
         if self.views is not None and (not isinstance(self.views, int) or self.views < 1):
             raise ConfigError(f"cmgnet: views must be a whole number >= 1, got {self.views!r}")
         if self.refine_deg is not None and (
@@ -150,19 +163,29 @@ class CMGNetEstimator:
     def sparse_settings(self, meta: dict, n_points: int = 0) -> Tuple[int, float, float, float]:
         """(stride, refine_deg, refine_rel, refine_max) of sparse inference on a cloud of ``n_points``;
         stride 1: the network on every point. Without ``seeds``, the weights' ``inference.sparse``
-        applies to clouds of at least its ``min_points``."""
+        applies to clouds of at least its ``min_points`` (to any cloud with a ``time_budget``)."""
         from cmgpipe.models.cmgnet.weights import default_sparse
 
         d = default_sparse(meta)
         if self.seeds is not None:
             stride = round(1.0 / self.seeds)
-        elif d and n_points >= int(d.get("min_points", 0)):
+        elif d and (n_points >= int(d.get("min_points", 0)) or self.time_budget is not None):
             stride = int(d.get("stride", 1))
         else:
             stride = 1
         refine = self.refine_spread if self.refine_spread is not None else float(d.get("refine_deg", 12.0))
         cap = self.refine_max if self.refine_max is not None else float(d.get("refine_max", 1.0))
         return max(1, stride), float(refine), float(d.get("refine_rel", 0.0)), float(cap)
+
+    def sparse_views(self, meta: dict, views: int) -> Tuple[int, int]:
+        """(seed views, refined points' views) of sparse inference: ``views`` when set, else the
+        weights' ``inference.sparse`` ``seed_views`` / ``refine_views``, else ``views``."""
+        from cmgpipe.models.cmgnet.weights import default_sparse
+
+        if self.views is not None:
+            return views, views
+        d = default_sparse(meta)
+        return int(d.get("seed_views") or views), int(d.get("refine_views") or views)
 
     def estimate(
         self,
@@ -179,6 +202,7 @@ class CMGNetEstimator:
         from cmgpipe.models.cmgnet.sparse import predict_sparse
         from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
 
+        start = time.perf_counter()
         model, meta = self.load()
         cfg = model.cfg
         views = self.views or default_views(meta)
@@ -198,14 +222,28 @@ class CMGNetEstimator:
         kw = dict(precision=self.precision, progress=progress, views=views, refine_deg=refine, index=index)
         stride, *refine_rule = self.sparse_settings(meta, len(pts))
         if stride <= 1 or len(pts) < stride * FILL_MIN_SEEDS:
+            if self.time_budget is not None:
+                log.warning(
+                    "cmgnet: the time budget applies to sparse inference, which this cloud does not get "
+                    "(%d points, seed stride %d); the network runs on every point",
+                    len(pts),
+                    stride,
+                )
             if stats is not None:
                 stats["network_fraction"] = 1.0
             return predict_cloud(model, pts, q, batch, **kw)
+        seed_views, refine_views = self.sparse_views(meta, views)
+
+        def network(n_views):
+            return lambda idx: predict_cloud(model, pts, idx, batch, **dict(kw, views=n_views))
+
         return predict_sparse(
-            lambda idx: predict_cloud(model, pts, idx, batch, **kw),
+            network(seed_views),
             pts,
             q,
             stride,
             *refine_rule,
             stats=stats,
+            predict_refined=network(refine_views),
+            deadline=None if self.time_budget is None else start + self.time_budget,
         )

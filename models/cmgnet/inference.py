@@ -170,6 +170,7 @@ def predict_cloud(
     views: int = 1,
     refine_deg: Optional[float] = None,
     stats: Optional[dict] = None,
+    view_pairs: Optional[np.ndarray] = None,
 ) -> np.ndarray:
     """(N, 3) points → (Q, 3) float32 unoriented unit normals at ``query`` (all points when None).
 
@@ -182,7 +183,9 @@ def predict_cloud(
     points where those two disagree by at least ``refine_deg`` degrees get the remaining ones
     (0: every view on every point, as with None; over 90: two views everywhere).
 
-    ``stats``: a dict that receives ``passes`` (network passes per query point, averaged)."""
+    ``stats``: a dict that receives ``passes`` (network passes per query point, averaged).
+    ``view_pairs``: a (Q, 2, 3) float32 array that receives the first two views' world-frame normals
+    (the first twice with one view): what one view would give, and where adaptive views refine."""
     cfg = model.cfg
     _check_views(cfg, views, refine_deg)
     model.eval()
@@ -195,7 +198,11 @@ def predict_cloud(
     first_two = min(views, 2)
     desc = "cmgnet" if views == 1 else "cmgnet views 1-2"
     meter = Meter(len(q) * first_two, desc, "patch", bar=progress)
-    pairs = np.empty((len(q), 2, 3), np.float32) if views > 2 else None
+    pairs = (
+        view_pairs
+        if view_pairs is not None
+        else (np.empty((len(q), 2, 3), np.float32) if views > 2 else None)
+    )
     for s in range(0, len(q), chunk):
         sel = q[s : s + chunk]
         nb = index.neighbors(sel, cfg.neighbours_needed)  # every view's ranks lie below this

@@ -14,6 +14,7 @@ than 0.5°, one of them 0.0003 from the edge.
 from __future__ import annotations
 
 import logging
+import time
 from typing import Optional, Tuple
 
 import numpy as np
@@ -24,6 +25,10 @@ from cmgpipe.geometry.points import normalize, spatial_order
 log = logging.getLogger(__name__)
 
 FILL_K = 6  # seeds each filled point averages
+FIRST_CHUNK, CHUNK = 512, 4096  # refined points per network call under a deadline (the first times it)
+SEED_SHARE = 1.0  # under a deadline the seeds may take this share of the time left; else a coarser lattice
+MIN_SEEDS = 64
+DEADLINE_MARGIN = 0.95  # the last chunk plans on 95 % of the time left (its rate varies, calls cost extra)
 
 
 def lattice_seeds(points: np.ndarray, stride: int) -> np.ndarray:
@@ -82,34 +87,122 @@ def predict_sparse(
     refine_rel: float,
     refine_max: float = 1.0,
     stats: Optional[dict] = None,
+    predict_refined=None,
+    deadline: Optional[float] = None,
 ) -> np.ndarray:
     """(N, 3) points → (Q, 3) float32 unit normals at (Q,) ``query``, running ``predict(indices) →
     (len, 3) normals`` (the network) on the lattice seeds and on the filled points whose spread
-    reaches ``refine_threshold`` (at most ``refine_max`` of them). ``stats`` receives
-    ``network_fraction`` (points that ran the network, per query point), ``seeds``, ``refined`` and
-    ``threshold_deg``."""
+    reaches ``refine_threshold`` (at most ``refine_max`` of them; ``predict_refined`` there when
+    given, e.g. the network with fewer views). ``deadline`` (a ``time.perf_counter()`` value): the
+    seeds' lattice is coarsened if timing its first seeds says it would overrun (``budget_seeds``), and
+    the refined points run largest spread first, in chunks, stopping before the chunk that the last
+    chunk's rate says would end past it; the rest keep their filled normals. ``stats`` receives
+    ``network_fraction`` (points that ran the network, per query point), ``seeds``, ``stride``,
+    ``refined`` and ``threshold_deg`` (and with a deadline ``refine_skipped``: points past it)."""
     q = np.asarray(query, np.int64)
-    seeds = lattice_seeds(points, stride)
-    seed_normals = predict(seeds)
+    if deadline is None:
+        seeds = lattice_seeds(points, stride)
+        seed_normals = predict(seeds)
+    else:
+        seeds, seed_normals, stride, rate = budget_seeds(predict, points, stride, deadline)
     normals, spread = fill_from_seeds(points, seeds, seed_normals, q)
     thr = refine_threshold(spread, refine_deg, refine_rel, refine_max)
     hard = np.flatnonzero(spread >= thr)
-    if len(hard):
-        normals[hard] = predict(q[hard])
-    ran = len(seeds) + len(hard)
+    run = predict_refined or predict
+    if deadline is None:
+        if len(hard):
+            normals[hard] = run(q[hard])
+        refined = len(hard)
+    else:
+        order = hard[np.argsort(-spread[hard], kind="stable")]
+        refined = refine_until(run, q, normals, order, deadline, rate)
+    skipped = len(hard) - refined
+    if skipped:
+        log.warning(
+            "cmgnet: time budget reached: %d of the %d points to refine kept their filled normals "
+            "(the largest seed disagreements were refined first)",
+            skipped,
+            len(hard),
+        )
     log.info(
         "cmgnet: network on %d seeds (1 in %d points) and %d points whose seeds disagree by >= %.1f° "
         "(%.1f%% of %d queried points); the rest filled from their %d nearest seeds",
         len(seeds),
         stride,
-        len(hard),
+        refined,
         thr,
-        100.0 * len(hard) / max(len(q), 1),
+        100.0 * refined / max(len(q), 1),
         len(q),
         FILL_K,
     )
     if stats is not None:
         stats.update(
-            network_fraction=ran / max(len(q), 1), seeds=len(seeds), refined=len(hard), threshold_deg=thr
+            network_fraction=(len(seeds) + refined) / max(len(q), 1),
+            seeds=len(seeds),
+            stride=stride,
+            refined=refined,
+            threshold_deg=thr,
+            refine_skipped=skipped,
         )
     return normals
+
+
+def budget_seeds(
+    predict, points: np.ndarray, stride: int, deadline: float
+) -> Tuple[np.ndarray, np.ndarray, int, float]:
+    """The lattice seeds of ``stride`` and ``predict``'s normals at them → ((S,) sorted seeds, (S, 3)
+    normals, stride, seconds per seed), coarsened to ``stride`` × m when the first ``FIRST_CHUNK``
+    seeds' rate says the rest would take more than ``SEED_SHARE`` of the time left before
+    ``deadline`` (m as small as fits, at least ``MIN_SEEDS`` seeds). Every m-th lattice point along
+    the curve is the coarser lattice, so the timed seeds that belong to it are kept."""
+    lattice = spatial_order(points)[:: max(1, int(stride))]
+    probe = lattice[:FIRST_CHUNK]
+    t = time.perf_counter()
+    probe_normals = predict(probe)
+    rate = (time.perf_counter() - t) / max(len(probe), 1)
+    need, left = rate * (len(lattice) - len(probe)), SEED_SHARE * (deadline - time.perf_counter())
+    m = 1
+    if need > left:
+        m = int(np.ceil(need / max(left, 1e-9)))
+        m = max(1, min(m, len(lattice) // MIN_SEEDS))
+        log.warning(
+            "cmgnet: time budget: seeds 1 in %d points (1 in %d would take about %.1f s more)",
+            stride * m,
+            stride,
+            need,
+        )
+    seeds = lattice[::m]
+    known = -(-len(probe) // m)  # the probe's points at multiples of m lead the coarser lattice
+    rest = seeds[known:]
+    normals = np.concatenate(
+        [np.asarray(probe_normals)[::m], predict(rest) if len(rest) else np.zeros((0, 3))]
+    )
+    o = np.argsort(seeds)
+    return seeds[o], normals[o].astype(np.float32), int(stride) * m, rate
+
+
+def refine_until(
+    run,
+    query: np.ndarray,
+    normals: np.ndarray,
+    rows: np.ndarray,
+    deadline: float,
+    rate: Optional[float] = None,
+) -> int:
+    """Overwrite ``normals[rows[:m]]`` with ``run(query[rows[:m]])`` chunk by chunk, in the order of
+    ``rows``, stopping before a chunk that the previous chunk's rate says would end after
+    ``deadline`` (``time.perf_counter()``); a shorter last chunk fills ``DEADLINE_MARGIN`` of the
+    time left. ``rate``: seconds per point to size the first chunk by (e.g. the seeds') → m."""
+    done, size = 0, FIRST_CHUNK
+    while done < len(rows):
+        left = deadline - time.perf_counter()
+        n = min(size, len(rows) - done)
+        if rate is not None:
+            n = min(n, int(DEADLINE_MARGIN * left / rate))
+        if n <= 0 or left <= 0:
+            break
+        part = np.sort(rows[done : done + n])  # spatial order within the chunk
+        t = time.perf_counter()
+        normals[part] = run(query[part])
+        rate, done, size = (time.perf_counter() - t) / n, done + n, CHUNK
+    return done

@@ -38,6 +38,7 @@ CMGNET_KEYS = (
     "refine_spread",
     "refine_max",
     "support_scale",
+    "time_budget",
     "views",
     "refine_deg",
 )
@@ -86,6 +87,14 @@ def estimator_options(f):
         type=click.FloatRange(min=1),
         help="CMG-Net patches from 1/F of the points, F times their area (default: the weights' own, "
         "wider only on clouds noisier for their density than the training clouds; 1: every point).",
+    )
+    @click.option(
+        "--time-budget",
+        type=click.FloatRange(min=0, min_open=True),
+        metavar="SECONDS",
+        help="CMG-Net: normals within about this many seconds (shared among tiles in tiled runs): sparse "
+        "inference with a lattice of seeds that fits, the points whose seeds disagree most refined "
+        "first until the time is spent.",
     )
     @click.option(
         "--views",
