@@ -26,6 +26,7 @@ log = logging.getLogger(__name__)
 
 FILL_K = 6  # seeds each filled point averages
 FIRST_CHUNK, CHUNK = 512, 4096  # refined points per network call under a deadline (the first times it)
+WARM_UP = 32  # seeds run before the timed ones (first calls pay one-off set-up costs)
 SEED_SHARE = 1.0  # under a deadline the seeds may take this share of the time left; else a coarser lattice
 MIN_SEEDS = 64
 DEADLINE_MARGIN = 0.95  # the last chunk plans on 95 % of the time left (its rate varies, calls cost extra)
@@ -115,7 +116,8 @@ def predict_sparse(
         refined = len(hard)
     else:
         order = hard[np.argsort(-spread[hard], kind="stable")]
-        refined = refine_until(run, q, normals, order, deadline, rate)
+        # the first chunk sized as if a refined point cost twice a seed: edges get more views
+        refined = refine_until(run, q, normals, order, deadline, 2 * rate)
     skipped = len(hard) - refined
     if skipped:
         log.warning(
@@ -151,15 +153,18 @@ def budget_seeds(
     predict, points: np.ndarray, stride: int, deadline: float
 ) -> Tuple[np.ndarray, np.ndarray, int, float]:
     """The lattice seeds of ``stride`` and ``predict``'s normals at them → ((S,) sorted seeds, (S, 3)
-    normals, stride, seconds per seed), coarsened to ``stride`` × m when the first ``FIRST_CHUNK``
-    seeds' rate says the rest would take more than ``SEED_SHARE`` of the time left before
-    ``deadline`` (m as small as fits, at least ``MIN_SEEDS`` seeds). Every m-th lattice point along
-    the curve is the coarser lattice, so the timed seeds that belong to it are kept."""
+    normals, stride, seconds per seed), coarsened to ``stride`` × m when the rate of the first
+    ``FIRST_CHUNK`` seeds (after ``WARM_UP`` untimed ones) says the rest would take more than
+    ``SEED_SHARE`` of the time left before ``deadline`` (m as small as fits, at least ``MIN_SEEDS``
+    seeds). Every m-th lattice point along the curve is the coarser lattice, so the seeds already run
+    that belong to it are kept."""
     lattice = spatial_order(points)[:: max(1, int(stride))]
     probe = lattice[:FIRST_CHUNK]
+    warm = predict(probe[:WARM_UP])
     t = time.perf_counter()
-    probe_normals = predict(probe)
-    rate = (time.perf_counter() - t) / max(len(probe), 1)
+    timed = predict(probe[WARM_UP:]) if len(probe) > WARM_UP else np.zeros((0, 3))
+    rate = (time.perf_counter() - t) / max(len(probe) - WARM_UP, 1)
+    probe_normals = np.concatenate([np.asarray(warm), np.asarray(timed)])
     need, left = rate * (len(lattice) - len(probe)), SEED_SHARE * (deadline - time.perf_counter())
     m = 1
     if need > left:
