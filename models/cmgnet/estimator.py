@@ -198,11 +198,11 @@ class CMGNetEstimator:
         ``network_fraction`` (network runs per queried point), ``support_scale``, and with sparse
         inference ``seeds``, ``refined`` and ``threshold_deg``. ``index``: ``self.patch_index(points)``
         when the caller already built it."""
+        start = time.perf_counter()  # a time budget counts from here, torch's first import included
         from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used
         from cmgpipe.models.cmgnet.sparse import predict_sparse
         from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
 
-        start = time.perf_counter()
         model, meta = self.load()
         cfg = model.cfg
         views = self.views or default_views(meta)
