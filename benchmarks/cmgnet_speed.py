@@ -105,6 +105,7 @@ def million(wpath, time_budget=None, default=True) -> dict:
         seconds = time.perf_counter() - t
         cnd = rms(unoriented_angles_deg(n[q], ref[q]))
         meta = est.load()[1]
+        seed_views, refine_views = est.sparse_views(meta, default_views(meta))
         res.update(
             {
                 f"{run}_1m_seconds": seconds,
@@ -112,15 +113,12 @@ def million(wpath, time_budget=None, default=True) -> dict:
                 f"{run}_1m_cnd_deg": cnd,
                 f"{run}_1m_cnd_delta_deg": cnd - cnd_dense,
                 f"{run}_1m_support_scale": st["support_scale"],
-                f"{run}_1m_seed_views": est.sparse_views(meta, default_views(meta))[0],
-                f"{run}_1m_refine_views": est.sparse_views(meta, default_views(meta))[1],
-                **(
-                    {"budget_1m_time_budget": time_budget, "budget_1m_refine_skipped": st["refine_skipped"]}
-                    if run == "budget"
-                    else {}
-                ),
+                f"{run}_1m_seed_views": seed_views,
+                f"{run}_1m_refine_views": refine_views,
             }
         )
+        if run == "budget":
+            res.update(budget_1m_time_budget=time_budget, budget_1m_refine_skipped=st["refine_skipped"])
     return res
 
 

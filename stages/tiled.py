@@ -23,6 +23,7 @@ def estimate_tile(
     params: dict,
     device: Optional[str],
     k: int,
+    budget_per_point: Optional[float],
     points: np.ndarray,
     owned: np.ndarray,
     box: np.ndarray,
@@ -30,12 +31,10 @@ def estimate_tile(
 ) -> dict:
     """One tile's task (``k``: the estimator's ``support()``). points: (M, 3) float32 candidates; owned: (m,)
     positions in them → {"normals": (m, 3) float32, "reach"} or, when the halo is too narrow, {"short":
-    width lacking, "reach"}. ``params["time_budget_per_point"]`` (from ``tiled_normals``) becomes the
-    tile's ``time_budget``: that many seconds per owned point."""
-    params = dict(params)
-    per_point = params.pop("time_budget_per_point", None)
-    if per_point:
-        params["time_budget"] = per_point * len(owned)
+    width lacking, "reach"}. ``budget_per_point``: the tile's ``time_budget``, in seconds per owned
+    point (None: the estimator has none)."""
+    if budget_per_point:
+        params = {**params, "time_budget": budget_per_point * len(owned)}
     est = build_estimator(method, params, device)
     # an estimator that reads its neighbours from a subsample (CMG-Net's support scale) names it; the
     # index it builds for that serves the estimate too
@@ -149,12 +148,12 @@ def tiled_normals(
     if not hasattr(est, "support"):
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
+    per_point = None
     if params.get("time_budget"):
         executor = executor or InProcess()
-        budget = float(params.pop("time_budget"))
-        params["time_budget_per_point"] = budget * executor.workers / max(len(points), 1)
+        per_point = float(params.pop("time_budget")) * executor.workers / max(len(points), 1)
     out = np.zeros((len(points), 3), np.float32) if out is None else out
-    task_args = (method, params, device, k)
+    task_args = (method, params, device, k, per_point)
     for owned, res in run_tiles(points, estimate_tile, task_args, k, tile_points, executor, progress, stats):
         out[owned] = res["normals"]
     return out

@@ -51,7 +51,7 @@ class CMGNetEstimator:
         time_budget: seconds for one ``estimate`` call (tiled runs share it among tiles): sparse inference
             at any cloud size, the refined points largest spread first until the time is spent; the
             rest keep their filled normals; a coarser seed lattice where timing the first seeds says
-            the lattice alone would take most of the budget.
+            the lattice would not fit in the budget.
         support_scale: patches from a subsample keeping 1/``support_scale`` of the points, so each covers
             that many times the area (``models/cmgnet/support.py``); 1: from every point. None: the
             weights' metadata ``inference.support``, which widens patches only on clouds whose patches

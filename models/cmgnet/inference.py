@@ -198,11 +198,9 @@ def predict_cloud(
     first_two = min(views, 2)
     desc = "cmgnet" if views == 1 else "cmgnet views 1-2"
     meter = Meter(len(q) * first_two, desc, "patch", bar=progress)
-    pairs = (
-        view_pairs
-        if view_pairs is not None
-        else (np.empty((len(q), 2, 3), np.float32) if views > 2 else None)
-    )
+    pairs = view_pairs
+    if pairs is None and views > 2:  # where adaptive views decide which points get the others
+        pairs = np.empty((len(q), 2, 3), np.float32)
     for s in range(0, len(q), chunk):
         sel = q[s : s + chunk]
         nb = index.neighbors(sel, cfg.neighbours_needed)  # every view's ranks lie below this

@@ -27,8 +27,7 @@ log = logging.getLogger(__name__)
 FILL_K = 6  # seeds each filled point averages
 FIRST_CHUNK, CHUNK = 512, 4096  # refined points per network call under a deadline (the first times it)
 WARM_UP = 32  # seeds run before the timed ones (first calls pay one-off set-up costs)
-SEED_SHARE = 1.0  # under a deadline the seeds may take this share of the time left; else a coarser lattice
-MIN_SEEDS = 64
+MIN_SEEDS = 64  # the coarsest lattice a deadline can ask for
 DEADLINE_MARGIN = 0.95  # the last chunk plans on 95 % of the time left (its rate varies, calls cost extra)
 
 
@@ -154,10 +153,10 @@ def budget_seeds(
 ) -> Tuple[np.ndarray, np.ndarray, int, float]:
     """The lattice seeds of ``stride`` and ``predict``'s normals at them → ((S,) sorted seeds, (S, 3)
     normals, stride, seconds per seed), coarsened to ``stride`` × m when the rate of the first
-    ``FIRST_CHUNK`` seeds (after ``WARM_UP`` untimed ones) says the rest would take more than
-    ``SEED_SHARE`` of the time left before ``deadline`` (m as small as fits, at least ``MIN_SEEDS``
-    seeds). Every m-th lattice point along the curve is the coarser lattice, so the seeds already run
-    that belong to it are kept."""
+    ``FIRST_CHUNK`` seeds (after ``WARM_UP`` untimed ones) says the rest would not fit in the time
+    left before ``deadline`` (m as small as fits, at least ``MIN_SEEDS`` seeds). Every m-th lattice
+    point along the curve is the coarser lattice, so the seeds already run that belong to it are
+    kept."""
     lattice = spatial_order(points)[:: max(1, int(stride))]
     probe = lattice[:FIRST_CHUNK]
     warm = predict(probe[:WARM_UP])
@@ -165,7 +164,7 @@ def budget_seeds(
     timed = predict(probe[WARM_UP:]) if len(probe) > WARM_UP else np.zeros((0, 3))
     rate = (time.perf_counter() - t) / max(len(probe) - WARM_UP, 1)
     probe_normals = np.concatenate([np.asarray(warm), np.asarray(timed)])
-    need, left = rate * (len(lattice) - len(probe)), SEED_SHARE * (deadline - time.perf_counter())
+    need, left = rate * (len(lattice) - len(probe)), deadline - time.perf_counter()
     m = 1
     if need > left:
         m = int(np.ceil(need / max(left, 1e-9)))
@@ -179,9 +178,7 @@ def budget_seeds(
     seeds = lattice[::m]
     known = -(-len(probe) // m)  # the probe's points at multiples of m lead the coarser lattice
     rest = seeds[known:]
-    normals = np.concatenate(
-        [np.asarray(probe_normals)[::m], predict(rest) if len(rest) else np.zeros((0, 3))]
-    )
+    normals = np.concatenate([probe_normals[::m], predict(rest) if len(rest) else np.zeros((0, 3))])
     o = np.argsort(seeds)
     return seeds[o], normals[o].astype(np.float32), int(stride) * m, rate
 
