@@ -62,10 +62,10 @@ def run(points: int, noise: float, estimators, orienters):
     for name, cloud, mesh in scans(points, noise):
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
         for est in estimators:
-            name, params = parse_spec(est)
+            method, params = parse_spec(est)
             t = time.perf_counter()
             normals = ESTIMATORS.build(
-                name, {"device": "cpu", **params} if name == "cmgnet" else params
+                method, {"device": "cpu", **params} if method == "cmgnet" else params
             ).estimate(cloud.points)
             est_s = time.perf_counter() - t
             with_normals = base.replace(cloud=cloud.replace(normals=normals))

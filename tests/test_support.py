@@ -6,7 +6,14 @@ from scipy.spatial import cKDTree
 
 from cmgpipe.core.errors import ConfigError
 from cmgpipe.models.cmgnet.patches import PatchIndex
-from cmgpipe.models.cmgnet.support import choose_scale, keep_mask, median_noise_ratio, noise_ratio
+from cmgpipe.models.cmgnet.support import (
+    choose_scale,
+    keep_mask,
+    median_noise_ratio,
+    narrow_scale,
+    narrowed_support,
+    noise_ratio,
+)
 
 
 def noisy_plane(n: int, sigma: float, seed: int = 0) -> np.ndarray:
@@ -90,5 +97,46 @@ def test_estimator_widens_patches_only_on_a_dense_noisy_cloud(tmp_path):
     st = {}
     n = est.estimate(noisy, np.arange(0, 50_000, 500), stats=st)
     assert st["support_scale"] > 1.5 and np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-5)
+
+
+def test_narrow_scale_only_for_noisy_patches_below_the_target():
+    assert narrow_scale(0.001, 0.01, 0.1, 0.03, 0.56) == 1.0  # clean at a fine scale: as trained
+    assert narrow_scale(0.2, 0.1, 0.1, 0.03, 0.56) == 1.0  # patches as noisy as the target
+    assert narrow_scale(0.2, 0.08, 0.1, 0.03, 0.56) == pytest.approx(0.8)
+    assert narrow_scale(0.2, 0.01, 0.1, 0.03, 0.56) == 0.56  # at most down to the dense patch
+    assert narrow_scale(0.4, 0.05, 0.1, 0.03, 0.56, fine_max=0.3) == 1.0  # dense and noisy: the wide patch
+    assert narrowed_support(0.8, 400, 224) == 320 and narrowed_support(0.3, 400, 224) == 224
+
+
+def test_estimator_narrows_patches_on_a_sparse_noisy_cloud(tmp_path):
+    from cmgpipe.models.cmgnet.config import get_preset
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.inference import predict_cloud
+    from cmgpipe.models.cmgnet.network import CMGNet, with_patch_support
+    from cmgpipe.models.cmgnet.weights import save_weights
+
+    support = {"noise_ratio_ref": 10.0, "narrow_target": 0.0025, "narrow_clean": 0.01, "fine_k": 32}
+    save_weights(
+        tmp_path / "w.pt", CMGNet(get_preset("fast")).eval(), "fast", {"inference": {"support": support}}
+    )
+    est = CMGNetEstimator(weights=str(tmp_path / "w.pt"), device="cpu", views=3)
+    model, cfg = est.load()[0], est.load()[0].cfg
+    noisy, clean = noisy_plane(6_000, 0.01), noisy_plane(6_000, 0.0)
+    st = {}
+    index = est.patch_index(noisy, st)
+    ratio = median_noise_ratio(PatchIndex(noisy), cfg.neighbours_needed)
+    dense = cfg.patch_size / cfg.neighbours_needed
+    assert st["fine_noise_ratio"] >= 0.01 and ratio < 0.0025
+    assert st["support_scale"] == pytest.approx(ratio / 0.0025) and dense < st["support_scale"] < 1
+    assert index.support == narrowed_support(st["support_scale"], cfg.neighbours_needed, cfg.patch_size)
+    assert est.patch_index(clean, {}).support is None  # no noise at a fine scale: as trained
+    q = np.arange(0, 6_000, 300)
+    narrowed = with_patch_support(model, index.support)
+    assert cfg.patch_size < index.support < cfg.neighbours_needed  # strided: three views still differ
+    expect = predict_cloud(narrowed, noisy, q, 64, progress=False, views=3)
+    assert np.allclose(est.estimate(noisy, q), expect, atol=1e-5)  # the same weights over fewer ranks
+    dense_est = CMGNetEstimator(weights=str(tmp_path / "w.pt"), device="cpu", views=4, support_scale=0.01)
+    expect = predict_cloud(with_patch_support(model, cfg.patch_size), noisy, q, 64, progress=False, views=1)
+    assert np.allclose(dense_est.estimate(noisy, q), expect, atol=1e-5)  # the dense patch: one view
     with pytest.raises(ConfigError):
-        CMGNetEstimator(support_scale=0.5)
+        CMGNetEstimator(support_scale=0.0)

@@ -52,10 +52,13 @@ class CMGNetEstimator:
             at any cloud size, the refined points largest spread first until the time is spent; the
             rest keep their filled normals; a coarser seed lattice where timing the first seeds says
             the lattice would not fit in the budget.
-        support_scale: patches from a subsample keeping 1/``support_scale`` of the points, so each covers
-            that many times the area (``models/cmgnet/support.py``); 1: from every point. None: the
-            weights' metadata ``inference.support``, which widens patches only on clouds whose patches
-            are noisier relative to their size than the validation clouds at the training density.
+        support_scale: the patch's area against the weights' (``models/cmgnet/support.py``): above 1,
+            patches from a subsample keeping 1/``support_scale`` of the points; below 1, each patch spans
+            ``support_scale`` × the weights' neighbour ranks (at least the dense patch of ``patch_size``
+            nearest points); 1: as trained. None: the weights' metadata ``inference.support``, which
+            widens patches on clouds whose patches are noisier relative to their size than the
+            validation clouds at the training density, and narrows them where its rule has
+            ``narrow_target`` (the shipped weights' has none).
         batch_size: patches per forward pass (0: ``auto_batch_size``, which bounds one batch's
             largest edge tensor for any preset).
         views: test-time ensemble size (each point's patch subsampled ``views`` ways from the same
@@ -98,9 +101,9 @@ class CMGNetEstimator:
         ):
             raise ConfigError(f"cmgnet: refine_max must be a fraction in [0, 1], got {self.refine_max!r}")
         if self.support_scale is not None and (
-            not isinstance(self.support_scale, (int, float)) or not 1 <= self.support_scale < float("inf")
+            not isinstance(self.support_scale, (int, float)) or not 0 < self.support_scale < float("inf")
         ):
-            raise ConfigError(f"cmgnet: support_scale must be a number >= 1, got {self.support_scale!r}")
+            raise ConfigError(f"cmgnet: support_scale must be a number > 0, got {self.support_scale!r}")
         if self.time_budget is not None and (
             not isinstance(self.time_budget, (int, float)) or not 0 < self.time_budget < float("inf")
         ):
@@ -134,13 +137,21 @@ class CMGNetEstimator:
     def patch_index(self, points: np.ndarray, stats: Optional[dict] = None):
         """The ``PatchIndex`` patches of (N, 3) ``points`` are drawn from: over every point, or over the
         kept subsample when the support scale (given, or measured against the weights'
-        ``inference.support``) exceeds 1. ``stats`` receives ``support_scale`` (and ``noise_ratio``)."""
+        ``inference.support``) exceeds 1; below 1 its ``support`` names the fewer neighbour ranks a patch
+        spans. ``stats`` receives ``support_scale`` (and ``noise_ratio``, ``fine_noise_ratio``)."""
         from cmgpipe.models.cmgnet.patches import PatchIndex
-        from cmgpipe.models.cmgnet.support import choose_scale, keep_mask, median_noise_ratio
+        from cmgpipe.models.cmgnet.support import (
+            choose_scale,
+            keep_mask,
+            median_noise_ratio,
+            narrow_scale,
+            narrowed_support,
+        )
         from cmgpipe.models.cmgnet.weights import default_support
 
         model, meta = self.load()
-        k, rule = model.cfg.neighbours_needed, default_support(meta)
+        cfg, rule = model.cfg, default_support(meta)
+        k, dense = cfg.neighbours_needed, cfg.patch_size / cfg.neighbours_needed
         full = None
         scale = self.support_scale
         if scale is None:
@@ -153,9 +164,28 @@ class CMGNetEstimator:
                 )
                 if stats is not None:
                     stats["noise_ratio"] = ratio
+                if scale == 1.0 and rule.get("narrow_target"):
+                    fine = median_noise_ratio(full, int(rule.get("fine_k", 64)))
+                    scale = narrow_scale(
+                        fine,
+                        ratio,
+                        rule["narrow_target"],
+                        rule["narrow_clean"],
+                        dense,
+                        rule.get("narrow_fine_max") or float("inf"),
+                    )
+                    if stats is not None:
+                        stats["fine_noise_ratio"] = fine
+        scale = max(float(scale), dense)
         if stats is not None:
-            stats["support_scale"] = float(scale)
-        if scale <= 1:
+            stats["support_scale"] = scale
+        if scale < 1:
+            support = narrowed_support(scale, k, cfg.patch_size)
+            log.info("cmgnet: patches span the %d nearest points (support scale %.3g)", support, scale)
+            index = full or PatchIndex(points)
+            index.support = support
+            return index
+        if scale == 1:
             return full or PatchIndex(points)
         log.info("cmgnet: patches from 1/%.3g of the points (support scale)", scale)
         return PatchIndex(points, keep=keep_mask(points, scale))
@@ -200,6 +230,7 @@ class CMGNetEstimator:
         when the caller already built it."""
         start = time.perf_counter()  # a time budget counts from here, torch's first import included
         from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used
+        from cmgpipe.models.cmgnet.network import with_patch_support
         from cmgpipe.models.cmgnet.sparse import predict_sparse
         from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
 
@@ -219,6 +250,11 @@ class CMGNetEstimator:
             )
         progress = interactive() and log.getEffectiveLevel() <= logging.WARNING  # else INFO lines
         index = index or self.patch_index(pts, stats)
+        one_view = False
+        if getattr(index, "support", None):  # a narrowed patch: the same weights, fewer neighbour ranks
+            model = with_patch_support(model, index.support)
+            one_view = index.support <= cfg.patch_size  # the dense patch: one subsample, so one view
+            views = 1 if one_view else views
         kw = dict(precision=self.precision, progress=progress, views=views, refine_deg=refine, index=index)
         stride, *refine_rule = self.sparse_settings(meta, len(pts))
         if stride <= 1 or len(pts) < stride * FILL_MIN_SEEDS:
@@ -232,7 +268,7 @@ class CMGNetEstimator:
             if stats is not None:
                 stats["network_fraction"] = 1.0
             return predict_cloud(model, pts, q, batch, **kw)
-        seed_views, refine_views = self.sparse_views(meta, views)
+        seed_views, refine_views = (1, 1) if one_view else self.sparse_views(meta, views)
 
         def network(n_views):
             return lambda idx: predict_cloud(model, pts, idx, batch, **dict(kw, views=n_views))

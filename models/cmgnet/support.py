@@ -11,6 +11,14 @@ weights' reference (the noisiest validation clouds at the training density), pat
 a subsample keeping 1/scale of the points, which widens each patch's area scale-fold and divides
 the ratio by about scale. Whether a point is kept is a hash of its coordinates, so every tile of a
 cloud keeps the same points.
+
+The other way, a sparse noisy cloud (a scan of 10–50k points) gives each patch more surface than at
+the training density: its noise ratio is low while the same ratio over a few dozen neighbours shows
+the noise is there (below a bound that dense noisy clouds exceed). A weights entry whose rule asks for
+it (``narrow_target``) then narrows the patch to fewer neighbour ranks (a scale below 1: ``scale`` ×
+the weights' support, down to the dense patch of its ``patch_size`` nearest points), which raises its
+ratio towards the target. The shipped entry does not: on scanned CAD parts the narrow patch lost
+sharp edges (docs/cmgnet.md).
 """
 
 from __future__ import annotations
@@ -44,6 +52,29 @@ def choose_scale(ratio: float, ref: float, max_scale: float, min_scale: float = 
     at most ``max_scale``."""
     scale = ratio / ref if ref > 0 else 1.0
     return 1.0 if scale < min_scale else float(min(scale, max_scale))
+
+
+def narrow_scale(
+    fine_ratio: float,
+    ratio: float,
+    target: float,
+    clean: float,
+    min_scale: float,
+    fine_max: float = float("inf"),
+) -> float:
+    """The narrowing factor (<= 1) of the patch's area: ``ratio / target`` when the cloud is noisy at a fine
+    scale (``clean`` <= ``fine_ratio`` < ``fine_max``; the ratio over a fixed number of neighbours grows with
+    σ² × density, so a bound keeps dense noisy clouds, which need the wide patch, out) but its patches
+    see less noise than ``target``, at least ``min_scale`` (the dense patch); 1 otherwise."""
+    if not clean <= fine_ratio < fine_max or not ratio < target or target <= 0:
+        return 1.0
+    return float(max(ratio / target, min_scale))
+
+
+def narrowed_support(scale: float, support: int, patch_size: int) -> int:
+    """Neighbour ranks a patch spans at ``scale`` (< 1) of the weights' ``support``, at least
+    ``patch_size``."""
+    return int(max(patch_size, round(support * scale)))
 
 
 def keep_mask(points: np.ndarray, scale: float) -> np.ndarray:

@@ -84,9 +84,10 @@ def estimator_options(f):
     )
     @click.option(
         "--support-scale",
-        type=click.FloatRange(min=1),
-        help="CMG-Net patches from 1/F of the points, F times their area (default: the weights' own, "
-        "wider only on clouds noisier for their density than the training clouds; 1: every point).",
+        type=click.FloatRange(min=0, min_open=True),
+        help="CMG-Net patch area F times the trained one: F > 1 from 1/F of the points, F < 1 over fewer "
+        "neighbours (default: the weights' own, wider on clouds noisier for their density than the "
+        "training clouds, narrower on sparse noisy ones; 1: as trained).",
     )
     @click.option(
         "--time-budget",
