@@ -86,8 +86,8 @@ def estimator_options(f):
         "--support-scale",
         type=click.FloatRange(min=0, min_open=True),
         help="CMG-Net patch area F times the trained one: F > 1 from 1/F of the points, F < 1 over fewer "
-        "neighbours (default: the weights' own, wider on clouds noisier for their density than the "
-        "training clouds, narrower on sparse noisy ones; 1: as trained).",
+        "neighbours (default: the weights' own rule; the shipped weights widen patches on clouds noisier "
+        "for their density than the training clouds; 1: as trained).",
     )
     @click.option(
         "--time-budget",
