@@ -120,7 +120,8 @@ def test_estimator_narrows_patches_on_a_sparse_noisy_cloud(tmp_path):
         tmp_path / "w.pt", CMGNet(get_preset("fast")).eval(), "fast", {"inference": {"support": support}}
     )
     est = CMGNetEstimator(weights=str(tmp_path / "w.pt"), device="cpu", views=3)
-    model, cfg = est.load()[0], est.load()[0].cfg
+    model = est.load()[0]
+    cfg = model.cfg
     noisy, clean = noisy_plane(6_000, 0.01), noisy_plane(6_000, 0.0)
     st = {}
     index = est.patch_index(noisy, st)

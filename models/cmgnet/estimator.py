@@ -140,43 +140,17 @@ class CMGNetEstimator:
         ``inference.support``) exceeds 1; below 1 its ``support`` names the fewer neighbour ranks a patch
         spans. ``stats`` receives ``support_scale`` (and ``noise_ratio``, ``fine_noise_ratio``)."""
         from cmgpipe.models.cmgnet.patches import PatchIndex
-        from cmgpipe.models.cmgnet.support import (
-            choose_scale,
-            keep_mask,
-            median_noise_ratio,
-            narrow_scale,
-            narrowed_support,
-        )
+        from cmgpipe.models.cmgnet.support import keep_mask, narrowed_support, rule_scale
         from cmgpipe.models.cmgnet.weights import default_support
 
         model, meta = self.load()
         cfg, rule = model.cfg, default_support(meta)
         k, dense = cfg.neighbours_needed, cfg.patch_size / cfg.neighbours_needed
-        full = None
-        scale = self.support_scale
-        if scale is None:
-            scale = 1.0
-            if rule and len(points) > k:
-                full = PatchIndex(points)
-                ratio = median_noise_ratio(full, k)
-                scale = choose_scale(
-                    ratio, rule["noise_ratio_ref"], rule.get("max_scale", 16), rule.get("min_scale", 1.5)
-                )
-                if stats is not None:
-                    stats["noise_ratio"] = ratio
-                if scale == 1.0 and rule.get("narrow_target"):
-                    fine = median_noise_ratio(full, int(rule.get("fine_k", 64)))
-                    scale = narrow_scale(
-                        fine,
-                        ratio,
-                        rule["narrow_target"],
-                        rule["narrow_clean"],
-                        dense,
-                        rule.get("narrow_fine_max") or float("inf"),
-                    )
-                    if stats is not None:
-                        stats["fine_noise_ratio"] = fine
-        scale = max(float(scale), dense)
+        full, scale = None, self.support_scale
+        if scale is None and rule and len(points) > k:
+            full = PatchIndex(points)
+            scale = rule_scale(full, rule, k, dense, stats)
+        scale = max(1.0 if scale is None else float(scale), dense)
         if stats is not None:
             stats["support_scale"] = scale
         if scale < 1:

@@ -12,17 +12,17 @@ import torch
 class PatchIndex:
     """A KD-tree (scipy cKDTree, all cores) over one cloud's (N, 3) points, or over the points a
     ``keep`` mask (N,) selects: each query's patch is then the query itself and its nearest kept
-    points (``support.py``: wider patches on dense noisy clouds). ``support``: the neighbour ranks a
-    patch should span when they are fewer than the network's (``support.py``: narrower patches on
-    sparse noisy clouds); None: the network's own.
+    points (``support.py``: wider patches on dense noisy clouds). Its ``support`` attribute, when set,
+    names the neighbour ranks a patch spans where they are fewer than the network's (``support.py``:
+    narrower patches); None: the network's own.
 
     scipy rather than Open3D here: it answers CMG-Net's many-neighbour queries faster."""
 
-    def __init__(self, points: np.ndarray, keep: Optional[np.ndarray] = None, support: Optional[int] = None):
+    def __init__(self, points: np.ndarray, keep: Optional[np.ndarray] = None):
         from scipy.spatial import cKDTree
 
         self.points = np.ascontiguousarray(points, dtype=np.float32)
-        self.support = support
+        self.support: Optional[int] = None
         self.kept = None if keep is None else np.flatnonzero(keep)
         tree_points = self.points if self.kept is None else self.points[self.kept]
         self._tree = cKDTree(tree_points, balanced_tree=False, compact_nodes=False)

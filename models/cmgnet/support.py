@@ -23,6 +23,8 @@ sharp edges (docs/cmgnet.md).
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
 SAMPLE = 2000  # neighbourhoods measured per cloud
@@ -75,6 +77,26 @@ def narrowed_support(scale: float, support: int, patch_size: int) -> int:
     """Neighbour ranks a patch spans at ``scale`` (< 1) of the weights' ``support``, at least
     ``patch_size``."""
     return int(max(patch_size, round(support * scale)))
+
+
+def rule_scale(index, rule: dict, k: int, dense: float, stats: Optional[dict] = None) -> float:
+    """The support scale a weights entry's ``inference.support`` ``rule`` gives the cloud of ``index``
+    (``PatchIndex``; k: the weights' support, dense: patch_size / k): widening by ``choose_scale``, else
+    narrowing by ``narrow_scale`` when the rule has ``narrow_target``, else 1. ``stats`` receives
+    ``noise_ratio`` (and ``fine_noise_ratio``)."""
+    ratio = median_noise_ratio(index, k)
+    scale = choose_scale(
+        ratio, rule["noise_ratio_ref"], rule.get("max_scale", 16), rule.get("min_scale", 1.5)
+    )
+    if stats is not None:
+        stats["noise_ratio"] = ratio
+    if scale != 1.0 or not rule.get("narrow_target"):
+        return scale
+    fine = median_noise_ratio(index, int(rule.get("fine_k", 64)))
+    if stats is not None:
+        stats["fine_noise_ratio"] = fine
+    fine_max = rule.get("narrow_fine_max") or float("inf")
+    return narrow_scale(fine, ratio, rule["narrow_target"], rule["narrow_clean"], dense, fine_max)
 
 
 def keep_mask(points: np.ndarray, scale: float) -> np.ndarray:
