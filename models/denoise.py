@@ -39,24 +39,35 @@ def bilateral_filter(
     sigma_normal_deg: float = 25.0,
     reestimate_normals: bool = False,
     normal_k: int = 32,
+    keep_normals: bool = False,
+    max_shift: Optional[float] = None,
 ) -> tuple:
     """Bilateral point filtering. points, normals (N, 3) → (points (N, 3), normals (N, 3)).
 
-    ``sigma_spatial`` is absolute (None: density-adaptive); normals may be unoriented. Time and memory
-    grow linearly with N: the points are visited in Morton order (neighbourhood gathers stay in cache)
-    and each pass runs over blocks of ``CHUNK`` points (temporaries of CHUNK × k, not N × k).
+    ``sigma_spatial`` is absolute (None: density-adaptive); normals may be unoriented.
+    ``reestimate_normals``: PCA normals of the moved points (``normal_k`` neighbours, signs kept) guide
+    the next pass and are returned, unless ``keep_normals``: then the input normals are returned (the
+    re-estimated ones only guide the filter). ``max_shift``: no point ends farther from where it started
+    than this many times its spread, the weighted RMS offset of its neighbours from its tangent plane in
+    the first pass (what noise can explain; on a clean curved surface that is about one pass of the
+    curvature's pull, so repeated passes stop flattening it). Time and memory grow linearly with N: the
+    points are visited in Morton order (neighbourhood gathers stay in cache) and each pass runs over
+    blocks of ``CHUNK`` points (temporaries of CHUNK × k, not N × k).
     """
     order = spatial_order(points)
     p = np.asarray(points, np.float32)[order]
     n = normalize(np.asarray(normals, np.float32)[order])
-    for _ in range(int(iterations)):
+    start, spread = p, np.empty(len(p), np.float32)
+    for it in range(int(iterations)):
         idx = knn(p, p, k)
         s = sigma_spatial if sigma_spatial else auto_sigma_spatial(p, idx)
         moved = np.empty_like(p)
         for b in range(0, len(p), CHUNK):
             blk = slice(b, b + CHUNK)
-            moved[blk] = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg)
-        p = moved
+            moved[blk], rms = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg, spread=True)
+            if it == 0:
+                spread[blk] = rms
+        p = moved if max_shift is None else _capped(start, moved, max_shift * spread)
         del idx
         if reestimate_normals:
             nb = knn(p, p, normal_k)
@@ -64,7 +75,8 @@ def bilateral_filter(
                 blk = slice(b, b + CHUNK)
                 new = pca_normals_from_neighbors(p[nb[blk]])
                 n[blk] = np.where((np.sum(new * n[blk], axis=1) < 0)[:, None], -new, new)
-    return _unsorted(p, order), _unsorted(n, order)
+    out_n = normalize(np.asarray(normals, np.float32)) if keep_normals else _unsorted(n, order)
+    return _unsorted(p, order), out_n
 
 
 def _unsorted(a: np.ndarray, order: np.ndarray) -> np.ndarray:
@@ -74,11 +86,26 @@ def _unsorted(a: np.ndarray, order: np.ndarray) -> np.ndarray:
     return out
 
 
+def _capped(start: np.ndarray, moved: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """(N, 3) ``moved`` points pulled back towards ``start`` so that none is farther than its (N,) limit."""
+    d = moved - start
+    norm = np.linalg.norm(d, axis=1)
+    f = np.minimum(1.0, limit / np.maximum(norm, 1e-30)).astype(np.float32)
+    return (start + d * f[:, None]).astype(np.float32)
+
+
 def bilateral_step_rows(
-    points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rows: slice, sigma_s: float, sigma_n_deg: float
-) -> np.ndarray:
+    points: np.ndarray,
+    normals: np.ndarray,
+    idx: np.ndarray,
+    rows: slice,
+    sigma_s: float,
+    sigma_n_deg: float,
+    spread: bool = False,
+):
     """One bilateral iteration (module docstring) for the points ``rows`` only. points, normals (N, 3);
-    idx (R, k) the rows' neighbours → their new (R, 3) points."""
+    idx (R, k) the rows' neighbours → their new (R, 3) points, and with ``spread`` also (R,) the weighted
+    RMS of the neighbours' offsets from each row's tangent plane."""
     d = points[idx] - points[rows, None, :]
     nr = normals[rows]
     h = np.einsum("nkd,nd->nk", d, nr)
@@ -86,8 +113,10 @@ def bilateral_step_rows(
     cos = np.abs(np.einsum("nkd,nd->nk", normals[idx], nr))
     wn = np.exp(-(((1.0 - cos) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2))
     w = ws * wn
-    delta = (w * h).sum(1) / np.maximum(w.sum(1), 1e-12)
-    return (points[rows] + delta[:, None] * nr).astype(np.float32)
+    wsum = np.maximum(w.sum(1), 1e-12)
+    delta = (w * h).sum(1) / wsum
+    new = (points[rows] + delta[:, None] * nr).astype(np.float32)
+    return (new, np.sqrt((w * h * h).sum(1) / wsum).astype(np.float32)) if spread else new
 
 
 def laplacian_smooth(points: np.ndarray, iterations: int = 3, k: int = 16, lam: float = 0.5) -> np.ndarray:
@@ -114,15 +143,23 @@ class BilateralDenoiser:
         iterations: filter passes. k: neighbours per point.
         sigma_spatial: spatial kernel width as a fraction of the bbox diagonal; None = density-adaptive.
         sigma_normal_deg: normal kernel width in degrees.
-        reestimate_normals: re-estimate PCA normals between iterations (signs kept); on by default
-            because it measured better (benchmarks/denoise_quality.py).
+        reestimate_normals: re-estimate PCA normals between iterations (signs kept) and return them. Off by
+            default: the estimator's normals guide every pass and go on to Poisson, which gave the
+            better surfaces from PCA and CMG-Net normals on the validation shapes
+            (benchmarks/select_denoise.py).
+        keep_normals: return the input normals (the estimator's) with the moved points instead of the
+            re-estimated PCA normals.
+        max_shift: cap on each point's total move, in units of its neighbours' RMS offset from its
+            tangent plane (``bilateral_filter``); None: no cap.
     """
 
     iterations: int = 3
     k: int = 32
     sigma_spatial: Optional[float] = None
     sigma_normal_deg: float = 25.0
-    reestimate_normals: bool = True
+    reestimate_normals: bool = False
+    keep_normals: bool = False
+    max_shift: Optional[float] = None
     needs_normals = True
 
     def __post_init__(self):
@@ -130,13 +167,23 @@ class BilateralDenoiser:
             raise ConfigError("denoise bilateral: iterations >= 0 and k >= 2 required")
         if self.sigma_spatial is not None and not self.sigma_spatial > 0:
             raise ConfigError("denoise bilateral: sigma_spatial must be positive (or null: adaptive)")
+        if self.max_shift is not None and not self.max_shift > 0:
+            raise ConfigError("denoise bilateral: max_shift must be positive (or null: no cap)")
         if not 0 < self.sigma_normal_deg < 180:
             raise ConfigError("denoise bilateral: sigma_normal_deg must be in (0, 180)")
 
     def denoise(self, points, normals, unit: float):
         sigma = self.sigma_spatial * unit if self.sigma_spatial else None
         return bilateral_filter(
-            points, normals, self.iterations, self.k, sigma, self.sigma_normal_deg, self.reestimate_normals
+            points,
+            normals,
+            self.iterations,
+            self.k,
+            sigma,
+            self.sigma_normal_deg,
+            self.reestimate_normals,
+            keep_normals=self.keep_normals,
+            max_shift=self.max_shift,
         )
 
 

@@ -17,8 +17,12 @@ from cmgpipe.core.io import read_cloud, read_mesh, write_cloud, write_mesh  # no
 from cmgpipe.geometry.shapes import make_shape  # noqa: E402
 
 EXAMPLES = int(os.environ.get("CMGPIPE_FUZZ_EXAMPLES", "40"))  # CI: bounded; raise it to hunt
+HUNTING = "CMGPIPE_FUZZ_EXAMPLES" in os.environ  # fresh random examples; otherwise the same ones every run
 FUZZ = settings(
-    max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=EXAMPLES,
+    deadline=None,
+    derandomize=not HUNTING,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
 CLOUD_SUFFIXES = [".ply", ".xyz", ".pcd", ".las", ".laz"]
 

@@ -13,7 +13,7 @@ from cmgpipe.models.reconstruct import poisson_meshlab, poisson_open3d
 from cmgpipe.stages.corrupt import Corrupt
 from cmgpipe.stages.load import LoadShape
 from cmgpipe.stages.reconstruct import Reconstruct
-from tests.conftest import sphere_points
+from tests.conftest import plane_points, sphere_points
 
 
 def test_mst_orients_sphere_outward():
@@ -54,6 +54,36 @@ def test_bilateral_denoises_and_keeps_edges_better_than_laplacian(name):
     _, lap, lap_edge = _edge_and_total_error(name, lambda p, n: laplacian_smooth(p, iterations=3))
     assert bil < 0.7 * before
     assert bil_edge < lap_edge
+
+
+def test_bilateral_keep_normals_returns_the_input_normals():
+    p = plane_points(4000, noise=0.01)
+    n = PCAEstimator(k=16).estimate(p) * 3.0  # not unit: returned normalised
+    moved, reestimated = bilateral_filter(p, n, iterations=2, reestimate_normals=True)
+    kept_p, kept_n = bilateral_filter(p, n, iterations=2, reestimate_normals=True, keep_normals=True)
+    assert np.array_equal(kept_p, moved)
+    assert np.allclose(kept_n, n / 3.0, atol=1e-6) and not np.allclose(reestimated, n / 3.0, atol=1e-3)
+
+
+def _radius_shrink(passes, max_shift=None):
+    p = sphere_points(6000)
+    out, _ = bilateral_filter(p, p.copy(), iterations=passes, max_shift=max_shift)
+    return float(1.0 - np.linalg.norm(out, axis=1).mean())
+
+
+def test_max_shift_stops_repeated_passes_flattening_a_clean_sphere():
+    one, five, capped = _radius_shrink(1), _radius_shrink(5), _radius_shrink(5, max_shift=1.0)
+    assert five > 3 * one > 0  # uncapped, each pass pulls a clean convex surface further in
+    assert capped < 2 * one and capped < 0.6 * five
+
+
+def test_max_shift_keeps_the_denoising_of_a_noisy_plane():
+    p = plane_points(6000, noise=0.01)
+    n = np.tile(np.float32([0, 0, 1]), (len(p), 1))
+    free, _ = bilateral_filter(p, n, iterations=3)
+    capped, _ = bilateral_filter(p, n, iterations=3, max_shift=1.0)
+    before, after_free, after_capped = (float(np.sqrt(np.mean(q[:, 2] ** 2))) for q in (p, free, capped))
+    assert after_capped < 0.5 * before and after_capped < 1.25 * after_free
 
 
 @pytest.mark.parametrize("fn", [poisson_open3d, poisson_meshlab])

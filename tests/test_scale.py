@@ -522,7 +522,14 @@ def test_e57_scans_bring_their_scanner_positions(tmp_path):
 
 @pytest.mark.parametrize(
     "method,params",
-    [("bilateral", {"sigma_spatial": 0.004, "iterations": 2}), ("laplacian", {"iterations": 2, "k": 12})],
+    [
+        ("bilateral", {"sigma_spatial": 0.004, "iterations": 2}),
+        (
+            "bilateral",
+            {"sigma_spatial": 0.004, "iterations": 3, "reestimate_normals": True, "max_shift": 1.0},
+        ),
+        ("laplacian", {"iterations": 2, "k": 12}),
+    ],
 )
 def test_tiled_denoising_equals_the_untiled_run(method, params):
     from cmgpipe.core.registry import DENOISERS

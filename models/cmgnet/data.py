@@ -128,7 +128,7 @@ def load_sources(
     clouds: List[TrainingCloud] = []
     for spec in specs:
         if spec.startswith("scan:"):  # the same meshes, as simulated multi-view laser scans
-            for mesh, name in _meshes(spec[len("scan:") :]):
+            for mesh, name in meshes_from_spec(spec[len("scan:") :]):
                 clouds += clouds_from_scans(mesh, name, points, noise_levels, seed)
             continue
         p = Path(spec)
@@ -140,14 +140,14 @@ def load_sources(
             else:
                 clouds += clouds_from_pcpnet(p.parent, [p.stem], cache, seed)
             continue
-        for mesh, name in _meshes(spec):
+        for mesh, name in meshes_from_spec(spec):
             clouds += clouds_from_mesh(mesh, name, points, noise_levels, seed)
     if not clouds:
         raise InputError("no training clouds")
     return clouds
 
 
-def _meshes(spec: str) -> List[tuple]:
+def meshes_from_spec(spec: str) -> List[tuple]:
     """(mesh, name) pairs of a mesh source spec: ``builtin:NAMES``, ``procedural:cad:COUNT[:SEED]``, a mesh
     file or a folder of meshes."""
     if spec.startswith("builtin:"):

@@ -1,0 +1,193 @@
+"""Choose the default denoising before Poisson on the validation shapes: which denoiser settings give the
+best reconstructed surface from PCA and from CMG-Net normals (prints a table; ``--json``).
+
+Clouds: the validation shapes (``heldout.val_specs``) and ``--cad-parts`` procedural CAD parts (seed 99,
+none trained on), each as a simulated 6-scanner laser scan (range noise σ, misregistration σ/3) and as
+``--points`` area samples with Gaussian noise σ, for each σ of ``--noise``. Normals: PCA (k = 32) and
+CMG-Net (the shipped weights' default), oriented with ``propagate`` (the default). Then each candidate
+denoiser, Open3D Poisson depth 8, and SMD and F-score against the exact mesh; also the CND of the normals
+handed to Poisson. Rule: the highest mean F-score over every cloud and both estimators; ties (within
+0.0001) go to the candidate that changes fewest of the denoiser's current defaults, then to the lower
+mean SMD.
+
+    python benchmarks/select_denoise.py [--points 30000] [--noise 0.006,0.012] [--cad-parts 2] [--cache DIR]
+        [--estimators pca,cmgnet]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from heldout import val_specs
+
+CAD_SEED = 99  # the shipped weights were trained on procedural:cad:8:1
+CANDIDATES = {  # bilateral parameters; None: no denoising
+    "none": None,
+    "bilateral": {"reestimate_normals": False},
+    "bilateral, PCA re-estimated": {"reestimate_normals": True},
+    "bilateral, re-estimated, keep normals": {"reestimate_normals": True, "keep_normals": True},
+    "bilateral x1": {"iterations": 1, "reestimate_normals": False},
+    "bilateral, shift ≤ 1": {"reestimate_normals": False, "max_shift": 1.0},
+    "bilateral, shift ≤ 2": {"reestimate_normals": False, "max_shift": 2.0},
+    "bilateral, re-estimated, shift ≤ 1": {"reestimate_normals": True, "max_shift": 1.0},
+    "bilateral, re-estimated, keep normals, shift ≤ 1": {
+        "reestimate_normals": True,
+        "keep_normals": True,
+        "max_shift": 1.0,
+    },
+}
+
+
+def clouds(points_list, noises, cad_parts: int):
+    """(name, PointCloud, mesh) for every validation mesh × points × {scan, samples} × σ."""
+    from cmgpipe.core.data import PointCloud
+    from cmgpipe.geometry.sampling import sample_mesh
+    from cmgpipe.geometry.scanner import simulate_scan
+    from cmgpipe.models.cmgnet.data import meshes_from_spec
+
+    specs = val_specs() + ([f"procedural:cad:{cad_parts}:{CAD_SEED}"] if cad_parts else [])
+    meshes = [m for spec in specs for m in meshes_from_spec(spec)]
+    for i, (mesh, name) in enumerate(meshes):
+        diag = mesh.bbox_diagonal()
+        for points, s in itertools.product(points_list, noises):
+            tag = f"{name} {points // 1000}k σ={s:g}"
+            scan = simulate_scan(mesh, points, 6, s, s / 3, seed=100 + i)
+            yield f"scan {tag}", PointCloud(scan["points"], origin=scan["origins"]), mesh
+            rng = np.random.default_rng([i, int(s * 1e6)])
+            p, _, _ = sample_mesh(mesh, points, rng)
+            p = (p + rng.normal(0, s * diag, p.shape)).astype(np.float32)
+            yield tag, PointCloud(p), mesh
+
+
+def normals_for(est: str, cloud, cache: Path, key: str) -> np.ndarray:
+    from cmgpipe.core.registry import ESTIMATORS
+
+    f = cache / f"{key.replace(' ', '_').replace('=', '')}_{est}.npy" if cache else None
+    if f is not None and f.exists():
+        return np.load(f)
+    n = ESTIMATORS.build(est, {"device": "cpu"} if est == "cmgnet" else {}).estimate(cloud.points)
+    if f is not None:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        np.save(f, n)
+    return n
+
+
+def run(points, noises, cad_parts, cache, estimators, candidates):
+    from cmgpipe.core.data import State
+    from cmgpipe.core.stage import stage_from_config as S
+    from cmgpipe.geometry.closest import closest_on_mesh, raycasting_scene
+    from cmgpipe.geometry.metrics import unoriented_angles_deg
+
+    rows = []
+    for name, cloud, mesh in clouds(points, noises, cad_parts):
+        scene = raycasting_scene(mesh)
+        base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
+        for est in estimators:
+            n = normals_for(est, cloud, cache, name)
+            oriented = S("orient", {"method": "propagate"}).apply(
+                base.replace(cloud=cloud.replace(normals=n))
+            )
+            for cand in candidates:
+                st, params = oriented, CANDIDATES[cand]
+                if params is not None:
+                    st = S("denoise", {"method": "bilateral", "params": params}).apply(st)
+                target = closest_on_mesh(mesh, st.cloud.points, scene)[1]
+                cnd = float(np.mean(unoriented_angles_deg(st.cloud.normals, target)))
+                st = S("reconstruct").apply(st)
+                m = S("score", {"samples": 50_000}).apply(st).metrics
+                rows.append(
+                    {"cloud": name, "points": len(cloud), "estimator": est, "denoise": cand}
+                    | {"normals_cnd_deg": cnd, "smd": m["smd"], "fscore": m["fscore"]}
+                )
+                print(json.dumps(rows[-1], ensure_ascii=False), file=sys.stderr, flush=True)
+    return rows
+
+
+def _changed(cand: str) -> int:
+    """How many of the denoiser's current defaults a candidate changes (no denoising counts as one)."""
+    from cmgpipe.models.denoise import BilateralDenoiser
+
+    params = CANDIDATES[cand]
+    if params is None:
+        return 1
+    default = BilateralDenoiser()
+    return sum(getattr(default, k) != v for k, v in params.items())
+
+
+def choose(rows) -> dict:
+    means = {}
+    for cand in dict.fromkeys(r["denoise"] for r in rows):
+        sel = [r for r in rows if r["denoise"] == cand]
+        means[cand] = {
+            "fscore": float(np.mean([r["fscore"] for r in sel])),
+            "smd": float(np.mean([r["smd"] for r in sel])),
+        }
+    top = max(m["fscore"] for m in means.values())
+    tied = [c for c, m in means.items() if m["fscore"] >= top - 1e-4]
+    simplest = min(_changed(c) for c in tied)
+    tied = [c for c in tied if _changed(c) == simplest]
+    return {"means": means, "chosen": min(tied, key=lambda c: means[c]["smd"])}
+
+
+def markdown(rows, result) -> str:
+    lines = [
+        "| cloud | points | normals | denoise | normals CND | SMD | F-score |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['cloud']} | {r['points']} | {r['estimator']} | {r['denoise']} | "
+            f"{r['normals_cnd_deg']:.2f}° | {r['smd']:.5f} | {r['fscore']:.4f} |"
+        )
+    kinds = {"": (True, False), " scans": (True,), " samples": (False,)}  # which is_scan values count
+    for kind, scan in kinds.items():
+        for est in dict.fromkeys(r["estimator"] for r in rows):
+            for cand in dict.fromkeys(r["denoise"] for r in rows):
+                sel = [
+                    r
+                    for r in rows
+                    if r["estimator"] == est
+                    and r["denoise"] == cand
+                    and r["cloud"].startswith("scan ") in scan
+                ]
+                cnd, smd, f = (np.mean([r[key] for r in sel]) for key in ("normals_cnd_deg", "smd", "fscore"))
+                lines.append(f"| **mean{kind}** | | {est} | {cand} | {cnd:.2f}° | {smd:.5f} | {f:.4f} |")
+    lines.append("")
+    lines.append(
+        f"chosen: {result['chosen']} (highest mean F-score over every cloud and estimator; within 0.0001: "
+        "fewest changed defaults, then lower mean SMD)"
+    )
+    return "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--points", default="30000", help="points per cloud (a scan keeps about half)")
+    ap.add_argument("--noise", default="0.006,0.012")
+    ap.add_argument("--cad-parts", type=int, default=2)
+    ap.add_argument("--estimators", default="pca,cmgnet")
+    ap.add_argument(
+        "--candidates", default=";".join(CANDIDATES), help="names from CANDIDATES, separated by ;"
+    )
+    ap.add_argument("--cache", type=Path, default=None, help="folder for the estimated normals (reruns)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    points = [int(x) for x in a.points.split(",")]
+    cands = a.candidates.split(";")
+    unknown = [c for c in cands if c not in CANDIDATES]
+    if unknown:
+        sys.exit(f"unknown candidates {unknown}; known: {list(CANDIDATES)}")
+    rows = run(
+        points, [float(x) for x in a.noise.split(",")], a.cad_parts, a.cache, a.estimators.split(","), cands
+    )
+    result = choose(rows)
+    print(json.dumps({"rows": rows, **result}, ensure_ascii=False) if a.json else markdown(rows, result))
+
+
+if __name__ == "__main__":
+    main()
