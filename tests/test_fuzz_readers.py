@@ -115,3 +115,26 @@ def test_truncated_meshes_fail_cleanly(tmp_path, suffix, cut):
     got = _check_read(bad, read_mesh)
     if got is not None:
         assert len(got.faces) > 0 and got.faces.max() < len(got.vertices)
+
+
+def _flipped(tmp_path, suffix, at):
+    data = bytearray(_valid_file(tmp_path, suffix).read_bytes())
+    at = at(data) if callable(at) else at
+    data[at] ^= 0xFF
+    bad = tmp_path / f"bad{suffix}"
+    bad.write_bytes(bytes(data))
+    return bad
+
+
+@pytest.mark.parametrize(
+    "suffix,at,message",
+    [
+        (".pcd", lambda d: d.index(b"normal_x"), "need all of normal_x"),  # Open3D segfaulted on it
+        (".las", 103, "VLRs"),  # the VLR count's high byte: laspy read millions of VLRs
+        (".las", 110, "promises"),  # the point count's high byte
+        (".laz", lambda d: d.index(b"laszip encoded") - 2 + 54 + 15, "chunk size"),  # lazrs aborted on it
+    ],
+)
+def test_corrupt_headers_that_crashed_readers_are_one_line_errors(tmp_path, suffix, at, message):
+    with pytest.raises(InputError, match=message):
+        read_cloud(_flipped(tmp_path, suffix, at))

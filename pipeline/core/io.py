@@ -345,6 +345,12 @@ def check_pcd(path: Path) -> None:
         ) from None
     if not (len(names) == len(sizes) == len(types) == len(counts)) or n < 0:
         raise InputError(f"{path}: PCD header fields, sizes, types and counts do not match")
+    for group in (("x", "y", "z"), ("normal_x", "normal_y", "normal_z")):  # Open3D reads past a partial one
+        present = [g in names for g in group]
+        if (group[0] == "x" or any(present)) and not all(present):
+            raise InputError(f"{path}: PCD FIELDS need all of {' '.join(group)} (has {' '.join(names)[:60]})")
+    if len(set(names)) != len(names):
+        raise InputError(f"{path}: PCD FIELDS repeat a name ({' '.join(names)[:60]})")
     if (
         any(s not in (1, 2, 4, 8) for s in sizes)
         or any(t not in ("F", "I", "U") for t in types)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import logging
 import os
+import struct
 from pathlib import Path
 from typing import Iterator, Optional, Tuple
 
@@ -33,8 +34,57 @@ def _laspy():
     return laspy
 
 
+LAZ_MAX_RATIO = 256  # no real LAZ file packs point records this tightly; a corrupt count asks for far more
+
+
+def check_las_header(path: Path) -> None:
+    """Hold a LAS/LAZ public header's sizes and counts against the file's length before laspy reads it
+    (a corrupt count or VLR number would make it allocate gigabytes, or lazrs abort the process)."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(375)
+    if len(head) < 227 or head[:4] != b"LASF":
+        raise InputError(f"{path}: not a LAS/LAZ file (no LASF header)")
+    minor = head[25]
+    header_size, data_offset, vlrs = struct.unpack_from("<HII", head, 94)
+    record_length, legacy_count = struct.unpack_from("<HI", head, 105)
+    count = legacy_count
+    if minor >= 4 and len(head) >= 255:
+        count = max(count, struct.unpack_from("<Q", head, 247)[0])
+    if not 227 <= header_size <= data_offset <= size or vlrs * 54 > data_offset - header_size:
+        raise InputError(f"{path}: LAS header sizes do not fit the file ({vlrs} VLRs, data at {data_offset})")
+    packed = bool(head[104] & 0xC0) or path.suffix.lower() == ".laz"
+    room = (size - data_offset) * (LAZ_MAX_RATIO if packed else 1)
+    if count * record_length > room:
+        raise InputError(f"{path}: the LAS header promises {count} points, more than the file can hold")
+    if packed:
+        _check_laszip_chunks(path, header_size, vlrs, data_offset, count)
+
+
+def _check_laszip_chunks(path: Path, header_size: int, vlrs: int, data_offset: int, count: int) -> None:
+    """The laszip VLR's chunk size must be variable (2**32 - 1) or not beyond max(count, 2**20) points: lazrs
+    allocates a chunk's buffer up front and aborts the process when it cannot."""
+    with open(path, "rb") as fh:
+        fh.seek(header_size)
+        vlr_bytes = fh.read(data_offset - header_size)
+    pos = 0
+    for _ in range(vlrs):
+        if pos + 54 > len(vlr_bytes):
+            break
+        user, record, length = vlr_bytes[pos + 2 : pos + 18], *struct.unpack_from("<HH", vlr_bytes, pos + 18)
+        if user.rstrip(b"\0") == b"laszip encoded" and record == 22204 and length >= 16:
+            if pos + 54 + 16 > len(vlr_bytes):
+                break
+            chunk = struct.unpack_from("<I", vlr_bytes, pos + 54 + 12)[0]
+            if chunk != 0xFFFFFFFF and chunk > max(count, 2**20):
+                raise InputError(f"{path}: corrupt LAZ compression record (chunk size {chunk})")
+            return
+        pos += 54 + length
+
+
 def _open_las(path: Path):
     laspy = _laspy()
+    check_las_header(path)
     try:
         return laspy.open(str(path))
     except Exception as e:  # laspy raises many types; report one line
@@ -170,6 +220,7 @@ def read_las(path: Path) -> dict:
     """LAS/LAZ in memory: scaled float64 coordinates, RGB when present (scaled by the file's own range),
     normals when the file has ``normal_x/y/z``."""
     laspy = _laspy()
+    check_las_header(path)
     try:
         las = laspy.read(str(path))
     except Exception as e:  # laspy raises many types; report one line
