@@ -57,17 +57,19 @@ def bilateral_filter(
     order = spatial_order(points)
     p = np.asarray(points, np.float32)[order]
     n = normalize(np.asarray(normals, np.float32)[order])
-    start, spread = p, np.empty(len(p), np.float32)
+    start = p
+    spread = None if max_shift is None else np.empty(len(p), np.float32)  # measured in the first pass
     for it in range(int(iterations)):
         idx = knn(p, p, k)
         s = sigma_spatial if sigma_spatial else auto_sigma_spatial(p, idx)
         moved = np.empty_like(p)
         for b in range(0, len(p), CHUNK):
             blk = slice(b, b + CHUNK)
-            moved[blk], rms = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg, spread=True)
-            if it == 0:
-                spread[blk] = rms
-        p = moved if max_shift is None else _capped(start, moved, max_shift * spread)
+            if spread is not None and it == 0:
+                moved[blk], spread[blk] = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg, True)
+            else:
+                moved[blk] = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg)
+        p = moved if spread is None else _capped(start, moved, max_shift * spread)
         del idx
         if reestimate_normals:
             nb = knn(p, p, normal_k)
