@@ -3,6 +3,7 @@ whatever the bytes, a read returns finite points that the file really holds, or 
 a one-line message — never another exception, never made-up points."""
 
 import os
+import struct
 
 import numpy as np
 import pytest
@@ -117,6 +118,13 @@ def test_truncated_meshes_fail_cleanly(tmp_path, suffix, cut):
         assert len(got.faces) > 0 and got.faces.max() < len(got.vertices)
 
 
+def _layer_size_byte(data, chunk_at):
+    """The high byte of the first layer size of the layered LAZ chunk starting at ``chunk_at`` (0: the
+    first chunk): after the chunk's raw first point (one record) and its point count."""
+    data_offset, record_length = struct.unpack_from("<I", data, 96)[0], struct.unpack_from("<H", data, 105)[0]
+    return (chunk_at or data_offset + 8) + record_length + 4 + 3
+
+
 def _flipped(tmp_path, suffix, at):
     data = bytearray(_valid_file(tmp_path, suffix).read_bytes())
     at = at(data) if callable(at) else at
@@ -133,8 +141,29 @@ def _flipped(tmp_path, suffix, at):
         (".las", 103, "VLRs"),  # the VLR count's high byte: laspy read millions of VLRs
         (".las", 110, "promises"),  # the point count's high byte
         (".laz", lambda d: d.index(b"laszip encoded") - 2 + 54 + 15, "chunk size"),  # lazrs aborted on it
+        (".laz", lambda d: _layer_size_byte(d, 0), "corrupt LAZ chunk 0"),  # so it did on a layer size
     ],
 )
 def test_corrupt_headers_that_crashed_readers_are_one_line_errors(tmp_path, suffix, at, message):
     with pytest.raises(InputError, match=message):
         read_cloud(_flipped(tmp_path, suffix, at))
+
+
+def test_every_chunk_of_a_layered_laz_is_checked(tmp_path):
+    lazrs = pytest.importorskip("lazrs")
+    path = tmp_path / "big.laz"
+    p = _points(120_000, seed=3)
+    write_cloud(path, PointCloud(p, normals=p))
+    assert np.allclose(read_cloud(path).points, p, atol=1e-3)  # three chunks of 50,000 points pass
+    data = bytearray(path.read_bytes())
+    record_at = data.index(b"laszip encoded") - 2 + 54
+    vlr = lazrs.LazVlr(bytes(data[record_at : record_at + struct.unpack_from("<H", data, record_at - 34)[0]]))
+    with open(path, "rb") as fh:
+        fh.seek(struct.unpack_from("<I", data, 96)[0])
+        table = lazrs.read_chunk_table(fh, vlr)
+    assert len(table) == 3
+    second = struct.unpack_from("<I", data, 96)[0] + 8 + table[0][1]
+    data[_layer_size_byte(data, second)] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(InputError, match="corrupt LAZ chunk 1"):
+        read_cloud(path)

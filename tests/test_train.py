@@ -265,6 +265,34 @@ def test_validation_reports_scans_apart():
     assert abs(res["val_cnd"] - (res["val_cnd@0.01"] + res["val_cnd_scan@0.01"]) / 2) < 1e-9
 
 
+def test_several_densities_give_every_mesh_at_each_count_and_validate_apart():
+    multi = load_sources(["builtin:sphere", "scan:builtin:sphere"], points=[3000, 1000], noise_levels=(0.01,))
+    by = {(c.name, c.density): len(c.points) for c in multi}
+    assert set(by) == {
+        ("sphere:3000@0.01", 3000),
+        ("sphere:1000@0.01", 1000),
+        ("scan:sphere:3000@0.01", 3000),
+        ("scan:sphere:1000@0.01", 1000),
+    }
+    assert by[("sphere:3000@0.01", 3000)] == 3000 and by[("sphere:1000@0.01", 1000)] == 1000
+    assert by[("scan:sphere:3000@0.01", 3000)] > 2 * by[("scan:sphere:1000@0.01", 1000)]
+    # one count keeps the names, seeds and clouds of a single-density run
+    one = load_sources(["builtin:sphere"], points=[3000], noise_levels=(0.01,))
+    assert one[0].name == "sphere@0.01" and one[0].density == 0
+    assert np.array_equal(one[0].points, load_sources(["builtin:sphere"], 3000, (0.01,))[0].points)
+    train, _ = clouds()
+    res = Trainer(config(), train, multi, "unused").validate()
+    assert set(res) == {
+        "val_cnd_3000@0.01",
+        "val_cnd_1000@0.01",
+        "val_cnd_scan_3000@0.01",
+        "val_cnd_scan_1000@0.01",
+        "val_cnd",
+    }
+    with pytest.raises(Exception, match="at least 1"):
+        load_sources(["builtin:sphere"], points=[3000, 0])
+
+
 def test_phase_jitter_draws_seeded_phases_of_the_same_support(tmp_path):
     train, val = clouds()
     tr = Trainer(

@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -45,6 +45,7 @@ class TrainingCloud:
     cnd: np.ndarray
     annotated: np.ndarray
     noise: float = 0.0
+    density: int = 0  # points per shape it was sampled at when training draws several densities (0: one)
     _index: Optional[object] = field(default=None, repr=False)
 
     def targets(self, kind: str) -> np.ndarray:
@@ -113,7 +114,7 @@ def clouds_from_pcpnet(
 
 def load_sources(
     specs: List[str],
-    points: int = 100_000,
+    points: Union[int, Sequence[int]] = 100_000,
     noise_levels=DEFAULT_NOISE,
     cache: Optional[Path] = None,
     seed: int = 0,
@@ -124,15 +125,21 @@ def load_sources(
     parts (``cmgpipe.geometry.procedural``); a mesh file; a folder of meshes; ``LIST.txt`` in a PCPNet folder
     (its shapes); a PCPNet ``.xyz`` file (that shape, clean); ``scan:`` before any mesh source: those
     meshes as simulated multi-view laser scans (``clouds_from_scans``).
+
+    ``points``: points per mesh, or several counts: each mesh source then gives its clouds at every
+    count (named ``NAME:COUNT``, ``density`` set), so the network sees sparse and dense sampling of
+    the same surfaces. PCPNet clouds keep their own points.
     """
+    counts = (int(points),) if np.ndim(points) == 0 else tuple(int(n) for n in points)
+    if not counts or min(counts) < 1:
+        raise InputError(f"points per mesh must be at least 1, got {points!r}")
+    several = len(counts) > 1
     clouds: List[TrainingCloud] = []
     for spec in specs:
-        if spec.startswith("scan:"):  # the same meshes, as simulated multi-view laser scans
-            for mesh, name in meshes_from_spec(spec[len("scan:") :]):
-                clouds += clouds_from_scans(mesh, name, points, noise_levels, seed)
-            continue
+        scan = spec.startswith("scan:")
+        mesh_spec = spec[len("scan:") :] if scan else spec
         p = Path(spec)
-        if not spec.startswith(("builtin:", "procedural:")) and p.suffix in (".txt", ".xyz"):
+        if not scan and not spec.startswith(("builtin:", "procedural:")) and p.suffix in (".txt", ".xyz"):
             if not p.exists():
                 raise InputError(f"{p}: training data not found")
             if p.suffix == ".txt":
@@ -140,8 +147,13 @@ def load_sources(
             else:
                 clouds += clouds_from_pcpnet(p.parent, [p.stem], cache, seed)
             continue
-        for mesh, name in meshes_from_spec(spec):
-            clouds += clouds_from_mesh(mesh, name, points, noise_levels, seed)
+        make = clouds_from_scans if scan else clouds_from_mesh
+        for mesh, name in meshes_from_spec(mesh_spec):
+            for n in counts:
+                made = make(mesh, f"{name}:{n}" if several else name, n, noise_levels, seed)
+                for c in made:
+                    c.density = n if several else 0
+                clouds += made
     if not clouds:
         raise InputError("no training clouds")
     return clouds

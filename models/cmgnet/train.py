@@ -161,14 +161,15 @@ class Trainer:
 
     def validate(self) -> dict:
         """RMS unoriented angle to the CND targets (degrees): ``val_cnd@S`` per noise level of sampled
-        clouds, ``val_cnd_scan@S`` of simulated scans (``scan:`` sources), ``val_cnd`` the mean of those."""
+        clouds, ``val_cnd_scan@S`` of simulated scans (``scan:`` sources), with ``_COUNT`` before ``@``
+        per sampling density when the validation clouds come at several; ``val_cnd`` the mean of those."""
         if not self._val_sets:
             return {}
         model = self._val_model()
         per = {}
         for c, q in self._val_sets:
             n = predict_cloud(model, c.points, q, batch_size=128, progress=False, index=c.index)
-            kind = "_scan" if c.name.startswith("scan:") else ""
+            kind = ("_scan" if c.name.startswith("scan:") else "") + (f"_{c.density}" if c.density else "")
             per.setdefault((kind, c.noise), []).append(rms(unoriented_angles_deg(n, c.cnd[q])))
         self.model.train()
         res = {f"val_cnd{kind}@{s:g}": float(np.mean(v)) for (kind, s), v in sorted(per.items())}

@@ -65,10 +65,14 @@ FINITE_POSITIVE = _FinitePositive()
 )
 @click.option(
     "--points",
-    type=click.IntRange(min=1),
-    default=100_000,
+    default="100000",
     show_default=True,
-    help="Points sampled per mesh.",
+    help="Points sampled per mesh; several counts (100000,25000): every mesh at each density.",
+)
+@click.option(
+    "--val-points",
+    default=None,
+    help="Points per validation mesh, one or several counts (default: --points).",
 )
 @click.option("--noise", default="0,0.00125,0.006,0.012", show_default=True, help="Noise levels for meshes.")
 @click.option(
@@ -123,6 +127,7 @@ def train(
     lr,
     target,
     points,
+    val_points,
     noise,
     val_noise,
     val_queries,
@@ -162,6 +167,7 @@ def train(
             cfg = TrainConfig(**saved["train"])
             command = saved.get("command")
             noise_levels, points = tuple(saved["noise"]), saved["points"]
+            val_counts = saved.get("val_points", points)
         except (ValueError, KeyError, TypeError) as e:
             raise CmgpipeError(
                 f"{cfg_file}: not a readable training configuration ({type(e).__name__})"
@@ -173,6 +179,8 @@ def train(
         if not data:
             raise CmgpipeError("give at least one --data source")
         noise_levels, val_levels = _levels("--noise", noise), _levels("--val-noise", val_noise)
+        points = _counts("--points", points)
+        val_counts = _counts("--val-points", val_points) if val_points else points
         model_config = None
         if patch_support is not None:
             if patch_support < 0:
@@ -202,11 +210,14 @@ def train(
             "noise": noise_levels,
             "val_noise": val_levels,
             "points": points,
+            "val_points": val_counts,
             "command": command,
         }
     cache = folder / "data_cache"
     train_clouds = load_sources(cfg.data, points, noise_levels, cache, cfg.seed)
-    val_clouds = load_sources(cfg.val_data, points, val_levels, cache, cfg.seed + 1) if cfg.val_data else []
+    val_clouds = (
+        load_sources(cfg.val_data, val_counts, val_levels, cache, cfg.seed + 1) if cfg.val_data else []
+    )
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     trainer = Trainer(cfg, train_clouds, val_clouds, folder)
@@ -224,6 +235,14 @@ def train(
 def _levels(option: str, text: str) -> tuple:
     """``"0,0.006"`` → ``(0.0, 0.006)``; a one-line error for anything else (negative levels included)."""
     return tuple(number_list(text, option, minimum=0))
+
+
+def _counts(option: str, text: str):
+    """``"100000"`` → 100000, ``"100000,25000"`` → [100000, 25000]; whole numbers ≥ 1, else an error."""
+    values = number_list(text, option, minimum=1)
+    if any(v != int(v) for v in values):
+        raise CmgpipeError(f"{option}: point counts are whole numbers, got {text!r}")
+    return int(values[0]) if len(values) == 1 else [int(v) for v in values]
 
 
 def _command_line(ctx: click.Context) -> str:

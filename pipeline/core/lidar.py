@@ -20,6 +20,7 @@ import numpy as np
 from cmgpipe.core.data import PointCloud, local_offset
 from cmgpipe.core.errors import InputError
 from cmgpipe.core.io import atomic_path
+from cmgpipe.core.laz_check import check_laz, laszip_record
 
 log = logging.getLogger(__name__)
 NORMAL_DIMS = ("normal_x", "normal_y", "normal_z")
@@ -58,28 +59,11 @@ def check_las_header(path: Path) -> None:
     if count * record_length > room:
         raise InputError(f"{path}: the LAS header promises {count} points, more than the file can hold")
     if packed:
-        _check_laszip_chunks(path, header_size, vlrs, data_offset, count)
-
-
-def _check_laszip_chunks(path: Path, header_size: int, vlrs: int, data_offset: int, count: int) -> None:
-    """The laszip VLR's chunk size must be variable (2**32 - 1) or not beyond max(count, 2**20) points: lazrs
-    allocates a chunk's buffer up front and aborts the process when it cannot."""
-    with open(path, "rb") as fh:
-        fh.seek(header_size)
-        vlr_bytes = fh.read(data_offset - header_size)
-    pos = 0
-    for _ in range(vlrs):
-        if pos + 54 > len(vlr_bytes):
-            break
-        user, record, length = vlr_bytes[pos + 2 : pos + 18], *struct.unpack_from("<HH", vlr_bytes, pos + 18)
-        if user.rstrip(b"\0") == b"laszip encoded" and record == 22204 and length >= 16:
-            if pos + 54 + 16 > len(vlr_bytes):
-                break
-            chunk = struct.unpack_from("<I", vlr_bytes, pos + 54 + 12)[0]
-            if chunk != 0xFFFFFFFF and chunk > max(count, 2**20):
-                raise InputError(f"{path}: corrupt LAZ compression record (chunk size {chunk})")
-            return
-        pos += 54 + length
+        with open(path, "rb") as fh:
+            fh.seek(header_size)
+            record = laszip_record(fh.read(data_offset - header_size), vlrs)
+            if record is not None:
+                check_laz(path, fh, record, data_offset, count, size)
 
 
 def _open_las(path: Path):
