@@ -125,6 +125,11 @@ def _layer_size_byte(data, chunk_at):
     return (chunk_at or data_offset + 8) + record_length + 4 + 3
 
 
+def _table_at(data):
+    """Where a LAZ file's chunk table starts (the 8 bytes at the start of its point data say)."""
+    return struct.unpack_from("<q", data, struct.unpack_from("<I", data, 96)[0])[0]
+
+
 def _flipped(tmp_path, suffix, at):
     data = bytearray(_valid_file(tmp_path, suffix).read_bytes())
     at = at(data) if callable(at) else at
@@ -141,7 +146,9 @@ def _flipped(tmp_path, suffix, at):
         (".las", 103, "VLRs"),  # the VLR count's high byte: laspy read millions of VLRs
         (".las", 110, "promises"),  # the point count's high byte
         (".laz", lambda d: d.index(b"laszip encoded") - 2 + 54 + 15, "chunk size"),  # lazrs aborted on it
-        (".laz", lambda d: _layer_size_byte(d, 0), "corrupt LAZ chunk 0"),  # so it did on a layer size
+        (".laz", lambda d: _layer_size_byte(d, 0), "corrupt LAZ chunk 0"),  # so it did on a layer size,
+        (".laz", lambda d: struct.unpack_from("<I", d, 96)[0], "chunk table"),  # the table's offset,
+        (".laz", lambda d: _table_at(d) + 7, "chunk table"),  # and its chunk count
     ],
 )
 def test_corrupt_headers_that_crashed_readers_are_one_line_errors(tmp_path, suffix, at, message):
