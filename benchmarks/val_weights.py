@@ -15,6 +15,7 @@ import numpy as np
 from heldout import VAL_SEED, val_specs
 
 NOISE = (0.0, 0.00125, 0.006, 0.012)
+QUERY_SEED = 7  # the query points (``evaluate.query_indices``), the same for every entry
 
 
 def main():
@@ -25,21 +26,18 @@ def main():
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
 
+    from cmgpipe.app.evaluate import score_estimator
     from cmgpipe.core.registry import ESTIMATORS
-    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.models.cmgnet.data import load_sources
 
     weights = [w for w in a.weights.split(",") if w]
-    cells = {w: {} for w in weights}
+    estimators = {w: ESTIMATORS.build("cmgnet", {"device": "cpu", "weights": w, "views": 1}) for w in weights}
+    table = {w: {} for w in weights}
     for n in (int(x) for x in a.points.split(",")):
-        for c in load_sources(val_specs(), n, NOISE, seed=VAL_SEED):
-            rng = np.random.default_rng([7, len(c.points)])
-            q = np.sort(rng.choice(len(c.points), min(a.queries, len(c.points)), replace=False))
-            for w in weights:
-                est = ESTIMATORS.build("cmgnet", {"device": "cpu", "weights": w, "views": 1})
-                err = rms(unoriented_angles_deg(est.estimate(c.points, q), c.cnd[q]))
-                cells[w].setdefault(f"{n}@{c.noise:g}", []).append(err)
-    table = {w: {k: float(np.mean(v)) for k, v in sorted(cells[w].items())} for w in weights}
+        clouds = load_sources(val_specs(), n, NOISE, seed=VAL_SEED)
+        for w, est in estimators.items():
+            scores = score_estimator(est, clouds, a.queries, seed=QUERY_SEED)
+            table[w].update({f"{n}@{s:g}": v["cnd"] for s, v in scores.items()})
     for row in table.values():
         row["mean"] = float(np.mean(list(row.values())))
     if a.json:

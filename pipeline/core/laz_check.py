@@ -102,9 +102,8 @@ def _chunks(path: Path, fh, record: bytes, data_offset: int, count: int, size: i
         table = lazrs.read_chunk_table(fh, lazrs.LazVlr(record))
     except (KeyboardInterrupt, SystemExit):
         raise
-    except (
-        BaseException
-    ) as e:  # lazrs raises its own errors, a Rust panic as a BaseException; one line for all
+    # lazrs raises its own errors, and a Rust panic as a BaseException: one line for all
+    except BaseException as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise InputError(f"{path}: corrupt LAZ chunk table ({msg})") from None
     out, at = [], data_offset + 8

@@ -41,9 +41,12 @@ LAZ_MAX_RATIO = 256  # no real LAZ file packs point records this tightly; a corr
 def check_las_header(path: Path) -> None:
     """Hold a LAS/LAZ public header's sizes and counts against the file's length before laspy reads it
     (a corrupt count or VLR number would make it allocate gigabytes, or lazrs abort the process)."""
-    size = path.stat().st_size
     with open(path, "rb") as fh:
-        head = fh.read(375)
+        _check_las_header(path, fh, path.stat().st_size)
+
+
+def _check_las_header(path: Path, fh, size: int) -> None:
+    head = fh.read(375)
     if len(head) < 227 or head[:4] != b"LASF":
         raise InputError(f"{path}: not a LAS/LAZ file (no LASF header)")
     minor = head[25]
@@ -59,11 +62,10 @@ def check_las_header(path: Path) -> None:
     if count * record_length > room:
         raise InputError(f"{path}: the LAS header promises {count} points, more than the file can hold")
     if packed:
-        with open(path, "rb") as fh:
-            fh.seek(header_size)
-            record = laszip_record(fh.read(data_offset - header_size), vlrs)
-            if record is not None:
-                check_laz(path, fh, record, data_offset, count, size)
+        fh.seek(header_size)
+        record = laszip_record(fh.read(data_offset - header_size), vlrs)
+        if record is not None:
+            check_laz(path, fh, record, data_offset, count, size)
 
 
 def _open_las(path: Path):
