@@ -1,7 +1,9 @@
 """Orienters: Poisson needs consistently oriented normals; estimators give unoriented ones.
 
-- ``mst``: sign propagation over a minimum spanning tree of the kNN graph (Hoppe et al. 1992). Assumes a
-  sampled surface whose neighbours agree; O(N k log N). Each connected part's highest point faces +z.
+- ``mst``: sign propagation over a minimum spanning tree of the kNN graph (Hoppe et al. 1992) within each
+  smooth patch (neighbours within 60°, near each other's tangent planes); across creases and thin parts,
+  each pair of patches takes the sign that the reflection rule votes for over all the edges between them
+  (``orient_patches``). Assumes a sampled surface; O(N k log N). Each connected part's highest point faces +z.
 - ``propagate``: ``mst``, then each part's sign from its scanners when they are known (the |cos|-weighted
   majority of its points faces the scanner that saw them), then a local sign vote that removes isolated
   flips; parts whose signs stay uncertain are named in a warning. Same cost as ``mst`` plus two kNN passes.
@@ -27,15 +29,17 @@ from cmgpipe.geometry.metrics import orientation_uncertainty
 from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
 
 log = logging.getLogger(__name__)
+CREASE_COS = 0.5  # neighbours whose normals are more than 60° apart are in different patches
 EDGE_BLOCK = 1 << 20  # edges per block of the tree's weight computation
 ROW_BLOCK = 1 << 16  # points per block of the sign vote
 
 
-def _mst(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray):
-    """Symmetric minimum spanning tree (CSR) of the graph joining each point to its neighbours ``idx``
-    (N, K). Edge weight 1 − |<n_i, n_j>| (Hoppe), plus ``rise`` (N, K) (``edge_rise``: an edge through a thin
-    part joins its two sides, whose normals are parallel but opposite), plus a tiny length term so that
-    planar regions keep distinct weights."""
+def _mst(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray, keep=None):
+    """Symmetric minimum spanning tree (forest, CSR) of the graph joining each point to its neighbours
+    ``idx`` (N, K), only over the edges ``keep`` (N, K) bool when given. Edge weight 1 − |<n_i, n_j>|
+    (Hoppe), plus ``rise`` (N, K) (``edge_rise``: an edge through a thin part joins its two sides, whose
+    normals are parallel but opposite), plus a tiny length term so that planar regions keep distinct
+    weights."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import minimum_spanning_tree
 
@@ -51,6 +55,9 @@ def _mst(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndar
         length[s : s + EDGE_BLOCK] = np.linalg.norm(points[c] - points[r], axis=1)
     w = (1.0 - cos) + rise.ravel() + 1e-6 + 1e-3 * length / max(length.max(), 1e-30)
     del cos, length
+    if keep is not None:
+        keep = keep.ravel()
+        rows, cols, w = rows[keep], cols[keep], w[keep]
     g = coo_matrix((w, (rows, cols)), shape=(n, n)).tocsr()
     tree = minimum_spanning_tree(g.maximum(g.T))
     return tree.maximum(tree.T).tocsr()
@@ -62,42 +69,147 @@ def _neighbourhood(points: np.ndarray, normals: np.ndarray, k: int):
     return idx, edge_rise(points, normals, idx)
 
 
+def reflection_agreement(
+    centres: np.ndarray, normals: np.ndarray, r: np.ndarray, c: np.ndarray
+) -> np.ndarray:
+    """(E,) sign agreement of the normals of points ``r`` and ``c`` (E,) across a crease or a thin part:
+    ``<n_r, n_c> − 2 <n_r, e> <n_c, e>``, e the unit edge between their local ``centres`` (N, 3). It is
+    <n_r, R n_c> with R the reflection in the plane that bisects the edge: > 0 for consistent signs where the
+    surface between the points is symmetric about that plane (an arc, a crease, the two sides of a sheet),
+    where Hoppe's <n_r, n_c> is near zero or has the wrong sign (König & Gumhold 2009 reason alike). Centres,
+    not the points, give e: on a noisy scan the edge between two neighbours points along the noise."""
+    nr, nc = normals[r], normals[c]
+    e = centres[c] - centres[r]
+    e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-30)
+    return np.sum(nr * nc, axis=1) - 2.0 * np.sum(nr * e, axis=1) * np.sum(nc * e, axis=1)
+
+
+def _reverse(flags: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(N, K) bool: ``flags`` of the reverse edge, j → i, for each edge i → idx[i, k] (False where i is not
+    among j's neighbours)."""
+    from scipy.sparse import coo_matrix
+
+    n, k = idx.shape
+    rows = np.repeat(np.arange(n), k)
+    g = coo_matrix((flags.ravel().astype(np.int8) + 1, (rows, idx.ravel())), shape=(n, n)).tocsr()
+    return (np.asarray(g.T.tocsr()[rows, idx.ravel()]).ravel() == 2).reshape(n, k)
+
+
+def orient_patches(
+    points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Consistent signs in two levels. Smooth patches: connected by the edges whose normals are within 60°
+    (|cos| ≥ ``CREASE_COS``) and that lie near both points' tangent planes (``rise`` < 0.5); inside each,
+    Hoppe propagation over the minimum spanning tree, which is reliable there. Across creases and thin
+    parts a single edge's dot product is near zero or wrong, so each pair of neighbouring patches sums
+    ``reflection_agreement`` over every edge between them, and a maximum spanning tree of those sums
+    (most confident first) fixes the patches' relative signs. Each connected part's highest point then
+    faces +z. On smooth normals (PCA) a part is one patch and this is plain Hoppe propagation.
+    points, normals (N, 3); idx, rise (N, K) → ((N, 3) oriented normals, (N,) part label of each point)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
+
+    n, k = idx.shape
+    smooth = np.empty(idx.shape, bool)
+    for s in range(0, n, ROW_BLOCK):
+        blk = slice(s, s + ROW_BLOCK)
+        cos = np.abs(np.einsum("nd,nkd->nk", normals[blk], normals[idx[blk]]))
+        smooth[blk] = (cos >= CREASE_COS) & (rise[blk] < 0.5)
+    smooth &= _reverse(smooth, idx)  # both ways: one point with a wrong normal must not join two patches
+    inside, patch = propagate_signs(points, normals, _mst(points, normals, idx, rise, keep=smooth))
+    rows = np.repeat(np.arange(n), k)[~smooth.ravel()]
+    cols = idx[~smooth]
+    across = patch[rows] != patch[cols]
+    rows, cols = rows[across], cols[across]
+    parts = patch
+    sign = np.ones(patch.max() + 1, np.int8)
+    if len(rows):
+        centres = np.empty(points.shape, np.float32)
+        for s in range(0, n, ROW_BLOCK):
+            blk = slice(s, s + ROW_BLOCK)
+            centres[blk] = (points[blk] + points[idx[blk]].sum(1)) / (k + 1)
+        votes = np.concatenate(
+            [
+                reflection_agreement(centres, inside, rows[s : s + EDGE_BLOCK], cols[s : s + EDGE_BLOCK])
+                for s in range(0, len(rows), EDGE_BLOCK)
+            ]
+        )
+        m = len(sign)
+        total = coo_matrix((votes, (patch[rows], patch[cols])), shape=(m, m)).tocsr()
+        total = (total + total.T).tocoo()
+        strength = coo_matrix(
+            (1.0 / (np.abs(total.data) + 1e-9), (total.row, total.col)), shape=(m, m)
+        ).tocsr()
+        tree = minimum_spanning_tree(strength)
+        tree = tree.maximum(tree.T).tocsr()
+        _, comp = connected_components(tree, directed=False)
+        agree = total.tocsr()
+        roots = np.unique(comp, return_index=True)[1]
+        sign = _tree_signs(
+            tree,
+            roots,
+            np.ones(len(roots), np.int8),
+            lambda a, b: np.where(np.asarray(agree[b, a]).ravel() < 0, -1, 1),
+        )
+        parts = comp[patch]
+    out = inside * sign[patch, None]
+    order = np.lexsort((points[:, 2], parts))  # by part, then height: the last of each part is its top
+    tops = order[np.r_[np.flatnonzero(np.diff(parts[order])), n - 1]]
+    flip = np.zeros(parts.max() + 1, bool)
+    flip[parts[tops]] = out[tops, 2] < 0
+    return (out * np.where(flip[parts], -1, 1)[:, None]).astype(np.float32), parts
+
+
+def _tree_signs(tree, roots: np.ndarray, root_sign: np.ndarray, relation) -> np.ndarray:
+    """(M,) ±1 per node of the forest ``tree`` (M × M CSR): each root in ``roots`` takes its ``root_sign``,
+    every other node its parent's sign times ``relation(nodes, parents)`` ((E,) ±1). One breadth-first pass
+    over all trees (a virtual root joins the roots), so many small trees cost no more than one."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order
+
+    m = tree.shape[0]
+    virtual = coo_matrix((np.ones(len(roots)), (np.full(len(roots), m), roots)), shape=(m + 1, m + 1))
+    t = tree.tocoo()
+    graph = (coo_matrix((t.data, (t.row, t.col)), shape=(m + 1, m + 1)) + virtual + virtual.T).tocsr()
+    bfs, pred = breadth_first_order(graph, m, directed=False, return_predecessors=True)
+    sign = np.zeros(m + 1, np.int8)
+    sign[roots] = root_sign
+    nodes = bfs[1:]
+    parents = pred[nodes]
+    inner = parents != m
+    rel = np.ones(len(nodes), np.int8)
+    rel[inner] = relation(nodes[inner], parents[inner])
+    for node, parent, f in zip(nodes[inner].tolist(), parents[inner].tolist(), rel[inner].tolist()):
+        sign[node] = sign[parent] * f
+    return sign[:m]
+
+
 def propagate_signs(points: np.ndarray, normals: np.ndarray, tree) -> Tuple[np.ndarray, np.ndarray]:
     """Consistent signs by propagation over a spanning ``tree`` of the points (``_mst``; Hoppe et al. 1992).
 
     Each connected part is rooted at its highest point, whose normal is set to face +z, and every other
-    point takes its parent's sign times the sign of their normals' dot product. One breadth-first pass over
-    all parts (a virtual root joins the part roots), so many small parts cost no more than one.
+    point takes its parent's sign times the sign of their normals' dot product.
     points, normals (N, 3) → ((N, 3) oriented normals, (N,) part label of each point)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import breadth_first_order, connected_components
+    from scipy.sparse.csgraph import connected_components
 
     n = len(points)
     _, labels = connected_components(tree, directed=False)
     order = np.lexsort((points[:, 2], labels))  # by part, then height: the last of each part is its top
     roots = order[np.r_[np.flatnonzero(np.diff(labels[order])), n - 1]]
-    root_sign = np.zeros(n, np.int8)
-    root_sign[roots] = np.where(normals[roots, 2] < 0, -1, 1)
-    virtual = coo_matrix((np.ones(len(roots)), (np.full(len(roots), n), roots)), shape=(n + 1, n + 1))
-    t = tree.tocoo()
-    graph = (coo_matrix((t.data, (t.row, t.col)), shape=(n + 1, n + 1)) + virtual + virtual.T).tocsr()
-    bfs, pred = breadth_first_order(graph, n, directed=False, return_predecessors=True)
-    sign = np.zeros(n + 1, np.int8)
-    nodes = bfs[1:]
-    parents = pred[nodes]
-    same = np.ones(len(nodes), np.int8)
-    inner = parents != n
-    same[inner] = np.where(np.sum(normals[nodes[inner]] * normals[parents[inner]], axis=1) < 0, -1, 1)
-    for node, parent, f in zip(nodes.tolist(), parents.tolist(), same.tolist()):
-        sign[node] = root_sign[node] if parent == n else sign[parent] * f
-    return (normals * sign[:n, None]).astype(np.float32), labels
+    sign = _tree_signs(
+        tree,
+        roots,
+        np.where(normals[roots, 2] < 0, -1, 1),
+        lambda a, b: np.where(np.sum(normals[a] * normals[b], axis=1) < 0, -1, 1),
+    )
+    return (normals * sign[:, None]).astype(np.float32), labels
 
 
 def orient_mst(points: np.ndarray, normals: np.ndarray, k: int = 16) -> np.ndarray:
     """Consistent orientation over a minimum spanning tree (Hoppe et al. 1992): signs flow from each
     connected part's highest point, whose normal is set to point up (+z). points, normals (N, 3) → (N, 3).
     (Open3D's orient_normals_consistent_tangent_plane does the same but can stall on planes.)"""
-    return propagate_signs(points, normals, _mst(points, normals, *_neighbourhood(points, normals, k)))[0]
+    return orient_patches(points, normals, *_neighbourhood(points, normals, k))[0]
 
 
 def sign_vote(
@@ -143,7 +255,7 @@ def orient_propagate(
     points, normals (N, 3); viewpoint (3,) or (N, 3) or None → (N, 3)."""
     idx, rise = _neighbourhood(points, normals, k)
     near = (idx, rise < 0.5)  # tangent_neighbours, from the same query
-    out, labels = propagate_signs(points, normals, _mst(points, normals, idx, rise))
+    out, labels = orient_patches(points, normals, idx, rise)
     if viewpoint is not None:  # each connected part takes the sign its scanners give
         cos = view_cosines(points, out, viewpoint)
         score = np.bincount(labels, weights=cos * np.abs(cos), minlength=labels.max() + 1)

@@ -12,6 +12,7 @@ from cmgpipe.core.data import PointCloud
 from cmgpipe.core.errors import InputError
 from cmgpipe.geometry.closest import closest_on_mesh
 from cmgpipe.geometry.metrics import orientation_error_rate, orientation_uncertainty
+from cmgpipe.geometry.neighbours import knn
 from cmgpipe.geometry.scanner import simulate_scan
 from cmgpipe.geometry.shapes import make_shape
 from cmgpipe.models.orient import orient_mst, orient_propagate, orient_viewpoint
@@ -72,6 +73,25 @@ def test_propagation_over_the_tree_turns_an_inward_sphere_outward():
     p = sphere_points(3000)
     out = orient_mst(p, -p)  # all inward; the top point must face +z, and everything follows it
     assert orientation_error_rate(out, p) == 0.0
+
+
+@pytest.mark.parametrize("method", [orient_mst, orient_propagate])
+@pytest.mark.parametrize("noise", [0.0, 0.004])
+def test_exact_normals_cross_sharp_creases(method, noise):
+    """CAD parts whose faces meet at creases where the normals are over 90° apart: across them Hoppe's dot
+    product has the wrong sign (a quarter to half of these parts came out flipped); the patch votes
+    orient every face."""
+    from cmgpipe.geometry.procedural import random_cad_parts
+    from cmgpipe.geometry.sampling import sample_mesh
+
+    rng = np.random.default_rng(3)
+    for mesh in random_cad_parts(4, 123)[2:]:
+        p, g, _ = sample_mesh(mesh, 8000, rng)
+        assert (np.einsum("nd,nkd->nk", g, g[knn(p, p, 16)]) < -0.2).any()  # creases over 100°
+        p = (p + rng.normal(0, noise * mesh.bbox_diagonal(), p.shape)).astype(np.float32)
+        scrambled = g * np.where(rng.random(len(g)) < 0.5, -1, 1).astype(np.float32)[:, None]
+        err = orientation_error_rate(method(p, scrambled), g)
+        assert min(err, 1 - err) < 0.005  # consistent (mst: the global sign is the top point's)
 
 
 @pytest.mark.parametrize("method", [orient_mst, orient_propagate])
