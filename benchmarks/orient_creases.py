@@ -1,10 +1,12 @@
 """Orientation across sharp creases: ``propagate`` (smooth patches, votes between them) against one
 minimum spanning tree over every neighbour edge (Hoppe et al. 1992, with the same edge weights and the same
 final sign vote), on built-in shapes and procedural CAD parts (seed 123, none trained on), area-sampled,
-with exact normals (sharp everywhere: the hard case for a tree) and with PCA normals. Prints a markdown
-table of orientation error rates and their means; ``--json`` one object.
+with exact normals (sharp everywhere: the hard case for a tree) and with estimated ones (PCA by default;
+CMG-Net's are sharp at creases too). Prints a markdown table of orientation error rates and their means;
+``--json`` one object.
 
     python benchmarks/orient_creases.py [--points 30000,8000] [--noise 0,0.004] [--parts 4]
+        [--normals exact,pca,cmgnet:views=1]
 """
 
 from __future__ import annotations
@@ -30,14 +32,25 @@ def main():
     ap.add_argument("--points", default="30000,8000")
     ap.add_argument("--noise", default="0,0.004", help="Gaussian noise, fractions of the bbox diagonal")
     ap.add_argument("--parts", type=int, default=4)
+    ap.add_argument("--normals", default="exact,pca", help="exact, or estimator specs")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
+    from cmgpipe.core.registry import ESTIMATORS
+    from cmgpipe.core.specs import parse_spec, split_specs
     from cmgpipe.geometry.metrics import orientation_error_rate
     from cmgpipe.geometry.procedural import random_cad_parts
     from cmgpipe.geometry.sampling import sample_mesh
     from cmgpipe.geometry.shapes import make_shape
     from cmgpipe.models.orient import orient_propagate
-    from cmgpipe.models.pca import PCAEstimator
+
+    kinds = split_specs(a.normals)
+    estimators = {}
+    for spec in kinds:
+        if spec != "exact":
+            method, params = parse_spec(spec)
+            estimators[spec] = ESTIMATORS.build(
+                method, {"device": "cpu", **params} if method == "cmgnet" else params
+            )
 
     meshes = [(s, make_shape(s)) for s in ("box", "fandisk", "cylinder", "torus", "star")]
     meshes += [(f"cad123_{i}", m) for i, m in enumerate(random_cad_parts(a.parts, 123))]
@@ -49,7 +62,8 @@ def main():
                 q = (p + np.random.default_rng(4).normal(0, noise * mesh.bbox_diagonal(), p.shape)).astype(
                     np.float32
                 )
-                for normals, n in (("exact", g.astype(np.float32)), ("pca", PCAEstimator().estimate(q))):
+                for normals in kinds:
+                    n = g.astype(np.float32) if normals == "exact" else estimators[normals].estimate(q)
                     rows.append(
                         {
                             "shape": name,
@@ -69,7 +83,7 @@ def main():
             f"| {r['shape']} | {r['points']} | {r['noise']} | {r['normals']} | "
             f"{100 * r['hoppe_tree']:.2f} % | {100 * r['propagate']:.2f} % |"
         )
-    for normals in ("exact", "pca"):
+    for normals in kinds:
         sel = [r for r in rows if r["normals"] == normals]
         h, pr = ([100 * r[m] for r in sel] for m in ("hoppe_tree", "propagate"))
         print(

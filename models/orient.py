@@ -1,7 +1,7 @@
 """Orienters: Poisson needs consistently oriented normals; estimators give unoriented ones.
 
 - ``mst``: sign propagation over a minimum spanning tree of the kNN graph (Hoppe et al. 1992) within each
-  smooth patch (neighbours within 60°, near each other's tangent planes); across creases and thin parts,
+  smooth patch (neighbours within 32°, near each other's tangent planes); across creases and thin parts,
   each pair of patches takes the sign that the reflection rule votes for over all the edges between them
   (``orient_patches``). Assumes a sampled surface; O(N k log N). Each connected part's highest point faces +z.
 - ``propagate``: ``mst``, then each part's sign from its scanners when they are known (the |cos|-weighted
@@ -29,7 +29,7 @@ from cmgpipe.geometry.metrics import orientation_uncertainty
 from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
 
 log = logging.getLogger(__name__)
-CREASE_COS = 0.5  # neighbours whose normals are more than 60° apart are in different patches
+CREASE_COS = 0.85  # neighbours whose normals are more than 32° apart are in different patches
 EDGE_BLOCK = 1 << 20  # edges per block of the tree's weight computation
 ROW_BLOCK = 1 << 16  # points per block of the sign vote
 
@@ -98,7 +98,7 @@ def _reverse(flags: np.ndarray, idx: np.ndarray) -> np.ndarray:
 def orient_patches(
     points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray
 ) -> Tuple[np.ndarray, np.ndarray]:
-    """Consistent signs in two levels. Smooth patches: connected by the edges whose normals are within 60°
+    """Consistent signs in two levels. Smooth patches: connected by the edges whose normals are within 32°
     (|cos| ≥ ``CREASE_COS``) and that lie near both points' tangent planes (``rise`` < 0.5); inside each,
     Hoppe propagation over the minimum spanning tree, which is reliable there. Across creases and thin
     parts a single edge's dot product is near zero or wrong, so each pair of neighbouring patches sums
