@@ -6,7 +6,7 @@ CMG-Net's are sharp at creases too). Prints a markdown table of orientation erro
 ``--json`` one object.
 
     python benchmarks/orient_creases.py [--points 30000,8000] [--noise 0,0.004] [--parts 4]
-        [--normals exact,pca,cmgnet:views=1]
+        [--normals exact,pca,cmgnet:views=1] [--surface]
 """
 
 from __future__ import annotations
@@ -27,12 +27,29 @@ def hoppe_tree(points, normals, k: int = 16):
     return sign_vote(points, out, k, 5, neighbours=(idx, rise < 0.5))
 
 
+def surface(points, normals, mesh) -> dict:
+    """SMD and F-score (τ = 0.01) of the default denoise + Poisson surface from oriented normals."""
+    from cmgpipe.core.composition import Pipeline
+    from cmgpipe.core.data import PointCloud, State
+    from cmgpipe.core.stage import stage_from_config as S
+
+    steps = [
+        ("denoise", S("denoise")),
+        ("reconstruct", S("reconstruct")),
+        ("score", S("score", {"samples": 50_000})),
+    ]
+    state = State(cloud=PointCloud(points, normals=normals), gt_mesh=mesh, scale=mesh.bbox_diagonal())
+    m = Pipeline(steps).run(state)[0].metrics
+    return {"smd": m["smd"], "fscore": m["fscore"]}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", default="30000,8000")
     ap.add_argument("--noise", default="0,0.004", help="Gaussian noise, fractions of the bbox diagonal")
     ap.add_argument("--parts", type=int, default=4)
     ap.add_argument("--normals", default="exact,pca", help="exact, or estimator specs")
+    ap.add_argument("--surface", action="store_true", help="also SMD and F-score of the surface from each")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     from cmgpipe.core.registry import ESTIMATORS
@@ -64,31 +81,49 @@ def main():
                 )
                 for normals in kinds:
                     n = g.astype(np.float32) if normals == "exact" else estimators[normals].estimate(q)
-                    rows.append(
-                        {
-                            "shape": name,
-                            "points": count,
-                            "noise": noise,
-                            "normals": normals,
-                            "hoppe_tree": orientation_error_rate(hoppe_tree(q, n), g),
-                            "propagate": orientation_error_rate(orient_propagate(q, n), g),
-                        }
-                    )
+                    tree, patches = hoppe_tree(q, n), orient_propagate(q, n)
+                    row = {
+                        "shape": name,
+                        "points": count,
+                        "noise": noise,
+                        "normals": normals,
+                        "hoppe_tree": orientation_error_rate(tree, g),
+                        "propagate": orientation_error_rate(patches, g),
+                    }
+                    if a.surface:
+                        row["hoppe_tree_surface"] = surface(q, tree, mesh)
+                        same = np.array_equal(tree, patches)
+                        row["propagate_surface"] = (
+                            row["hoppe_tree_surface"] if same else surface(q, patches, mesh)
+                        )
+                    rows.append(row)
     if a.json:
         print(json.dumps(rows, indent=1))
         return
-    print("| shape | points | noise | normals | one tree (Hoppe) | propagate |\n|---|---|---|---|---|---|")
+    cols = " SMD, F (one tree) | SMD, F (propagate) |" if a.surface else ""
+    print(f"| shape | points | noise | normals | one tree (Hoppe) | propagate |{cols}")
+    print("|---" * (8 if a.surface else 6) + "|")
     for r in rows:
+        extra = "".join(
+            f" {r[k]['smd']:.5f}, {r[k]['fscore']:.4f} |"
+            for k in ("hoppe_tree_surface", "propagate_surface")
+            if k in r
+        )
         print(
             f"| {r['shape']} | {r['points']} | {r['noise']} | {r['normals']} | "
-            f"{100 * r['hoppe_tree']:.2f} % | {100 * r['propagate']:.2f} % |"
+            f"{100 * r['hoppe_tree']:.2f} % | {100 * r['propagate']:.2f} % |{extra}"
         )
     for normals in kinds:
         sel = [r for r in rows if r["normals"] == normals]
         h, pr = ([100 * r[m] for r in sel] for m in ("hoppe_tree", "propagate"))
+        extra = "".join(
+            f" {np.mean([r[k]['smd'] for r in sel]):.5f}, {np.mean([r[k]['fscore'] for r in sel]):.4f} |"
+            for k in ("hoppe_tree_surface", "propagate_surface")
+            if a.surface
+        )
         print(
             f"| **mean (max)** | | | {normals} | {np.mean(h):.2f} % ({np.max(h):.2f} %) | "
-            f"{np.mean(pr):.2f} % ({np.max(pr):.2f} %) |"
+            f"{np.mean(pr):.2f} % ({np.max(pr):.2f} %) |{extra}"
         )
 
 
