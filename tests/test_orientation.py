@@ -75,6 +75,36 @@ def test_propagation_over_the_tree_turns_an_inward_sphere_outward():
     assert orientation_error_rate(out, p) == 0.0
 
 
+def test_reflection_rule_agrees_where_the_dot_product_is_wrong():
+    """Outward normals, correctly signed: an acute crease (faces 120° apart), a thin sheet's two sides and an
+    arc all give positive agreement, where Hoppe's <n_i, n_j> is negative for the first two."""
+    from cmgpipe.models.orient import reflection_agreement
+
+    a = np.radians(30)  # each face's normal 60° from the crease's bisector (+y)
+    centres = np.array(
+        [
+            [-np.sin(a), -np.cos(a), 0],
+            [np.sin(a), -np.cos(a), 0],
+            [0, 0, 0.01],
+            [0, 0, -0.01],
+            [1, 0, 0],
+            [0, 1, 0],
+        ],
+        np.float32,
+    )
+    normals = np.array(
+        [[-np.cos(a), np.sin(a), 0], [np.cos(a), np.sin(a), 0], [0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 0]],
+        np.float32,
+    )  # a wedge whose apex is the origin; a sheet of thickness 0.02; two points of the unit circle
+    r, c = np.array([0, 2, 4]), np.array([1, 3, 5])
+    assert (np.sum(normals[r] * normals[c], axis=1)[:2] < 0).all()
+    agree = reflection_agreement(centres, normals, r, c)
+    assert np.allclose(agree, 1.0, atol=1e-5)
+    assert np.allclose(
+        reflection_agreement(centres, normals * [[1], [-1], [1], [-1], [1], [-1]], r, c), -1.0, atol=1e-5
+    )
+
+
 @pytest.mark.parametrize("method", [orient_mst, orient_propagate])
 @pytest.mark.parametrize("noise", [0.0, 0.004])
 def test_exact_normals_cross_sharp_creases(method, noise):
