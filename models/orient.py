@@ -53,7 +53,7 @@ def _mst(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndar
         r, c = rows[s : s + EDGE_BLOCK], cols[s : s + EDGE_BLOCK]
         cos[s : s + EDGE_BLOCK] = np.abs(np.sum(normals[r] * normals[c], axis=1))
         length[s : s + EDGE_BLOCK] = np.linalg.norm(points[c] - points[r], axis=1)
-    w = (1.0 - cos) + rise.ravel() + 1e-6 + 1e-3 * length / max(length.max(), 1e-30)
+    w = (1.0 - cos) + rise.ravel() + 1e-6 + 1e-3 * length / max(length.max(initial=0.0), 1e-30)
     del cos, length
     if keep is not None:
         keep = keep.ravel()
@@ -90,6 +90,8 @@ def _reverse(flags: np.ndarray, idx: np.ndarray) -> np.ndarray:
     from scipy.sparse import coo_matrix
 
     n, k = idx.shape
+    if idx.size == 0:
+        return np.zeros(idx.shape, bool)
     rows = np.repeat(np.arange(n), k)
     g = coo_matrix((flags.ravel().astype(np.int8) + 1, (rows, idx.ravel())), shape=(n, n)).tocsr()
     return (np.asarray(g.T.tocsr()[rows, idx.ravel()]).ravel() == 2).reshape(n, k)

@@ -202,3 +202,12 @@ def test_compare_takes_orientation_as_an_axis(tmp_path):
     assert "pca:k=16 | propagate" in (tmp_path / "c" / "summary.md").read_text()
     oracle = next(row for row in rows if row["orient"] == "oracle")
     assert oracle["orientation_error_rate"] == 0.0 and oracle["scan"] == 4
+
+
+@pytest.mark.parametrize("count", [1, 2, 3])
+def test_orienting_a_handful_of_points(count):
+    p = sphere_points(count)
+    for method in (orient_mst, orient_propagate):
+        out = method(p, -p)
+        assert out.shape == (count, 3) and np.isfinite(out).all()
+        assert np.allclose(np.abs(np.sum(out * p, axis=1)), 1.0, atol=1e-5)  # signs changed, directions kept
