@@ -298,7 +298,7 @@ def orient_oracle(normals: np.ndarray, reference: np.ndarray) -> np.ndarray:
 @ORIENTERS.register("mst")
 @dataclass(frozen=True)
 class MSTOrienter:
-    """Propagation over a minimum spanning tree of the k-nearest-neighbour graph (Hoppe et al.)."""
+    """Hoppe propagation over spanning trees inside smooth patches; votes across creases sign the patches."""
 
     k: int = 16
 
