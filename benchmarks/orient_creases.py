@@ -20,10 +20,10 @@ import numpy as np
 def hoppe_tree(points, normals, k: int = 16):
     """One MST over all kNN edges, signs by <n_i, n_j>, then the local sign vote: the orienter before
     the patches. points, normals (N, 3) → (N, 3)."""
-    from cmgpipe.models.orient import _mst, _neighbourhood, propagate_signs, sign_vote
+    from cmgpipe.models.orient import _mst, _neighbourhood, edge_cos, propagate_signs, sign_vote
 
     idx, rise = _neighbourhood(points, normals, k)
-    out = propagate_signs(points, normals, _mst(points, normals, idx, rise))[0]
+    out = propagate_signs(points, normals, _mst(points, idx, rise, edge_cos(normals, idx)))[0]
     return sign_vote(points, out, k, 5, neighbours=(idx, rise < 0.5))
 
 

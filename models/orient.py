@@ -34,12 +34,25 @@ EDGE_BLOCK = 1 << 20  # edges per block of the tree's weight computation
 ROW_BLOCK = 1 << 16  # points per block of the sign vote
 
 
-def _mst(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray, keep=None):
+def edge_cos(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(N, K) |<n_i, n_j>| for each point i and its neighbours ``idx`` (N, K); computed in blocks of
+    ``EDGE_BLOCK`` edges (temporaries of EDGE_BLOCK × 3, not N·K × 3)."""
+    n, k = idx.shape
+    rows = np.repeat(np.arange(n), k)
+    cols = idx.ravel()
+    cos = np.empty(n * k, np.float32)
+    for s in range(0, n * k, EDGE_BLOCK):
+        r, c = rows[s : s + EDGE_BLOCK], cols[s : s + EDGE_BLOCK]
+        cos[s : s + EDGE_BLOCK] = np.abs(np.sum(normals[r] * normals[c], axis=1))
+    return cos.reshape(n, k)
+
+
+def _mst(points: np.ndarray, idx: np.ndarray, rise: np.ndarray, cos: np.ndarray, keep=None):
     """Symmetric minimum spanning tree (forest, CSR) of the graph joining each point to its neighbours
-    ``idx`` (N, K), only over the edges ``keep`` (N, K) bool when given. Edge weight 1 − |<n_i, n_j>|
-    (Hoppe), plus ``rise`` (N, K) (``edge_rise``: an edge through a thin part joins its two sides, whose
-    normals are parallel but opposite), plus a tiny length term so that planar regions keep distinct
-    weights."""
+    ``idx`` (N, K), only over the edges ``keep`` (N, K) bool when given. Edge weight 1 − ``cos`` (N, K)
+    (``edge_cos``, Hoppe), plus ``rise`` (N, K) (``edge_rise``: an edge through a thin part joins its two
+    sides, whose normals are parallel but opposite), plus a tiny length term so that planar regions keep
+    distinct weights."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import minimum_spanning_tree
 
@@ -47,14 +60,12 @@ def _mst(points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndar
     index = np.int32 if n < 2**31 else np.int64
     rows = np.repeat(np.arange(n, dtype=index), k)
     cols = idx.ravel().astype(index)
-    cos = np.empty(n * k, np.float32)
     length = np.empty(n * k, np.float32)
     for s in range(0, n * k, EDGE_BLOCK):  # blocks: temporaries of EDGE_BLOCK × 3, not N·K × 3
         r, c = rows[s : s + EDGE_BLOCK], cols[s : s + EDGE_BLOCK]
-        cos[s : s + EDGE_BLOCK] = np.abs(np.sum(normals[r] * normals[c], axis=1))
         length[s : s + EDGE_BLOCK] = np.linalg.norm(points[c] - points[r], axis=1)
-    w = (1.0 - cos) + rise.ravel() + 1e-6 + 1e-3 * length / max(length.max(initial=0.0), 1e-30)
-    del cos, length
+    w = (1.0 - cos.ravel()) + rise.ravel() + 1e-6 + 1e-3 * length / max(length.max(initial=0.0), 1e-30)
+    del length
     if keep is not None:
         keep = keep.ravel()
         rows, cols, w = rows[keep], cols[keep], w[keep]
@@ -106,19 +117,17 @@ def orient_patches(
     parts a single edge's dot product is near zero or wrong, so each pair of neighbouring patches sums
     ``reflection_agreement`` over every edge between them, and a maximum spanning tree of those sums
     (most confident first) fixes the patches' relative signs. Each connected part's highest point then
-    faces +z. On smooth normals (PCA) a part is one patch and this is plain Hoppe propagation.
+    faces +z. Normals that turn gradually across creases (PCA's) leave few edges between patches, and
+    the result is close to one Hoppe tree's.
     points, normals (N, 3); idx, rise (N, K) → ((N, 3) oriented normals, (N,) part label of each point)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 
     n, k = idx.shape
-    smooth = np.empty(idx.shape, bool)
-    for s in range(0, n, ROW_BLOCK):
-        blk = slice(s, s + ROW_BLOCK)
-        cos = np.abs(np.einsum("nd,nkd->nk", normals[blk], normals[idx[blk]]))
-        smooth[blk] = (cos >= CREASE_COS) & (rise[blk] < 0.5)
+    cos = edge_cos(normals, idx)
+    smooth = (cos >= CREASE_COS) & (rise < 0.5)
     smooth &= _reverse(smooth, idx)  # both ways: one point with a wrong normal must not join two patches
-    inside, patch = propagate_signs(points, normals, _mst(points, normals, idx, rise, keep=smooth))
+    inside, patch = propagate_signs(points, normals, _mst(points, idx, rise, cos, keep=smooth))
     rows = np.repeat(np.arange(n), k)[~smooth.ravel()]
     cols = idx[~smooth]
     across = patch[rows] != patch[cols]
@@ -137,15 +146,13 @@ def orient_patches(
             ]
         )
         m = len(sign)
-        total = coo_matrix((votes, (patch[rows], patch[cols])), shape=(m, m)).tocsr()
-        total = (total + total.T).tocoo()
-        strength = coo_matrix(
-            (1.0 / (np.abs(total.data) + 1e-9), (total.row, total.col)), shape=(m, m)
-        ).tocsr()
+        agree = coo_matrix((votes, (patch[rows], patch[cols])), shape=(m, m)).tocsr()
+        agree = (agree + agree.T).tocsr()
+        strength = agree.copy()  # the most confident sums first: the smallest 1 / |sum|
+        strength.data = 1.0 / (np.abs(strength.data) + 1e-9)
         tree = minimum_spanning_tree(strength)
         tree = tree.maximum(tree.T).tocsr()
         _, comp = connected_components(tree, directed=False)
-        agree = total.tocsr()
         roots = np.unique(comp, return_index=True)[1]
         sign = _tree_signs(
             tree,
@@ -155,11 +162,16 @@ def orient_patches(
         )
         parts = comp[patch]
     out = inside * sign[patch, None]
-    order = np.lexsort((points[:, 2], parts))  # by part, then height: the last of each part is its top
-    tops = order[np.r_[np.flatnonzero(np.diff(parts[order])), n - 1]]
+    tops = _tops(points, parts)
     flip = np.zeros(parts.max() + 1, bool)
     flip[parts[tops]] = out[tops, 2] < 0
     return (out * np.where(flip[parts], -1, 1)[:, None]).astype(np.float32), parts
+
+
+def _tops(points: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Index of the highest point (largest z) of each part, in label order; (N, 3), (N,) labels 0..P−1."""
+    order = np.lexsort((points[:, 2], labels))  # by part, then height: the last of each part is its top
+    return order[np.r_[np.flatnonzero(np.diff(labels[order])), len(points) - 1]]
 
 
 def _tree_signs(tree, roots: np.ndarray, root_sign: np.ndarray, relation) -> np.ndarray:
@@ -194,10 +206,8 @@ def propagate_signs(points: np.ndarray, normals: np.ndarray, tree) -> Tuple[np.n
     points, normals (N, 3) → ((N, 3) oriented normals, (N,) part label of each point)."""
     from scipy.sparse.csgraph import connected_components
 
-    n = len(points)
     _, labels = connected_components(tree, directed=False)
-    order = np.lexsort((points[:, 2], labels))  # by part, then height: the last of each part is its top
-    roots = order[np.r_[np.flatnonzero(np.diff(labels[order])), n - 1]]
+    roots = _tops(points, labels)
     sign = _tree_signs(
         tree,
         roots,
