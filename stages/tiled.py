@@ -39,7 +39,10 @@ def estimate_tile(
     # an estimator that reads its neighbours from a subsample (CMG-Net's support scale) names it; the
     # index it builds for that serves the estimate too
     index = est.patch_index(points) if hasattr(est, "patch_index") else None
-    short, reach = halo_shortfall(points, owned, box, bounds, k, None if index is None else index.kept)
+    reach_kw = index.halo_reach() if index is not None and hasattr(index, "halo_reach") else {}
+    short, reach = halo_shortfall(
+        points, owned, box, bounds, k, None if index is None else index.kept, **reach_kw
+    )
     if short > 0:
         return {"short": short, "reach": reach}
     kw = {} if index is None else {"index": index}

@@ -122,10 +122,10 @@ def test_tiled_runs_share_a_time_budget_among_their_tiles_by_points(monkeypatch)
     assert np.allclose([b / m for b, m in seen], 2 * 40.0 / 20_000)
 
 
-@pytest.mark.parametrize("support_scale", [None, 3.0])
-def test_tiled_cmgnet_gives_the_untiled_normals(support_scale):
+@pytest.mark.parametrize("support_scale,geodesic", [(None, 0), (3.0, 0), (None, 10)])
+def test_tiled_cmgnet_gives_the_untiled_normals(support_scale, geodesic):
     p = noisy_shape("torus", 5000)
-    params = {"views": 1, "device": "cpu"}
+    params = {"views": 1, "device": "cpu", "geodesic": geodesic}
     if support_scale:  # patches from a third of the points: the halo must hold their kept neighbours
         params["support_scale"] = support_scale
     stats = {}

@@ -59,6 +59,10 @@ class CMGNetEstimator:
             widens patches on clouds whose patches are noisier relative to their size than the
             validation clouds at the training density, and narrows them where its rule has
             ``narrow_target`` (the shipped weights' has none).
+        geodesic: patches gathered along the cloud's neighbour graph of this degree instead of in space
+            (``models/cmgnet/geodesic.py``: a patch stays on its own sheet where two surfaces pass closer
+            than the patch's radius); 0: Euclidean nearest neighbours, as in training. None: the
+            weights' metadata ``inference.geodesic`` (chosen on validation shapes), else 0.
         batch_size: patches per forward pass (0: ``auto_batch_size``, which bounds one batch's
             largest edge tensor for any preset).
         views: test-time ensemble size (each point's patch subsampled ``views`` ways from the same
@@ -80,6 +84,7 @@ class CMGNetEstimator:
     refine_max: Optional[float] = None
     support_scale: Optional[float] = None
     time_budget: Optional[float] = None
+    geodesic: Optional[int] = None
     batch_size: int = 0
     views: Optional[int] = None
     refine_deg: Optional[float] = None
@@ -110,6 +115,10 @@ class CMGNetEstimator:
             raise ConfigError(
                 f"cmgnet: time_budget must be a number of seconds > 0, got {self.time_budget!r}"
             )
+        if self.geodesic is not None and (
+            isinstance(self.geodesic, bool) or not isinstance(self.geodesic, int) or self.geodesic < 0
+        ):
+            raise ConfigError(f"cmgnet: geodesic must be a graph degree >= 0 (0: off), got {self.geodesic!r}")
         if self.views is not None and (not isinstance(self.views, int) or self.views < 1):
             raise ConfigError(f"cmgnet: views must be a whole number >= 1, got {self.views!r}")
         if self.refine_deg is not None and (
@@ -135,6 +144,16 @@ class CMGNetEstimator:
         return int(self.load()[0].cfg.neighbours_needed)
 
     def patch_index(self, points: np.ndarray, stats: Optional[dict] = None):
+        """``_support_index`` with the geodesic degree (given, or the weights') set on it."""
+        from cmgpipe.models.cmgnet.weights import default_geodesic
+
+        index = self._support_index(points, stats)
+        index.geodesic = self.geodesic if self.geodesic is not None else default_geodesic(self.load()[1])
+        if stats is not None:
+            stats["geodesic"] = index.geodesic
+        return index
+
+    def _support_index(self, points: np.ndarray, stats: Optional[dict] = None):
         """The ``PatchIndex`` patches of (N, 3) ``points`` are drawn from: over every point, or over the
         kept subsample when the support scale (given, or measured against the weights'
         ``inference.support``) exceeds 1; below 1 its ``support`` names the fewer neighbour ranks a patch

@@ -1,5 +1,6 @@
 """The optional native CPU kernels (``native_kernels.c``): patch kNN, fused gather-add-max, fused
-affine-ReLU, fused LFE edge block, max over points, feature radii, scaled offsets. Compiled on
+affine-ReLU, fused LFE edge block, max over points, feature radii, scaled offsets, geodesic patches
+(Dijkstra on a neighbour graph). Compiled on
 first use, loaded with ctypes.
 
 The C file is built once per machine with the system C compiler (``$CC``, else ``cc``) into
@@ -160,6 +161,25 @@ def _load(path: Path):
         ctypes.c_void_p,
     ]
     lib.cmg_scaled_offsets.restype = None
+    lib.cmg_sheet_knn.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        i64,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+        i64,
+        ctypes.c_float,
+        ctypes.c_float,
+        i64,
+        i64,
+        ctypes.c_int,
+        ctypes.c_void_p,
+        ctypes.c_void_p,
+    ]
+    lib.cmg_sheet_knn.restype = None
     lib.cmg_edge_block_max_g.restype = lib.cmg_edge_block_max_layers.restype = ctypes.c_int
     lib.cmg_knn_max_k.restype = lib.cmg_knn_max_n.restype = ctypes.c_int
     return lib
@@ -168,8 +188,8 @@ def _load(path: Path):
 @functools.lru_cache(maxsize=None)
 def native_library():
     """The loaded kernels (ctypes CDLL: ``cmg_knn``, ``cmg_gather_add_max``, ``cmg_affine_relu``,
-    ``cmg_edge_block``, ``cmg_max_mid``, ``cmg_max_dist``, ``cmg_scaled_offsets`` and their size
-    limits), or None: then every caller runs its PyTorch path."""
+    ``cmg_edge_block``, ``cmg_max_mid``, ``cmg_max_dist``, ``cmg_scaled_offsets``, ``cmg_sheet_knn`` and
+    their size limits), or None: then every caller runs its PyTorch path."""
     if os.environ.get("CMGPIPE_NATIVE", "1") == "0":
         return None
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")

@@ -1,7 +1,8 @@
 /* CMG-Net's native CPU kernels, built and loaded by native.py, each documented where it is defined:
  * cmg_knn (patch kNN), cmg_gather_add_max (a stage's local max over k), cmg_affine_relu (BN + ReLU
  * + bf16 cast), cmg_edge_block (an LFE block's per-edge pipeline), cmg_max_mid (max over points),
- * cmg_max_dist (feature radii), cmg_scaled_offsets (a stage's scaled neighbour offsets).
+ * cmg_max_dist (feature radii), cmg_scaled_offsets (a stage's scaled neighbour offsets), cmg_sheet_knn
+ * (geodesic patches).
  *
  * cmg_knn: exact k nearest neighbours inside each patch of a batch (the graph layers).
  * pt: (B, 3, N) float32 contiguous (coordinates of each patch as three rows). For query row
@@ -20,6 +21,7 @@
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
+#include <stdlib.h>
 #if defined(__AVX512F__)
 #include <immintrin.h>
 #endif
@@ -461,4 +463,125 @@ void cmg_scaled_offsets(const float *p, const int64_t *nb, int64_t r0, int64_t R
         const float inv = 1.0f / (sqrtf(big) + eps);
         for (int64_t j = 0; j < 3 * k; ++j) o[j] *= inv;
     }
+}
+
+/* cmg_sheet_knn: each query's k nearest points in space among those on its own sheet (geodesic
+ * patches). Graph: CSR over N points (indptr (N+1), indices, weights w: the edge lengths). From
+ * query r (graph point qi[r], position pts[qi[r]]), Dijkstra (a binary heap) settles points in
+ * order of path length, up to limit[r]; a settled point at Euclidean distance e and path length g
+ * is on the query's sheet when g <= ratio * e + slack. Those points are written to out[r*k ...),
+ * nearest in space first (ties by smaller index), at most k; count[r] = how many. A point reached
+ * only by a long detour (the far side of a thin wall, across a narrow gap) is left out. The search
+ * stops early once k on-sheet points lie within radius[r] (the query's Euclidean patch radius):
+ * the patch is then the Euclidean one, as on any single sheet. Rows on `threads`
+ * OpenMP threads; each holds one (N,) distance array, reset where it was touched; at most `cap`
+ * points settled per query. */
+typedef struct { float d; int64_t v; } heap_item;
+
+static void heap_push(heap_item *h, int64_t *n, float d, int64_t v) {
+    int64_t i = (*n)++;
+    while (i > 0) {
+        int64_t p = (i - 1) / 2;
+        if (h[p].d <= d) break;
+        h[i] = h[p];
+        i = p;
+    }
+    h[i].d = d;
+    h[i].v = v;
+}
+
+static heap_item heap_pop(heap_item *h, int64_t *n) {
+    heap_item top = h[0], last = h[--(*n)];
+    int64_t i = 0;
+    for (;;) {
+        int64_t c = 2 * i + 1;
+        if (c >= *n) break;
+        if (c + 1 < *n && h[c + 1].d < h[c].d) ++c;
+        if (last.d <= h[c].d) break;
+        h[i] = h[c];
+        i = c;
+    }
+    if (*n > 0) h[i] = last;
+    return top;
+}
+
+static int rank_cmp(const void *a, const void *b) {
+    const heap_item *x = (const heap_item *)a, *y = (const heap_item *)b;
+    if (x->d != y->d) return x->d < y->d ? -1 : 1;
+    return (x->v > y->v) - (x->v < y->v);
+}
+
+static void sheet_rows(const float *pts, const int64_t *indptr, const int64_t *indices, const float *w,
+                       int64_t N, const int64_t *qi, const float *radius, const float *limit, float ratio,
+                       float slack, int64_t k, int64_t cap, int64_t r0, int64_t r1, int64_t *out,
+                       int64_t *count) {
+    int64_t max_deg = 0;
+    for (int64_t v = 0; v < N; ++v)
+        if (indptr[v + 1] - indptr[v] > max_deg) max_deg = indptr[v + 1] - indptr[v];
+    const int64_t room = cap * (max_deg + 1) + 1;
+    float *dist = (float *)malloc(sizeof(float) * N);
+    unsigned char *done = (unsigned char *)calloc(N, 1);
+    int64_t *touched = (int64_t *)malloc(sizeof(int64_t) * room);
+    heap_item *heap = (heap_item *)malloc(sizeof(heap_item) * room);
+    heap_item *keep = (heap_item *)malloc(sizeof(heap_item) * cap);
+    if (!dist || !done || !touched || !heap || !keep) {
+        for (int64_t r = r0; r < r1; ++r) count[r] = -1; /* the caller falls back */
+        free(dist); free(done); free(touched); free(heap); free(keep);
+        return;
+    }
+    for (int64_t v = 0; v < N; ++v) dist[v] = INFINITY;
+    for (int64_t r = r0; r < r1; ++r) {
+        const int64_t src = qi[r];
+        const float *q = pts + 3 * src;
+        const float inside_r = radius[r] * 1.00001f;
+        int64_t nh = 0, nt = 0, settled = 0, kept = 0, inside = 0;
+        dist[src] = 0.0f;
+        touched[nt++] = src;
+        heap_push(heap, &nh, 0.0f, src);
+        while (nh > 0 && settled < cap) {
+            heap_item it = heap_pop(heap, &nh);
+            if (done[it.v] || it.d > dist[it.v]) continue;
+            if (it.d > limit[r]) break;
+            done[it.v] = 1;
+            ++settled;
+            const float *p = pts + 3 * it.v;
+            float dx = p[0] - q[0], dy = p[1] - q[1], dz = p[2] - q[2];
+            float e = sqrtf(dx * dx + dy * dy + dz * dz);
+            if (it.d <= ratio * e + slack) {
+                keep[kept].d = e;
+                keep[kept++].v = it.v;
+                if (e <= inside_r && ++inside >= k) break;
+            }
+            for (int64_t j = indptr[it.v]; j < indptr[it.v + 1]; ++j) {
+                int64_t u = indices[j];
+                float nd = it.d + w[j];
+                if (done[u] || !(nd < dist[u]) || nd > limit[r]) continue;
+                if (dist[u] == INFINITY) {
+                    if (nt >= room) continue; /* cannot happen: at most cap settled points relax edges */
+                    touched[nt++] = u;
+                }
+                dist[u] = nd;
+                if (nh < room) heap_push(heap, &nh, nd, u);
+            }
+        }
+        for (int64_t t = 0; t < nt; ++t) {
+            dist[touched[t]] = INFINITY;
+            done[touched[t]] = 0;
+        }
+        qsort(keep, (size_t)kept, sizeof(heap_item), rank_cmp);
+        if (kept > k) kept = k;
+        for (int64_t j = 0; j < kept; ++j) out[r * k + j] = keep[j].v;
+        count[r] = kept;
+    }
+    free(dist); free(done); free(touched); free(heap); free(keep);
+}
+
+void cmg_sheet_knn(const float *pts, const int64_t *indptr, const int64_t *indices, const float *w, int64_t N,
+                   const int64_t *qi, const float *radius, const float *limit, int64_t Q, float ratio,
+                   float slack, int64_t k, int64_t cap, int threads, int64_t *out, int64_t *count) {
+    const int64_t parts = threads > 1 ? threads : 1;
+#pragma omp parallel for num_threads(parts) schedule(static, 1) if (parts > 1)
+    for (int64_t t = 0; t < parts; ++t)
+        sheet_rows(pts, indptr, indices, w, N, qi, radius, limit, ratio, slack, k, cap, Q * t / parts,
+                   Q * (t + 1) / parts, out, count);
 }

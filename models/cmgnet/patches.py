@@ -14,7 +14,9 @@ class PatchIndex:
     ``keep`` mask (N,) selects: each query's patch is then the query itself and its nearest kept
     points (``support.py``: wider patches on dense noisy clouds). Its ``support`` attribute, when set,
     names the neighbour ranks a patch spans where they are fewer than the network's (``support.py``:
-    narrower patches); None: the network's own.
+    narrower patches); None: the network's own. Its ``geodesic`` attribute, when set, is the degree of
+    the neighbour graph along which patches are gathered instead (``geodesic.py``: a patch stays on
+    its own sheet); 0: Euclidean nearest neighbours.
 
     scipy rather than Open3D here: it answers CMG-Net's many-neighbour queries faster."""
 
@@ -23,6 +25,8 @@ class PatchIndex:
 
         self.points = np.ascontiguousarray(points, dtype=np.float32)
         self.support: Optional[int] = None
+        self.geodesic = 0
+        self._graph = None
         self.kept = None if keep is None else np.flatnonzero(keep)
         tree_points = self.points if self.kept is None else self.points[self.kept]
         self._tree = cKDTree(tree_points, balanced_tree=False, compact_nodes=False)
@@ -33,12 +37,45 @@ class PatchIndex:
         size = len(self.points) if self.kept is None else len(self.kept) + 1
         k = min(int(k), size)
         if self.kept is not None:
-            return self._kept_neighbors(query, k)
-        _, idx = self._tree.query(self.points[query], k=max(k, 1), workers=-1)
-        idx = np.asarray(idx, np.int64).reshape(len(query), -1)[:, :k]
-        # a duplicate point may come before the query itself: put the query at rank 0
-        idx[:, 0] = query
-        return idx
+            idx = self._kept_neighbors(query, k)
+        else:
+            _, idx = self._tree.query(self.points[query], k=max(k, 1), workers=-1)
+            idx = np.asarray(idx, np.int64).reshape(len(query), -1)[:, :k]
+            # a duplicate point may come before the query itself: put the query at rank 0
+            idx[:, 0] = query
+        return self._geodesic_neighbors(query, idx) if self.geodesic and k > 1 else idx
+
+    def halo_reach(self) -> dict:
+        """How far a patch reads beyond its k nearest points, as ``tiling.halo_shortfall``'s ``scale`` and
+        ``extra``: geodesic patches search ``geodesic.LIMIT`` × the k-th neighbour distance along a
+        graph whose every point's edges must be its untiled ones (its ``geodesic``-th neighbour
+        distance more); {} for Euclidean patches."""
+        from cmgpipe.geometry.neighbours import kth_distance
+        from cmgpipe.models.cmgnet.geodesic import LIMIT
+
+        if not self.geodesic or self.kept is not None or len(self.points) < 2:
+            return {}
+        k = min(self.geodesic + 1, len(self.points))
+        return {"scale": LIMIT, "extra": float(kth_distance(self.points, self.points, k).max()) * (1 + 1e-5)}
+
+    def _geodesic_neighbors(self, query: np.ndarray, euclidean: np.ndarray) -> np.ndarray:
+        """The rows of ``euclidean`` (Q, k) restricted to each query's own sheet (``geodesic.py``): the
+        query, then its k − 1 nearest points reached along the neighbour graph without a detour.
+        Patches from a kept subsample stay Euclidean."""
+        from cmgpipe.models.cmgnet.geodesic import neighbour_graph, sheet_knn
+
+        if self.kept is not None:
+            return euclidean
+        if self._graph is None:
+            self._graph = neighbour_graph(self.points, self._tree, self.geodesic)
+        k = euclidean.shape[1]
+        radius = np.linalg.norm(self.points[euclidean[:, -1]] - self.points[query], axis=1)
+        got, count = sheet_knn(self._graph, query, radius, k)
+        others = np.take_along_axis(got, np.argsort(got == query[:, None], axis=1, kind="stable"), axis=1)
+        full = count >= k  # else fewer than k points on the query's sheet within the limit: Euclidean
+        out = euclidean.copy()
+        out[full, 1:] = others[full, : k - 1]
+        return out
 
     def _kept_neighbors(self, query: np.ndarray, k: int) -> np.ndarray:
         """The query, then its k − 1 nearest kept points other than itself."""

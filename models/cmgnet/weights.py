@@ -59,6 +59,12 @@ def default_support(meta: dict) -> dict:
     return dict(meta.get("inference", {}).get("support", {}))
 
 
+def default_geodesic(meta: dict) -> int:
+    """Degree of the neighbour graph geodesic patches follow (``inference.geodesic``, chosen on
+    validation shapes); 0 when the entry names none (Euclidean patches)."""
+    return int(meta.get("inference", {}).get("geodesic", {}).get("degree", 0))
+
+
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
     """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns
     the metadata."""

@@ -39,6 +39,7 @@ CMGNET_KEYS = (
     "refine_max",
     "support_scale",
     "time_budget",
+    "geodesic",
     "views",
     "refine_deg",
 )
@@ -96,6 +97,13 @@ def estimator_options(f):
         help="CMG-Net: normals within about this many seconds (shared among tiles in tiled runs): sparse "
         "inference with a lattice of seeds that fits, the points whose seeds disagree most refined "
         "first until the time is spent.",
+    )
+    @click.option(
+        "--geodesic",
+        type=click.IntRange(min=0),
+        metavar="DEGREE",
+        help="CMG-Net patches kept on their own sheet along a neighbour graph of this degree (thin walls, "
+        "close surfaces; default: the weights' own; 0: Euclidean patches, as trained).",
     )
     @click.option(
         "--views",

@@ -137,6 +137,8 @@ def halo_shortfall(
     bounds: np.ndarray,
     k: int,
     among: Optional[np.ndarray] = None,
+    scale: float = 1.0,
+    extra: float = 0.0,
 ) -> Tuple[float, float]:
     """How far the halo falls short for k-nearest reads, and the largest k-th neighbour distance.
 
@@ -144,7 +146,8 @@ def halo_shortfall(
         points: (M, 3) the candidates (a tile and its halo). owned: (m,) positions of the owned points.
         box: (2, 3) the halo box. bounds: (2, 3) the whole cloud's bounding box. k: neighbours read
             (the point itself included). among: (M',) positions of the candidates neighbours are read
-            from (None: all of them).
+            from (None: all of them). scale, extra: a read reaches ``scale`` × the k-th neighbour
+            distance + ``extra`` (CMG-Net's geodesic patches search a wider ball along a graph).
     Returns:
         (shortfall, reach): 0 when every owned point's k nearest candidates are its k nearest in the whole
         cloud, else the width the halo lacks; reach = max k-th neighbour distance (float64).
@@ -156,7 +159,7 @@ def halo_shortfall(
     if len(source) == 0:
         return 0.0, 0.0
     dk = kth_distance(source, points[owned], min(int(k), len(source))) * (1 + 1e-5)  # float32: margin
-    short = dk - border_distance(p[owned], box, bounds)
+    short = scale * dk + extra - border_distance(p[owned], box, bounds)
     return float(max(0.0, short.max())), float(dk.max())
 
 
