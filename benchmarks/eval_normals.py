@@ -3,7 +3,10 @@ shapes (prints markdown; ``--json`` for the raw result; ``--update-metadata`` wr
 weights' JSON metadata).
 
     python benchmarks/eval_normals.py [--weights PATH] [--queries 2000] [--points 100000] [--views 1,4]
-    [--seed 0]
+    [--seed 0] [--noise 0,0.00125,0.006,0.012] [--density stripes,gradient]
+
+Columns: PCPNet's four noise levels (``--noise``), then the noise-free density variants (``--density``;
+``""``: none).
 
 The CMG-Net row "default" uses the weights' own inference settings (test-time views, adaptive
 ``refine_deg``). ``--views``: one more row per view count, every view on every point.
@@ -28,6 +31,12 @@ def main():
     ap.add_argument(
         "--seed", type=int, default=0, help="another noise draw and query sample (0: the documented one)"
     )
+    ap.add_argument(
+        "--noise", default="0,0.00125,0.006,0.012", help="comma-separated noise levels (σ × diagonal)"
+    )
+    ap.add_argument(
+        "--density", default="stripes,gradient", help="comma-separated density variants, one column each"
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true")
     a = ap.parse_args()
@@ -51,7 +60,18 @@ def main():
         est[f"cmgnet fast, {v} view{'s' if v > 1 else ''}"] = CMGNetEstimator(
             weights=weights, device="cpu", views=v, refine_deg=0.0
         )
-    res = evaluate(test_specs(), val_specs(), est, points=a.points, queries=a.queries, seed=a.seed)
+    density = [d for d in a.density.split(",") if d]
+    noise = tuple(float(x) for x in a.noise.split(",") if x)
+    res = evaluate(
+        test_specs(),
+        val_specs(),
+        est,
+        points=a.points,
+        queries=a.queries,
+        seed=a.seed,
+        noise_levels=noise,
+        density=density,
+    )
     res["weights"] = weights
     if a.json:
         print(json.dumps(res))

@@ -1,8 +1,10 @@
 """Weights entries side by side on the validation shapes (never the test shapes): CND per sampling density
 and noise level, one view, the entry's own patch support (widened where its support rule says so), the
-same query points for every entry. What "ship when validation improves" is decided on.
+same query points for every entry. What "ship when validation improves" is decided on. ``--scans`` adds
+the validation shapes as simulated multi-view laser scans (``scan:`` sources, columns ``scan_N@σ``).
 
     python benchmarks/val_weights.py --weights OLD.pt,NEW.pt [--points 100000,20000] [--queries 1000]
+    [--scans]
     python benchmarks/val_weights.py --weights models/cmgnet/weights/cmgnet_fast.pt,runs/r/w.pt --json
 """
 
@@ -23,6 +25,9 @@ def main():
     ap.add_argument("--weights", required=True, help="comma-separated weights files")
     ap.add_argument("--points", default="100000,20000", help="points per validation shape, one or several")
     ap.add_argument("--queries", type=int, default=1000)
+    ap.add_argument(
+        "--scans", action="store_true", help="also score simulated scans of the validation shapes"
+    )
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
 
@@ -33,11 +38,13 @@ def main():
     weights = [w for w in a.weights.split(",") if w]
     estimators = {w: ESTIMATORS.build("cmgnet", {"device": "cpu", "weights": w, "views": 1}) for w in weights}
     table = {w: {} for w in weights}
-    for n in (int(x) for x in a.points.split(",")):
-        clouds = load_sources(val_specs(), n, NOISE, seed=VAL_SEED)
-        for w, est in estimators.items():
-            scores = score_estimator(est, clouds, a.queries, seed=QUERY_SEED)
-            table[w].update({f"{n}@{s:g}": v["cnd"] for s, v in scores.items()})
+    kinds = [("", val_specs())] + ([("scan_", [f"scan:{v}" for v in val_specs()])] if a.scans else [])
+    for kind, specs in kinds:
+        for n in (int(x) for x in a.points.split(",")):
+            clouds = load_sources(specs, n, NOISE, seed=VAL_SEED)
+            for w, est in estimators.items():
+                scores = score_estimator(est, clouds, a.queries, seed=QUERY_SEED)
+                table[w].update({f"{kind}{n}@{s:g}": v["cnd"] for s, v in scores.items()})
     for row in table.values():
         row["mean"] = float(np.mean(list(row.values())))
     if a.json:

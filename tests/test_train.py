@@ -325,3 +325,27 @@ def test_two_runs_of_the_same_seeded_command_give_identical_weights(tmp_path):
         assert r.exit_code == 0, r.output
     a, b = (torch.load(tmp_path / f"{n}.pt", weights_only=True) for n in "ab")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_geodesic_training_gathers_the_patches_inference_gathers():
+    from cmgpipe.models.cmgnet.data import TrainingCloud
+    from cmgpipe.models.cmgnet.patches import PatchIndex, gather_patch_points
+    from tests.test_geodesic import two_sheets
+
+    p = two_sheets()  # 2 × 3000 points
+    n = np.tile([0.0, 0.0, 1.0], (len(p), 1)).astype(np.float32)
+    cfg = config(geodesic=10, model_config={**TINY.to_dict(), "patch_support": 200})
+    tr = Trainer(cfg, [TrainingCloud("sheets", p, n, n, 0.002)], [], "unused")
+    q = np.arange(0, 6000, 37)
+    ranks = tr.model.cfg.patch_ranks()
+    inference = PatchIndex(p)
+    inference.geodesic = 10
+    want = gather_patch_points(inference, q, ranks)
+    assert np.array_equal(gather_patch_points(tr.train_clouds[0].index, q, ranks), want)
+    euclid = gather_patch_points(PatchIndex(p), q, ranks)
+    own = lambda raw: np.mean(np.abs(raw[..., 2] - p[q, 2][:, None]) < 0.025)  # noqa: E731
+    assert own(want) > 0.8 > own(euclid)  # on the query's own sheet, unlike the Euclidean patch
+    assert (
+        Trainer(config(), [TrainingCloud("s", p, n, n, 0.002)], [], "unused").train_clouds[0].index.geodesic
+        == 0
+    )

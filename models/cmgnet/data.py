@@ -46,6 +46,8 @@ class TrainingCloud:
     annotated: np.ndarray
     noise: float = 0.0
     density: int = 0  # points per shape it was sampled at when training draws several densities (0: one)
+    variant: str = ""  # a density variant's name (``geometry.sampling.DENSITY_VARIANTS``); "" otherwise
+    geodesic: int = 0  # neighbour-graph degree of its patches (``PatchIndex.geodesic``; 0: Euclidean)
     _index: Optional[object] = field(default=None, repr=False)
 
     def targets(self, kind: str) -> np.ndarray:
@@ -55,6 +57,7 @@ class TrainingCloud:
     def index(self):
         if self._index is None:
             self._index = PatchIndex(self.points)
+        self._index.geodesic = self.geodesic
         return self._index
 
 

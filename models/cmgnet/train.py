@@ -60,6 +60,7 @@ class TrainConfig:
     model_config: Optional[dict] = None  # overrides the preset's sizes (e.g. tiny models in tests)
     init: Optional[str] = None  # weights entry to start from (fine-tuning); recorded with its sha256
     phase_jitter: bool = False  # each batch's strided patch ranks at a random phase (the test-time views)
+    geodesic: int = 0  # patches on the query's own sheet along this neighbour graph (inference's --geodesic)
 
 
 class Trainer:
@@ -71,6 +72,8 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, train: List[TrainingCloud], val: List[TrainingCloud], run_dir: Path):
         self.cfg, self.train_clouds, self.val_clouds, self.run_dir = cfg, train, val, Path(run_dir)
+        for c in train + val:
+            c.geodesic = cfg.geodesic
         self.device = resolve_device(cfg.device)
         mcfg = CMGNetConfig.from_dict(cfg.model_config) if cfg.model_config else get_preset(cfg.preset)
         with torch.random.fork_rng(devices=[]):

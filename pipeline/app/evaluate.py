@@ -13,8 +13,10 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from cmgpipe.core.data import rng_for
 from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
-from cmgpipe.models.cmgnet.data import TrainingCloud, load_sources
+from cmgpipe.geometry.sampling import DENSITY_VARIANTS, sample_mesh_varying_density
+from cmgpipe.models.cmgnet.data import TrainingCloud, load_sources, meshes_from_spec
 from cmgpipe.models.pca import PCAEstimator
 
 log = logging.getLogger(__name__)
@@ -27,18 +29,24 @@ def query_indices(cloud: TrainingCloud, n: int, seed: int) -> np.ndarray:
     return np.sort(rng.choice(len(cloud.points), size=min(n, len(cloud.points)), replace=False))
 
 
-def angles_per_cloud(
+def cloud_angles(
     est, clouds: Sequence[TrainingCloud], queries: int, seed: int = 0
-) -> Dict[float, List[Tuple[np.ndarray, np.ndarray]]]:
-    """{noise: [(annotated-normal angles (Q,), CND angles (Q,)) per cloud, in ``clouds`` order]}, degrees."""
-    per: Dict[float, List[Tuple[np.ndarray, np.ndarray]]] = {}
+) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """[(annotated-normal angles (Q,), CND angles (Q,)) per cloud, in ``clouds`` order], degrees."""
+    out = []
     for c in clouds:
         q = query_indices(c, queries, seed)
         n = est.estimate(c.points, q)
-        per.setdefault(c.noise, []).append(
-            (unoriented_angles_deg(n, c.annotated[q]), unoriented_angles_deg(n, c.cnd[q]))
-        )
-    return dict(sorted(per.items()))
+        out.append((unoriented_angles_deg(n, c.annotated[q]), unoriented_angles_deg(n, c.cnd[q])))
+    return out
+
+
+def angles_per_cloud(
+    est, clouds: Sequence[TrainingCloud], queries: int, seed: int = 0
+) -> Dict[float, List[Tuple[np.ndarray, np.ndarray]]]:
+    """{noise: ``cloud_angles`` of that noise level's clouds, in ``clouds`` order}, degrees."""
+    levels = sorted({c.noise for c in clouds})
+    return {s: cloud_angles(est, [c for c in clouds if c.noise == s], queries, seed) for s in levels}
 
 
 def summarise(per: Dict[float, List[Tuple[np.ndarray, np.ndarray]]]) -> Dict[float, Dict[str, float]]:
@@ -73,6 +81,26 @@ def paired_difference(
     return diff, float(np.std(boots / len(a), ddof=1))
 
 
+def density_clouds(specs: List[str], points: int, kinds: Sequence[str], seed: int) -> List[TrainingCloud]:
+    """Noise-free clouds of every mesh in ``specs`` at each PCPNet-style density variant (``kinds``:
+    ``geometry.sampling.DENSITY_VARIANTS``), exact normals as both targets; ``variant`` set."""
+    out = []
+    for spec in specs:
+        for mesh, name in meshes_from_spec(spec):
+            for kind in kinds:
+                rng = rng_for(seed, f"density:{kind}:{name}")
+                pts, nrm, _ = sample_mesh_varying_density(mesh, points, kind, rng)
+                out.append(TrainingCloud(f"{name}@{kind}", pts, nrm, nrm, 0.0, variant=kind))
+    return out
+
+
+def column_groups(clouds: Sequence[TrainingCloud], noise_levels, density) -> Dict[str, List[TrainingCloud]]:
+    """The table's columns in order: ``f"{σ:g}"`` per noise level, then each density variant's name."""
+    groups = {f"{s:g}": [c for c in clouds if not c.variant and c.noise == s] for s in noise_levels}
+    groups.update({k: [c for c in clouds if c.variant == k] for k in density})
+    return groups
+
+
 def evaluate(
     test_specs: List[str],
     val_specs: List[str],
@@ -82,46 +110,58 @@ def evaluate(
     noise_levels=(0.0, 0.00125, 0.006, 0.012),
     pca_ks=(16, 32, 64, 128, 256),
     seed: int = 0,
+    density: Sequence[str] = (),
 ) -> dict:
-    """Run the table. ``estimators``: name → estimator object (PCA with validated k is added)."""
-    test = load_sources(test_specs, points, noise_levels, seed=seed + TEST_SEED)
-    val = load_sources(val_specs, points, noise_levels, seed=seed + VAL_SEED) if val_specs else test
-    val_scores = {k: score_estimator(PCAEstimator(k=k), val, queries // 2, seed) for k in pca_ks}
-    best_k = {s: min(pca_ks, key=lambda k: val_scores[k][s]["cnd"]) for s in noise_levels}
+    """Run the table. ``estimators``: name → estimator object (PCA with validated k is added).
+    Columns: each noise level, then each ``density`` variant (noise-free, PCPNet's "Stripes" and
+    "Gradient"); PCA's k is chosen per column on the validation clouds of that column."""
+
+    def load(specs, s):
+        clouds = load_sources(specs, points, noise_levels, seed=seed + s) if len(noise_levels) else []
+        return clouds + (density_clouds(specs, points, density, seed + s) if density else [])
+
+    test = column_groups(load(test_specs, TEST_SEED), noise_levels, density)
+    val = column_groups(load(val_specs, VAL_SEED), noise_levels, density) if val_specs else test
+    best_k = {}
+    for col, clouds in val.items():
+        scores = {
+            k: summarise({0: cloud_angles(PCAEstimator(k=k), clouds, queries // 2, seed)})[0] for k in pca_ks
+        }
+        best_k[col] = min(pca_ks, key=lambda k: scores[k]["cnd"])
     table, pca_angles, vs_pca = {"pca (val. k)": {}}, {}, {}
-    for s in noise_levels:
-        clouds = [c for c in test if c.noise == s]
-        pca_angles[s] = angles_per_cloud(PCAEstimator(k=best_k[s]), clouds, queries, seed)[s]
-        table["pca (val. k)"][s] = {**summarise({s: pca_angles[s]})[s], "k": best_k[s]}
+    for col, clouds in test.items():
+        pca_angles[col] = cloud_angles(PCAEstimator(k=best_k[col]), clouds, queries, seed)
+        table["pca (val. k)"][col] = {**summarise({col: pca_angles[col]})[col], "k": best_k[col]}
     for name, est in estimators.items():
         log.info("evaluating %s", name)
-        per = angles_per_cloud(est, test, queries, seed)
+        per = {col: cloud_angles(est, clouds, queries, seed) for col, clouds in test.items()}
         table[name] = summarise(per)
         vs_pca[name] = {
-            f"{s:g}": {
-                m: list(paired_difference([x[j] for x in per[s]], [x[j] for x in pca_angles[s]]))
+            col: {
+                m: list(paired_difference([x[j] for x in per[col]], [x[j] for x in pca_angles[col]]))
                 for j, m in enumerate(("rmse", "cnd"))
             }
-            for s in noise_levels
+            for col in test
         }
+    every = [c for clouds in test.values() for c in clouds]
     return {
-        "table": {e: {f"{s:g}": v for s, v in row.items()} for e, row in table.items()},
-        "pca_best_k": {f"{s:g}": k for s, k in best_k.items()},
+        "table": table,
+        "pca_best_k": best_k,
         "vs_pca": vs_pca,
-        "test_clouds": sorted({c.name.split("@")[0] for c in test}),
-        "val_clouds": sorted({c.name.split("@")[0] for c in val}),
+        "test_clouds": sorted({c.name.split("@")[0] for c in every}),
+        "val_clouds": sorted({c.name.split("@")[0] for clouds in val.values() for c in clouds}),
         "points": points,
         "queries_per_cloud": queries,
+        "density_variants": list(density),
     }
 
 
 def markdown_table(result: dict) -> str:
-    """Rows: estimators; columns: noise levels × (RMSE, CND), plus the mean."""
+    """Rows: estimators; columns: noise levels and density variants × (RMSE, CND), plus the mean."""
     table = result["table"]
     noises = list(next(iter(table.values())).keys())
-    head = (
-        "| estimator | " + " | ".join(f"σ={n} RMSE | σ={n} CND" for n in noises) + " | mean RMSE | mean CND |"
-    )
+    head = "| estimator | " + " | ".join(f"{column_label(n)} RMSE | {column_label(n)} CND" for n in noises)
+    head += " | mean RMSE | mean CND |"
     lines = [head, "|" + "---|" * (2 * len(noises) + 3)]
     for e, row in table.items():
         vals = []
@@ -130,8 +170,8 @@ def markdown_table(result: dict) -> str:
         mr = np.mean([row[n]["rmse"] for n in noises])
         mc = np.mean([row[n]["cnd"] for n in noises])
         lines.append(f"| {e} | " + " | ".join(vals) + f" | {mr:.2f} | {mc:.2f} |")
-    ks = ", ".join(f"σ={s}: k={k}" for s, k in result["pca_best_k"].items())
-    out = "\n".join(lines) + f"\n\nPCA k chosen on the validation shapes per noise level: {ks}."
+    ks = ", ".join(f"{column_label(s)}: k={k}" for s, k in result["pca_best_k"].items())
+    out = "\n".join(lines) + f"\n\nPCA k chosen on the validation shapes per column: {ks}."
     if result.get("vs_pca"):
         out += "\n\n" + difference_table(result["vs_pca"], noises)
     return out
@@ -139,9 +179,15 @@ def markdown_table(result: dict) -> str:
 
 def difference_table(vs_pca: dict, noises: List[str]) -> str:
     """Estimator minus PCA (val. k), degrees, ± bootstrap standard error (negative: better than PCA)."""
-    head = "| estimator − PCA (val. k) | " + " | ".join(f"σ={n} RMSE | σ={n} CND" for n in noises) + " |"
+    head = "| estimator − PCA (val. k) | "
+    head += " | ".join(f"{column_label(n)} RMSE | {column_label(n)} CND" for n in noises) + " |"
     lines = [head, "|" + "---|" * (2 * len(noises) + 1)]
     for e, row in vs_pca.items():
         cells = [f"{row[n][m][0]:+.2f} ± {row[n][m][1]:.2f}" for n in noises for m in ("rmse", "cnd")]
         lines.append(f"| {e} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n\n(± is the bootstrap standard error over query points, paired.)"
+
+
+def column_label(col: str) -> str:
+    """A noise column ``"0.006"`` → ``"σ=0.006"``; a density variant keeps its name."""
+    return col if col in DENSITY_VARIANTS else f"σ={col}"

@@ -116,6 +116,13 @@ FINITE_POSITIVE = _FinitePositive()
     show_default=True,
     help="Which state --export writes: best validation CND, or the last step.",
 )
+@click.option(
+    "--geodesic",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Gather patches on the query's own sheet along this degree's neighbour graph (0: Euclidean).",
+)
 @click.option("--half", is_flag=True, help="Store exported weights as float16.")
 def train(
     data,
@@ -140,6 +147,7 @@ def train(
     patch_support,
     phase_jitter,
     select,
+    geodesic,
     half,
 ):
     """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
@@ -203,6 +211,7 @@ def train(
             init=init,
             model_config=model_config,
             phase_jitter=phase_jitter,
+            geodesic=geodesic,
         )
         command = _command_line(click.get_current_context())
         saved = {
