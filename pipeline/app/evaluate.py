@@ -49,12 +49,17 @@ def angles_per_cloud(
     return {s: cloud_angles(est, [c for c in clouds if c.noise == s], queries, seed) for s in levels}
 
 
-def summarise(per: Dict[float, List[Tuple[np.ndarray, np.ndarray]]]) -> Dict[float, Dict[str, float]]:
-    """Per noise level: RMS angle per cloud, then the plain mean over clouds ("rmse", "cnd")."""
+def summary(angles: List[Tuple[np.ndarray, np.ndarray]]) -> Dict[str, float]:
+    """``cloud_angles`` of one group → RMS angle per cloud, then the mean over clouds ("rmse", "cnd")."""
     return {
-        s: {"rmse": float(np.mean([rms(a) for a, _ in v])), "cnd": float(np.mean([rms(c) for _, c in v]))}
-        for s, v in per.items()
+        "rmse": float(np.mean([rms(a) for a, _ in angles])),
+        "cnd": float(np.mean([rms(c) for _, c in angles])),
     }
+
+
+def summarise(per: Dict[float, List[Tuple[np.ndarray, np.ndarray]]]) -> Dict[float, Dict[str, float]]:
+    """Per group (noise level or column): ``summary`` of its clouds."""
+    return {s: summary(v) for s, v in per.items()}
 
 
 def score_estimator(
@@ -124,14 +129,12 @@ def evaluate(
     val = column_groups(load(val_specs, VAL_SEED), noise_levels, density) if val_specs else test
     best_k = {}
     for col, clouds in val.items():
-        scores = {
-            k: summarise({0: cloud_angles(PCAEstimator(k=k), clouds, queries // 2, seed)})[0] for k in pca_ks
-        }
+        scores = {k: summary(cloud_angles(PCAEstimator(k=k), clouds, queries // 2, seed)) for k in pca_ks}
         best_k[col] = min(pca_ks, key=lambda k: scores[k]["cnd"])
     table, pca_angles, vs_pca = {"pca (val. k)": {}}, {}, {}
     for col, clouds in test.items():
         pca_angles[col] = cloud_angles(PCAEstimator(k=best_k[col]), clouds, queries, seed)
-        table["pca (val. k)"][col] = {**summarise({col: pca_angles[col]})[col], "k": best_k[col]}
+        table["pca (val. k)"][col] = {**summary(pca_angles[col]), "k": best_k[col]}
     for name, est in estimators.items():
         log.info("evaluating %s", name)
         per = {col: cloud_angles(est, clouds, queries, seed) for col, clouds in test.items()}
