@@ -1,6 +1,8 @@
 """Orientation on noisy multi-view scans: shapes × estimators × orientation methods → orientation errors,
-uncertainty (no ground truth needed), and the reconstructed surface (bilateral denoising, Open3D Poisson
-depth 8, SMD and F-score against the exact mesh). Prints a markdown table; ``--json`` one object.
+uncertainty (no ground truth needed), and the reconstructed surface (each ``--denoise`` setting: ``gated``,
+the default bilateral denoising skipped on clouds below the stage's noise gate, ``always`` or ``none``;
+Open3D Poisson depth 8; SMD and F-score against the exact mesh).
+Prints a markdown table; ``--json`` one object.
 
 Scans are simulated (``cmgpipe.geometry.scanner``: 6 scanners, range noise and misregistration as given)
 from meshes that no shipped weights were trained or selected on, plus the Stanford bunny's real range
@@ -11,11 +13,13 @@ each in its own process with a time limit.
     python benchmarks/orientation.py [--points 40000] [--noise 0.006] [--estimators pca,cmgnet] [--million]
     python benchmarks/orientation.py --estimators "pca:k=64,cmgnet:views=1,cmgnet:weights=my.pt"
     python benchmarks/orientation.py --million --no-table
+    python benchmarks/orientation.py --orient propagate,oracle --denoise gated,always,none
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import subprocess
 import sys
@@ -51,7 +55,13 @@ def scans(points: int, noise: float):
         )
 
 
-def run(points: int, noise: float, estimators, orienters):
+DENOISE = {  # --denoise names → denoise stage settings ("none": no stage)
+    "gated": {},  # the default: bilateral unless the cloud's noise ratio is below the stage's gate
+    "always": {"skip_below": 0},
+}
+
+
+def run(points: int, noise: float, estimators, orienters, denoisers=("gated",)):
     from cmgpipe.core.composition import Pipeline
     from cmgpipe.core.data import State
     from cmgpipe.core.registry import ESTIMATORS
@@ -69,11 +79,11 @@ def run(points: int, noise: float, estimators, orienters):
             ).estimate(cloud.points)
             est_s = time.perf_counter() - t
             with_normals = base.replace(cloud=cloud.replace(normals=normals))
-            for orient in orienters:
+            for orient, denoise in itertools.product(orienters, denoisers):
                 steps = [
                     ("orient", S("orient", {"method": orient})),
                     ("score_normals", S("score_normals")),
-                    ("denoise", S("denoise")),
+                    *([] if denoise == "none" else [("denoise", S("denoise", DENOISE[denoise]))]),
                     ("reconstruct", S("reconstruct")),
                     ("score", S("score", {"samples": 50_000})),
                 ]
@@ -85,6 +95,7 @@ def run(points: int, noise: float, estimators, orienters):
                         "points": len(cloud),
                         "estimator": est,
                         "orient": orient,
+                        "denoise": denoise,
                         "normal_cnd_deg": m.get("normal_cnd_deg"),
                         "normals_seconds": est_s,
                         "orient_seconds": rep.stages[0].seconds,
@@ -100,22 +111,24 @@ def run(points: int, noise: float, estimators, orienters):
 
 def markdown(rows) -> str:
     head = (
-        "| scan | points | normals | CND | normals s | orientation | errors | uncertain | orient s | SMD | "
-        "F-score |\n|---|---|---|---|---|---|---|---|---|---|---|"
+        "| scan | points | normals | CND | normals s | orientation | denoise | errors | uncertain | "
+        "orient s | SMD | F-score |\n|---|---|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [head]
     for r in rows:
         lines.append(
             f"| {r['scan']} | {r['points']} | {r['estimator']} | {r['normal_cnd_deg']:.1f}° | "
-            f"{r['normals_seconds']:.1f} | {r['orient']} | {100 * r['orientation_error_rate']:.2f} % | "
+            f"{r['normals_seconds']:.1f} | {r['orient']} | {r['denoise']} | "
+            f"{100 * r['orientation_error_rate']:.2f} % | "
             f"{100 * r['orientation_uncertainty']:.2f} % | {r['orient_seconds']:.2f} | {r['smd']:.5f} | "
             f"{r['fscore']:.4f} |"
         )
     for est in dict.fromkeys(r["estimator"] for r in rows):
-        for orient in dict.fromkeys(r["orient"] for r in rows):
-            sel = [r for r in rows if r["estimator"] == est and r["orient"] == orient]
+        for orient, den in dict.fromkeys((r["orient"], r["denoise"]) for r in rows):
+            sel = [r for r in rows if (r["estimator"], r["orient"], r["denoise"]) == (est, orient, den)]
             lines.append(
-                f"| **mean** | | {est} | {np.mean([r['normal_cnd_deg'] for r in sel]):.1f}° | | {orient} | "
+                f"| **mean** | | {est} | {np.mean([r['normal_cnd_deg'] for r in sel]):.1f}° | | "
+                f"{orient} | {den} | "
                 f"{100 * np.mean([r['orientation_error_rate'] for r in sel]):.2f} % | "
                 f"{100 * np.mean([r['orientation_uncertainty'] for r in sel]):.2f} % | | "
                 f"{np.mean([r['smd'] for r in sel]):.5f} | {np.mean([r['fscore'] for r in sel]):.4f} |"
@@ -167,6 +180,7 @@ def main():
     ap.add_argument("--noise", type=float, default=0.006)
     ap.add_argument("--estimators", default="pca,cmgnet")
     ap.add_argument("--orient", default="mst,viewpoint,propagate")
+    ap.add_argument("--denoise", default="gated", help="gated (the default), always, none; comma-separated")
     ap.add_argument("--million", action="store_true")
     ap.add_argument("--no-table", action="store_true", help="only the 1M-point timing (with --million)")
     ap.add_argument("--limit", type=float, default=600.0, help="seconds allowed per 1M-point orientation")
@@ -175,8 +189,15 @@ def main():
     from cmgpipe.core.specs import split_specs
     from cmgpipe.models.cmgnet.runtime import tune_allocator
 
+    unknown = set(a.denoise.split(",")) - {*DENOISE, "none"}
+    if unknown:
+        sys.exit(f"unknown --denoise {sorted(unknown)}; known: {[*DENOISE, 'none']}")
     tune_allocator()
-    rows = [] if a.no_table else run(a.points, a.noise, split_specs(a.estimators), a.orient.split(","))
+    rows = (
+        []
+        if a.no_table
+        else run(a.points, a.noise, split_specs(a.estimators), a.orient.split(","), a.denoise.split(","))
+    )
     res = {"rows": rows}
     if a.million:
         res["million_seconds"] = million(a.limit)

@@ -6,12 +6,15 @@ none trained on), each as a simulated 6-scanner laser scan (range noise σ, misr
 ``--points`` area samples with Gaussian noise σ, for each σ of ``--noise``. Normals: PCA (k = 32) and
 CMG-Net (the shipped weights' default), oriented with ``propagate`` (the default). Then each candidate
 denoiser, Open3D Poisson depth 8, and SMD and F-score against the exact mesh; also the CND of the normals
-handed to Poisson. Rule: the highest mean F-score over every cloud and both estimators; ties (within
-0.0001) go to the candidate that changes fewest of the denoiser's current defaults, then to the lower
-mean SMD.
+handed to Poisson. A candidate with ``skip_below`` T is the denoise stage's noise gate: the cloud is
+denoised (the default filter) only when its noise ratio (``cloud_noise_ratio``, printed per cloud) is T or
+more; every other candidate runs on every cloud (``skip_below`` 0). Rule: the highest mean F-score over
+every cloud and both estimators; ties (within 0.0001) go to the lower mean SMD (F-score at τ = 1 % is 1
+on every clean cloud, whatever a filter does to it; SMD is not), then to the candidate that changes
+fewest of the current defaults.
 
-    python benchmarks/select_denoise.py [--points 30000] [--noise 0.006,0.012] [--cad-parts 2] [--cache DIR]
-        [--estimators pca,cmgnet]
+    python benchmarks/select_denoise.py [--points 30000] [--noise 0,0.00125,0.006,0.012] [--cad-parts 2]
+        [--cache DIR] [--estimators pca,cmgnet]
 """
 
 from __future__ import annotations
@@ -25,10 +28,15 @@ from pathlib import Path
 import numpy as np
 from heldout import val_specs
 
+from cmgpipe.geometry.neighbours import cloud_noise_ratio
+from cmgpipe.stages.denoise import NOISE_K
+
 CAD_SEED = 99  # the shipped weights were trained on procedural:cad:8:1
-CANDIDATES = {  # bilateral parameters; None: no denoising
+GATES = (0.01, 0.02, 0.03, 0.05, 0.1, 0.2)
+CANDIDATES = {  # bilateral parameters (skip_below: the stage's noise gate); None: no denoising
     "none": None,
     "bilateral": {"reestimate_normals": False},
+    **{f"bilateral, skipped below noise ratio {t:g}": {"skip_below": t} for t in GATES},
     "bilateral, PCA re-estimated": {"reestimate_normals": True},
     "bilateral, re-estimated, keep normals": {"reestimate_normals": True, "keep_normals": True},
     "bilateral x1": {"iterations": 1, "reestimate_normals": False},
@@ -87,22 +95,32 @@ def run(points, noises, cad_parts, cache, estimators, candidates):
     for name, cloud, mesh in clouds(points, noises, cad_parts):
         scene = raycasting_scene(mesh)
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
+        ratio = cloud_noise_ratio(cloud.points, NOISE_K)
         for est in estimators:
             n = normals_for(est, cloud, cache, name)
             oriented = S("orient", {"method": "propagate"}).apply(
                 base.replace(cloud=cloud.replace(normals=n))
             )
+            done = {}  # the filter each candidate amounts to on this cloud → its figures
             for cand in candidates:
-                st, params = oriented, CANDIDATES[cand]
-                if params is not None:
-                    st = S("denoise", {"method": "bilateral", "params": params}).apply(st)
-                target = closest_on_mesh(mesh, st.cloud.points, scene)[1]
-                cnd = float(np.mean(unoriented_angles_deg(st.cloud.normals, target)))
-                st = S("reconstruct").apply(st)
-                m = S("score", {"samples": 50_000}).apply(st).metrics
+                params = dict(CANDIDATES[cand]) if CANDIDATES[cand] is not None else None
+                if params is not None and ratio < params.pop("skip_below", 0.0):
+                    params = None  # the gate leaves this cloud as it is
+                key = json.dumps(params, sort_keys=True)
+                if key not in done:
+                    st = oriented
+                    if params is not None:
+                        st = S("denoise", {"method": "bilateral", "params": params, "skip_below": 0}).apply(
+                            st
+                        )
+                    target = closest_on_mesh(mesh, st.cloud.points, scene)[1]
+                    cnd = float(np.mean(unoriented_angles_deg(st.cloud.normals, target)))
+                    st = S("reconstruct").apply(st)
+                    m = S("score", {"samples": 50_000}).apply(st).metrics
+                    done[key] = {"normals_cnd_deg": cnd, "smd": m["smd"], "fscore": m["fscore"]}
                 rows.append(
-                    {"cloud": name, "points": len(cloud), "estimator": est, "denoise": cand}
-                    | {"normals_cnd_deg": cnd, "smd": m["smd"], "fscore": m["fscore"]}
+                    {"cloud": name, "points": len(cloud), "noise_ratio": ratio, "estimator": est}
+                    | {"denoise": cand, **done[key]}
                 )
                 print(json.dumps(rows[-1], ensure_ascii=False), file=sys.stderr, flush=True)
     return rows
@@ -112,11 +130,12 @@ def _changed(cand: str) -> int:
     """How many of the denoiser's current defaults a candidate changes (no denoising counts as one)."""
     from cmgpipe.models.denoise import BilateralDenoiser
 
-    params = CANDIDATES[cand]
-    if params is None:
+    params = dict(CANDIDATES[cand] or {})
+    if CANDIDATES[cand] is None:
         return 1
+    gate = int(params.pop("skip_below", 0.0) > 0)
     default = BilateralDenoiser()
-    return sum(getattr(default, k) != v for k, v in params.items())
+    return gate + sum(getattr(default, k) != v for k, v in params.items())
 
 
 def choose(rows) -> dict:
@@ -129,19 +148,17 @@ def choose(rows) -> dict:
         }
     top = max(m["fscore"] for m in means.values())
     tied = [c for c, m in means.items() if m["fscore"] >= top - 1e-4]
-    simplest = min(_changed(c) for c in tied)
-    tied = [c for c in tied if _changed(c) == simplest]
-    return {"means": means, "chosen": min(tied, key=lambda c: means[c]["smd"])}
+    return {"means": means, "chosen": min(tied, key=lambda c: (means[c]["smd"], _changed(c)))}
 
 
 def markdown(rows, result) -> str:
     lines = [
-        "| cloud | points | normals | denoise | normals CND | SMD | F-score |",
-        "|---|---|---|---|---|---|---|",
+        "| cloud | points | noise ratio | normals | denoise | normals CND | SMD | F-score |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['cloud']} | {r['points']} | {r['estimator']} | {r['denoise']} | "
+            f"| {r['cloud']} | {r['points']} | {r['noise_ratio']:.4f} | {r['estimator']} | {r['denoise']} | "
             f"{r['normals_cnd_deg']:.2f}° | {r['smd']:.5f} | {r['fscore']:.4f} |"
         )
     kinds = {"": (True, False), " scans": (True,), " samples": (False,)}  # which is_scan values count
@@ -156,11 +173,11 @@ def markdown(rows, result) -> str:
                     and r["cloud"].startswith("scan ") in scan
                 ]
                 cnd, smd, f = (np.mean([r[key] for r in sel]) for key in ("normals_cnd_deg", "smd", "fscore"))
-                lines.append(f"| **mean{kind}** | | {est} | {cand} | {cnd:.2f}° | {smd:.5f} | {f:.4f} |")
+                lines.append(f"| **mean{kind}** | | | {est} | {cand} | {cnd:.2f}° | {smd:.5f} | {f:.4f} |")
     lines.append("")
     lines.append(
         f"chosen: {result['chosen']} (highest mean F-score over every cloud and estimator; within 0.0001: "
-        "fewest changed defaults, then lower mean SMD)"
+        "lower mean SMD, then fewest changed defaults)"
     )
     return "\n".join(lines)
 
@@ -168,7 +185,7 @@ def markdown(rows, result) -> str:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", default="30000", help="points per cloud (a scan keeps about half)")
-    ap.add_argument("--noise", default="0.006,0.012")
+    ap.add_argument("--noise", default="0,0.00125,0.006,0.012")
     ap.add_argument("--cad-parts", type=int, default=2)
     ap.add_argument("--estimators", default="pca,cmgnet")
     ap.add_argument(

@@ -27,19 +27,8 @@ from typing import Optional
 
 import numpy as np
 
-SAMPLE = 2000  # neighbourhoods measured per cloud
-
-
-def noise_ratio(points: np.ndarray, nb: np.ndarray) -> np.ndarray:
-    """(P, 3) points, (Q, K) neighbour indices → (Q,) λ3 / (λ1 + λ2 − 2λ3) of each neighbourhood's
-    covariance: 0 on a plane, 2σ²/r² on a plane with noise σ in a patch of radius r, infinite for an
-    isotropic ball."""
-    p = points[nb].astype(np.float64)
-    c = p - p.mean(axis=1, keepdims=True)
-    cov = np.einsum("qki,qkj->qij", c, c) / nb.shape[1]
-    ev = np.linalg.eigvalsh(cov)  # ascending
-    spread = ev[:, 1] + ev[:, 2] - 2 * ev[:, 0]
-    return np.where(spread > 1e-12 * ev[:, 2], ev[:, 0] / np.maximum(spread, 1e-300), np.inf)
+from cmgpipe.geometry.neighbours import NOISE_SAMPLE as SAMPLE
+from cmgpipe.geometry.neighbours import noise_ratio
 
 
 def median_noise_ratio(index, k: int, sample: int = SAMPLE, seed: int = 0) -> float:

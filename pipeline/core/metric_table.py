@@ -27,7 +27,7 @@ class Metric:
     unit: str
     better: str
     fmt: str
-    family: str  # "surface", "normals", "orientation" or "time"
+    family: str  # "surface", "normals", "orientation", "cloud" or "time"
     headline: bool = False  # printed by ``reconstruct``/``score`` and tabulated by ``compare``
 
     def format(self, value: Optional[float]) -> str:
@@ -175,6 +175,17 @@ METRICS: Dict[str, Metric] = {
             "{:.4g}",
             "orientation",
             True,
+        ),
+        Metric(
+            "noise_ratio",
+            "noise ratio",
+            "median λ3 / (λ1 + λ2 − 2λ3) of the 32-nearest neighbourhoods of 2,000 random points of the "
+            "cloud before denoising: 0 on a clean plane, 2σ²/r² with noise σ in radius r; the denoise "
+            "stage leaves a cloud below its skip_below as it is",
+            "",
+            "lower",
+            "{:.4g}",
+            "cloud",
         ),
         Metric(
             "normals_seconds", "normals time", "seconds of the normals stage", "s", "lower", "{:.2f}", "time"

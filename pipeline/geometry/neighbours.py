@@ -44,6 +44,38 @@ def smallest_eigvec(cov: np.ndarray) -> np.ndarray:
     return vec[..., :, 0]
 
 
+NOISE_SAMPLE = 2000  # neighbourhoods measured per cloud
+
+
+def noise_ratio(points: np.ndarray, nb: np.ndarray) -> np.ndarray:
+    """(P, 3) points, (Q, K) neighbour indices → (Q,) λ3 / (λ1 + λ2 − 2λ3) of each neighbourhood's
+    covariance (λ1 ≥ λ2 ≥ λ3): 0 on a plane, 2σ²/r² on a plane with noise σ in a patch of radius r
+    (both tangent variances are r²/4 + σ², the normal one σ²), infinite for an isotropic ball."""
+    p = points[nb].astype(np.float64)
+    c = p - p.mean(axis=1, keepdims=True)
+    cov = np.einsum("qki,qkj->qij", c, c) / nb.shape[1]
+    ev = np.linalg.eigvalsh(cov)  # ascending
+    spread = ev[:, 1] + ev[:, 2] - 2 * ev[:, 0]
+    return np.where(spread > 1e-12 * ev[:, 2], ev[:, 0] / np.maximum(spread, 1e-300), np.inf)
+
+
+def cloud_noise_ratio(
+    points: np.ndarray, k: int = 32, sample: int = NOISE_SAMPLE, seed: int = 0, max_points: int = 2_000_000
+) -> float:
+    """Median ``noise_ratio`` of the k-nearest neighbourhoods of ``sample`` random points of a (N, 3)
+    cloud: how noisy the cloud is for the size of its k-neighbourhoods, with no ground truth (a few
+    thousandths on clean sampled surfaces, where curvature alone bends a neighbourhood; 2σ²/r² on a
+    plane with noise σ). A cloud of more than ``max_points`` (a memmap, say) is measured on a random
+    ``max_points`` of it, the ratio scaled back by N / max_points (r² grows as the density falls)."""
+    rng = np.random.default_rng(seed)
+    n, factor = len(points), 1.0
+    if n > max_points:
+        points = np.asarray(points[np.sort(rng.choice(n, size=max_points, replace=False))], np.float32)
+        factor, n = n / max_points, max_points
+    pick = rng.choice(n, size=min(sample, n), replace=False)
+    return factor * float(np.median(noise_ratio(points, knn(points, points[pick], min(k, n)))))
+
+
 def pca_normals_from_neighbors(nbrs: np.ndarray) -> np.ndarray:
     """(M, k, 3) neighbourhoods → (M, 3) float32 PCA normals (smallest covariance eigenvector)."""
     x = nbrs.astype(np.float64) - nbrs.mean(axis=1, keepdims=True)

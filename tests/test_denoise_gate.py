@@ -1,0 +1,55 @@
+"""The denoise stage's noise gate: a clean cloud is left as it is, a noisy one is denoised."""
+
+import numpy as np
+import pytest
+
+from cmgpipe.core.data import PointCloud, State
+from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.stage import stage_from_config
+from cmgpipe.geometry.neighbours import cloud_noise_ratio
+from cmgpipe.stages.denoise import SKIP_BELOW
+from tests.conftest import plane_points, sphere_points
+
+
+@pytest.mark.parametrize("sigma", [0.001, 0.002])  # ratios about 0.01 and 0.04, near the gate
+def test_cloud_noise_ratio_of_a_noisy_plane_is_2_sigma2_over_r2(sigma):
+    """k-neighbourhoods of n points on a 2 × 2 square have r² = 4k / (π n); a subsample of a quarter
+    of the cloud, scaled back, measures the same."""
+    n, k = 200_000, 32
+    p = plane_points(n, seed=1, noise=sigma)
+    expected = 2 * sigma**2 / (4 * k / (np.pi * n))
+    assert cloud_noise_ratio(p, k) == pytest.approx(expected, rel=0.25)
+    assert cloud_noise_ratio(p, k, max_points=n // 4) == pytest.approx(cloud_noise_ratio(p, k), rel=0.2)
+    assert cloud_noise_ratio(plane_points(n, seed=1), k) < 1e-9
+
+
+def _denoise(points, **params):
+    cloud = PointCloud(points, normals=points / np.linalg.norm(points, axis=1, keepdims=True))
+    stage = stage_from_config("denoise", params)
+    out = stage.apply(State(cloud=cloud, scale=2 * np.sqrt(3)))
+    return out, stage.summary(out)
+
+
+def test_a_clean_sphere_is_left_as_it_is_and_a_noisy_one_is_denoised():
+    clean = sphere_points(20_000)
+    out, summary = _denoise(clean)
+    assert out.metrics["noise_ratio"] < 0.01 < SKIP_BELOW and "skipped" in summary
+    assert np.array_equal(out.cloud.points, clean)
+
+    forced, _ = _denoise(clean, skip_below=0)  # what the gate saves it from: filtering pulls points off
+    assert np.abs(forced.cloud.points - clean).max() > 1e-4
+
+    rng = np.random.default_rng(2)
+    noisy = (clean * (1 + rng.normal(0, 0.03, (len(clean), 1)))).astype(np.float32)
+    out, summary = _denoise(noisy)
+    assert out.metrics["noise_ratio"] > SKIP_BELOW and "skipped" not in summary
+
+    def off_sphere(p):
+        return np.abs(np.linalg.norm(p, axis=1) - 1).mean()
+
+    assert off_sphere(out.cloud.points) < 0.6 * off_sphere(noisy)
+
+
+def test_a_negative_gate_is_a_config_error():
+    with pytest.raises(ConfigError, match="skip_below"):
+        stage_from_config("denoise", {"skip_below": -1}).validate()
