@@ -53,3 +53,20 @@ def test_a_clean_sphere_is_left_as_it_is_and_a_noisy_one_is_denoised():
 def test_a_negative_gate_is_a_config_error():
     with pytest.raises(ConfigError, match="skip_below"):
         stage_from_config("denoise", {"skip_below": -1}).validate()
+
+
+def test_reconstruct_leaves_a_clean_shape_undenoised_unless_told(tmp_path):
+    import json
+
+    from tests.conftest import run_cli
+
+    base = ["--quiet", "reconstruct", "--shape", "sphere", "--points", "20000", "--depth", "6", "--json"]
+    reports = {}
+    for name, extra in (("gated", []), ("always", ["--denoise-skip-below", "0"])):
+        assert run_cli([*base, *extra, "-o", str(tmp_path / name)]).exit_code == 0
+        reports[name] = json.loads((tmp_path / name / "report.json").read_text())
+    summaries = {
+        k: [s for s in r["stages"] if s["type"] == "denoise"][0]["summary"] for k, r in reports.items()
+    }
+    assert "skipped" in summaries["gated"] and "skipped" not in summaries["always"]
+    assert reports["gated"]["metrics"]["smd"] < reports["always"]["metrics"]["smd"]

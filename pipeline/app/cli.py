@@ -193,6 +193,11 @@ SURFACE_OPTIONS = [
     click.option(
         "--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising."
     ),
+    click.option(
+        "--denoise-skip-below",
+        type=click.FloatRange(min=0),
+        help="Leave a cloud whose noise ratio is below this as it is (default 0.1; 0: denoise every cloud).",
+    ),
     click.option("--reconstructor", type=RegistryChoice(RECONSTRUCTORS), default="open3d", show_default=True),
     click.option("--depth", type=click.IntRange(1, 12), help="Poisson octree depth (default 8)."),
     click.option(
@@ -292,6 +297,7 @@ def reconstruct(
     estimator_params,
     orient,
     denoise,
+    denoise_skip_below,
     reconstructor,
     depth,
     trim_quantile,
@@ -318,6 +324,7 @@ def reconstruct(
         estimator_params=estimator_params,
         orient=orient,
         denoise=denoise,
+        denoise_skip_below=denoise_skip_below,
         reconstructor=reconstructor,
         reconstructor_params=rparams,
         scan=scan or 0,
@@ -621,6 +628,7 @@ def batch(
     estimator_params,
     orient,
     denoise,
+    denoise_skip_below,
     reconstructor,
     depth,
     trim_quantile,
@@ -649,6 +657,7 @@ def batch(
                 "estimator_params": estimator_params,
                 "orient": orient,
                 "denoise": denoise,
+                "denoise_skip_below": denoise_skip_below,
                 "reconstructor": reconstructor,
                 "reconstructor_params": rparams,
                 "max_points": max_points,

@@ -98,14 +98,18 @@ def surface_steps(
     tau: float = 0.01,
     max_points: Optional[int] = 2_000_000,
     tile_points: Optional[int] = None,
+    denoise_skip_below: Optional[float] = None,
 ) -> List[Step]:
     """Denoise (a denoiser's name, True for bilateral, False/None to skip; in tiles of ``tile_points``
-    when given), reconstruct (clouds above ``max_points`` voxel-downsampled first), score the surface
-    against the GT mesh."""
+    when given; clouds whose noise ratio is below ``denoise_skip_below`` are left as they are, None: the
+    stage's default gate), reconstruct (clouds above ``max_points`` voxel-downsampled first), score the
+    surface against the GT mesh."""
     steps = []
     if denoise:
         method = "bilateral" if denoise is True else denoise
         params = {"method": method, "params": dict(denoise_params or {}), "tile_points": tile_points}
+        if denoise_skip_below is not None:
+            params["skip_below"] = float(denoise_skip_below)
         steps.append(("denoise", S("denoise", params)))
     steps.append(
         (
@@ -146,6 +150,7 @@ def reconstruct_pipeline(
     scan: int = 0,
     max_points: Optional[int] = 2_000_000,
     tile_points: Optional[int] = None,
+    denoise_skip_below: Optional[float] = None,
 ) -> Pipeline:
     """The whole chain of ``cmgpipe reconstruct``: load → [corrupt] → normals → orient → score_normals
     → [denoise] → reconstruct → score. ``source``: a built-in shape's name or a file; ``depth`` is
@@ -156,7 +161,15 @@ def reconstruct_pipeline(
         load_steps(source, points, gt, None, noise, density, outliers, scan)
         + normal_steps(estimator, estimator_params, orient, orient_params, tile_points=tile_points)
         + surface_steps(
-            denoise, denoise_params, reconstructor, rparams, samples, tau, max_points, tile_points
+            denoise,
+            denoise_params,
+            reconstructor,
+            rparams,
+            samples,
+            tau,
+            max_points,
+            tile_points,
+            denoise_skip_below,
         ),
         seed=seed,
     )
