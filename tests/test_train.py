@@ -59,7 +59,11 @@ def test_training_reduces_loss_logs_and_exports(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
     assert any(r["val_cnd"] for r in rows)
     info = tr.export(tmp_path / "w.pt")
-    assert info["training"]["samples_seen"] == 2 * 3 * 8 and info["training"]["val_clouds"]
+    best = min(tr.history, key=lambda h: h["val_cnd"])  # the exported state and what it had seen
+    assert info["training"]["selected_epoch"] == best["epoch"]
+    assert info["training"]["samples_seen"] == best["samples_seen"] == (best["epoch"] + 1) * 3 * 8
+    assert tr.export(tmp_path / "l.pt", use_best=False)["training"]["samples_seen"] == 2 * 3 * 8
+    assert info["training"]["val_clouds"]
     model, meta = load_weights(tmp_path / "w.pt")
     assert meta["num_params"] == sum(p.numel() for p in model.parameters())
 
@@ -251,7 +255,7 @@ def test_fine_tune_keeps_the_init_entry_unless_an_epoch_validates_better(tmp_pat
     assert all(not h["val_cnd"] < before for h in ruin.history[1:])  # lr 50 destroys the weights
     info = ruin.export(tmp_path / "ruin.pt")
     assert info["training"]["selected"].startswith("init")
-    assert info["training"]["samples_seen_total"] == 2 * 3 * 8 + 1 * 3 * 8
+    assert info["training"]["samples_seen_total"] == 1 * 3 * 8  # the init entry's state: its patches only
     model, _ = load_weights(tmp_path / "ruin.pt")
     for a, b in zip(base.model.state_dict().values(), model.state_dict().values()):
         assert torch.equal(a.cpu(), b)

@@ -309,13 +309,15 @@ class Trainer:
         kept = {k: v for k, v in inherit.items() if k != "patch_support"}
         if inherit:
             kept["inherited_from_init"] = {"patch_support": inherit["patch_support"], "keys": sorted(kept)}
+        chosen = self._best_entry() if use_best and best.exists() else None
+        seen = int(chosen["samples_seen"]) if chosen else self.samples_seen  # what the exported state saw
         info = {
             "training": {
                 "recipe": asdict(self.cfg),
-                "samples_seen": self.samples_seen,
-                "samples_seen_total": self.samples_seen
-                + int((self.init_meta or {}).get("samples_seen_total") or 0),
+                "samples_seen": seen,
+                "samples_seen_total": seen + int((self.init_meta or {}).get("samples_seen_total") or 0),
                 "epochs_done": self.epoch,
+                "selected_epoch": chosen["epoch"] if chosen else self.epoch - 1,
                 "train_clouds": [c.name for c in self.train_clouds],
                 "val_clouds": [c.name for c in self.val_clouds],
                 "history": self.history,
@@ -328,10 +330,16 @@ class Trainer:
         }
         return save_weights(path, model, self.cfg.preset, info, half=half)
 
+    def _best_entry(self) -> Optional[dict]:
+        """The history entry whose state ``best.pt`` holds: the first with the lowest validation CND
+        (epoch -1: the init entry), or None without validation."""
+        scored = [h for h in self.history if "val_cnd" in h]
+        return min(scored, key=lambda h: h["val_cnd"]) if scored else None
+
     def _selected(self, best: bool) -> str:
         if not best:
             return "last"
-        scored = [h for h in self.history if "val_cnd" in h]
-        if scored and min(scored, key=lambda h: h["val_cnd"])["epoch"] == -1:
+        chosen = self._best_entry()
+        if chosen and chosen["epoch"] == -1:
             return "init (no epoch validated better)"
         return "best validation CND"
