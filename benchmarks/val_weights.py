@@ -4,8 +4,12 @@ same query points for every entry. What "ship when validation improves" is decid
 the validation shapes as simulated multi-view laser scans (``scan:`` sources, columns ``scan_N@σ``).
 
     python benchmarks/val_weights.py --weights OLD.pt,NEW.pt [--points 100000,20000] [--queries 1000]
-    [--scans]
+    [--scans] [--sources procedural:cad:2:99]
     python benchmarks/val_weights.py --weights models/cmgnet/weights/cmgnet_fast.pt,runs/r/w.pt --json
+
+``--sources`` scores other held-out sources instead of the validation shapes (``procedural:cad:2:99``:
+the two procedural CAD parts of seed 99 that the ``select_*`` scripts validate on; no weights were
+trained on them).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ def main():
     ap.add_argument(
         "--scans", action="store_true", help="also score simulated scans of the validation shapes"
     )
+    ap.add_argument("--sources", help="comma-separated sources instead of the validation shapes")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
 
@@ -38,7 +43,8 @@ def main():
     weights = [w for w in a.weights.split(",") if w]
     estimators = {w: ESTIMATORS.build("cmgnet", {"device": "cpu", "weights": w, "views": 1}) for w in weights}
     table = {w: {} for w in weights}
-    kinds = [("", val_specs())] + ([("scan_", [f"scan:{v}" for v in val_specs()])] if a.scans else [])
+    specs = a.sources.split(",") if a.sources else val_specs()
+    kinds = [("", specs)] + ([("scan_", [f"scan:{v}" for v in specs])] if a.scans else [])
     for kind, specs in kinds:
         for n in (int(x) for x in a.points.split(",")):
             clouds = load_sources(specs, n, NOISE, seed=VAL_SEED)
