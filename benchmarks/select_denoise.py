@@ -103,8 +103,8 @@ def run(points, noises, cad_parts, cache, estimators, candidates):
             )
             done = {}  # the filter each candidate amounts to on this cloud → its figures
             for cand in candidates:
-                params = dict(CANDIDATES[cand]) if CANDIDATES[cand] is not None else None
-                if params is not None and ratio < params.pop("skip_below", 0.0):
+                gate, params = _gate_and_params(cand)
+                if params is not None and ratio < gate:
                     params = None  # the gate leaves this cloud as it is
                 key = json.dumps(params, sort_keys=True)
                 if key not in done:
@@ -126,16 +126,24 @@ def run(points, noises, cad_parts, cache, estimators, candidates):
     return rows
 
 
+def _gate_and_params(cand: str):
+    """A candidate → (its noise gate, 0 for none; its bilateral parameters, None: no denoising)."""
+    params = CANDIDATES[cand]
+    if params is None:
+        return 0.0, None
+    params = dict(params)
+    return params.pop("skip_below", 0.0), params
+
+
 def _changed(cand: str) -> int:
     """How many of the denoiser's current defaults a candidate changes (no denoising counts as one)."""
     from cmgpipe.models.denoise import BilateralDenoiser
 
-    params = dict(CANDIDATES[cand] or {})
-    if CANDIDATES[cand] is None:
+    gate, params = _gate_and_params(cand)
+    if params is None:
         return 1
-    gate = int(params.pop("skip_below", 0.0) > 0)
     default = BilateralDenoiser()
-    return gate + sum(getattr(default, k) != v for k, v in params.items())
+    return int(gate > 0) + sum(getattr(default, k) != v for k, v in params.items())
 
 
 def choose(rows) -> dict:

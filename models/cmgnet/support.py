@@ -28,14 +28,14 @@ from typing import Optional
 import numpy as np
 
 from cmgpipe.geometry.neighbours import NOISE_SAMPLE as SAMPLE
-from cmgpipe.geometry.neighbours import noise_ratio
+from cmgpipe.geometry.neighbours import noise_ratio, sampled_noise_ratio  # noqa: F401  (noise_ratio: re-exported)
 
 
 def median_noise_ratio(index, k: int, sample: int = SAMPLE, seed: int = 0) -> float:
     """Median noise ratio of the k-neighbourhoods (``index.neighbors``) of ``sample`` random points."""
-    n = len(index.points)
-    pick = np.random.default_rng(seed).choice(n, size=min(sample, n), replace=False)
-    return float(np.median(noise_ratio(index.points, index.neighbors(pick, k))))
+    return sampled_noise_ratio(
+        index.points, lambda pick: index.neighbors(pick, k), sample, np.random.default_rng(seed)
+    )
 
 
 def choose_scale(ratio: float, ref: float, max_scale: float, min_scale: float = 1.5) -> float:

@@ -169,7 +169,7 @@ def reconstruct_pipeline(
             tau,
             max_points,
             tile_points,
-            denoise_skip_below,
+            denoise_skip_below=denoise_skip_below,
         ),
         seed=seed,
     )

@@ -72,8 +72,16 @@ def cloud_noise_ratio(
     if n > max_points:
         points = np.asarray(points[np.sort(rng.choice(n, size=max_points, replace=False))], np.float32)
         factor, n = n / max_points, max_points
+    k = min(k, n)
+    return factor * sampled_noise_ratio(points, lambda pick: knn(points, points[pick], k), sample, rng)
+
+
+def sampled_noise_ratio(points: np.ndarray, neighbours, sample: int, rng: np.random.Generator) -> float:
+    """Median ``noise_ratio`` over ``sample`` random points of (N, 3) ``points``; ``neighbours(pick)``
+    gives the (Q, K) neighbour indices of the picked rows."""
+    n = len(points)
     pick = rng.choice(n, size=min(sample, n), replace=False)
-    return factor * float(np.median(noise_ratio(points, knn(points, points[pick], min(k, n)))))
+    return float(np.median(noise_ratio(points, neighbours(pick))))
 
 
 def pca_normals_from_neighbors(nbrs: np.ndarray) -> np.ndarray:
