@@ -719,3 +719,35 @@ def test_progress_meter_logs_rate_and_eta_without_a_terminal(caplog):
     lines = [r.getMessage() for r in caplog.records if r.name == "cmgpipe.progress"]
     assert lines[0].startswith("cmgnet: 250/1,000 patches (25%)") and "left" in lines[0]
     assert lines[-1].startswith("cmgnet: done, 1,000/1,000 patches (100%)")
+
+
+def test_pool_max_matches_amax_values_and_gradients():
+    from cmgpipe.models.cmgnet.layers import pool_max
+
+    x = torch.randn(4, 7, 5, requires_grad=True)
+    g = torch.randn(4, 5)
+    a = torch.autograd.grad(x.amax(dim=1), x, g)[0]
+    y = pool_max(x, 1)
+    assert torch.equal(y, x.amax(dim=1))
+    assert torch.allclose(torch.autograd.grad(y, x, g)[0], a)
+    tied = torch.zeros(3, 4, requires_grad=True)  # every entry the maximum: one takes the whole gradient
+    grad = torch.autograd.grad(pool_max(tied, 1).sum(), tied)[0]
+    assert torch.equal(grad.sum(1), torch.ones(3)) and (grad.count_nonzero(1) == 1).all()
+    with torch.no_grad():
+        assert torch.equal(pool_max(x, 1, keepdim=True), x.amax(dim=1, keepdim=True))
+
+
+def test_training_gradients_with_pool_max_equal_those_with_amax(monkeypatch):
+    import cmgpipe.models.cmgnet.network as network
+
+    x = unit_patches(6, 64, seed=3)
+    grads = []
+    for amax in (False, True):
+        if amax:
+            monkeypatch.setattr(network, "pool_max", lambda t, dim, keepdim=False: t.amax(dim, keepdim))
+        m = randomise_batchnorm(tiny()).train()
+        n, w, r = m(x)
+        (n.sum() + w.sum()).backward()
+        grads.append(torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]))
+    assert grads[0].shape == grads[1].shape and grads[0].abs().max() > 0
+    assert (grads[0] - grads[1]).abs().max() < 1e-4 * max(1.0, grads[0].abs().max().item())

@@ -250,6 +250,18 @@ def max_over_points(fn, x: torch.Tensor, step: int, native: bool = True) -> torc
     return out
 
 
+def pool_max(x: torch.Tensor, dim: int, keepdim: bool = False) -> torch.Tensor:
+    """``x.amax(dim)`` (max pooling) with a cheaper backward under autograd: ``torch.max``'s values,
+    whose backward scatters each output's gradient to its arg-max, where amax's backward makes four
+    passes over the whole input (compare with the maximum, cast the mask, divide by the tie count,
+    multiply). Ties (measure zero for real-valued activations; after a ReLU, tied zeros get no
+    gradient either way) send the gradient to one of them instead of splitting it. Without
+    autograd: ``amax`` (no indices to write)."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return x.max(dim=dim, keepdim=keepdim).values
+    return x.amax(dim=dim, keepdim=keepdim)
+
+
 def flat_neighbours(idx: torch.Tensor, n: int) -> torch.Tensor:
     """idx (B, M, k) into N = ``n`` points per patch → (B·M, k) indices into the (B·N, ...) flattening."""
     b = idx.shape[0]

@@ -32,6 +32,7 @@ from cmgpipe.models.cmgnet.layers import (
     linear_relu,
     max_neighbour_distance,
     max_over_points,
+    pool_max,
     rows_at,
     scaled_offsets,
 )
@@ -78,7 +79,7 @@ class QSTN(nn.Module):
         if self.pool:
             p = p[:, : self.pool]
         if self.training:
-            g = self.point_mlp(p).amax(dim=1)
+            g = pool_max(self.point_mlp(p), 1)
         else:
             g = max_over_points(self.point_mlp, p, max(1, self.edge_chunk // p.shape[0]), self.native)
         return quaternion_to_matrix(self.out(self.fc(g)) + self.identity_q)
@@ -119,7 +120,7 @@ class EdgeBlock(nn.Module):
         for i, layer in enumerate(self.mlp):
             a = layer(e if i == 0 else u)
             u = torch.cat([a, u], dim=-1)
-        return u.amax(dim=2)
+        return pool_max(u, 2)
 
     edge_chunk = EDGE_CHUNK
 
@@ -169,10 +170,10 @@ class EdgeBlock(nn.Module):
                 for wc, a in zip(cols[1:-1], acts[-2::-1]):
                     pre = _wmm_acc(pre, wc, a)
                 if last:
-                    tops.append(pre.amax(dim=1) + centre[:, sl])
+                    tops.append(pool_max(pre, 1) + centre[:, sl])
                     break
                 acts.append(layer.finish(pre.add_(centre[:, sl].unsqueeze(1)), channels_first=True))
-            return torch.cat(tops + [a.amax(dim=1) for a in acts[::-1]], dim=0)  # (C_out − T, R)
+            return torch.cat(tops + [pool_max(a, 1) for a in acts[::-1]], dim=0)  # (C_out − T, R)
 
         step = bn if self.training else max(1, self.edge_chunk // k)
         return torch.cat([in_chunks(pooled, bn, step, dim=1), h_cf], dim=0).t().reshape(b_, n, -1)
@@ -305,7 +306,7 @@ class HierarchicalStage(nn.Module):
     def forward(self, f, pos, idx, m: int, g_prev=None):
         """f (B, N_h, C), pos (B, N, 3), idx (B, m, k) into the first N_h points."""
         if self.training:
-            g = self.global_conv(f).amax(dim=1)
+            g = pool_max(self.global_conv(f), 1)
         else:
             g = max_over_points(self.global_conv, f, max(1, self.edge_chunk // f.shape[0]), self.native)
         g = self.global_fc(g)  # (B, C_g)
@@ -336,16 +337,16 @@ class HierarchicalStage(nn.Module):
     def _local_direct(self, f, pos, idx, m):
         pi = pos[:, :m]
         d = gather(pos, idx) - pi.unsqueeze(2)
-        d = d / (d.norm(dim=-1, keepdim=True).amax(dim=2, keepdim=True) + self.eps)
+        d = d / (pool_max(d.norm(dim=-1, keepdim=True), 2, keepdim=True) + self.eps)
         tiled = pi.unsqueeze(2).expand_as(d)
         if self.geometric:
             t = self.phi_in(d)
             edge = torch.cat([tiled, d, self.phi_res(t) + t], dim=-1)
         else:
             delta = gather(f, idx) - f[:, :m].unsqueeze(2)
-            delta = delta / (delta.norm(dim=-1, keepdim=True).amax(dim=2, keepdim=True) + self.eps)
+            delta = delta / (pool_max(delta.norm(dim=-1, keepdim=True), 2, keepdim=True) + self.eps)
             edge = torch.cat([tiled, d, delta], dim=-1)
-        return self.local(edge).amax(dim=2) + f[:, :m]
+        return pool_max(self.local(edge), 2) + f[:, :m]
 
     def _local_factorized(self, f, pos, idx, m):
         """Training form, same arithmetic as ``_local_direct``: the p_i term is computed once per
@@ -356,7 +357,7 @@ class HierarchicalStage(nn.Module):
         w, b = self.local.weight_bias()
         pi = pos[:, :m]
         d = gather(pos, idx) - pi.unsqueeze(2)
-        d = d / (d.norm(dim=-1, keepdim=True).amax(dim=2, keepdim=True) + self.eps)
+        d = d / (pool_max(d.norm(dim=-1, keepdim=True), 2, keepdim=True) + self.eps)
         centre = F.linear(pi, w[:, :3], b)  # (B, m, C)
         if self.geometric:
             t = self.phi_in(d)
@@ -369,7 +370,7 @@ class HierarchicalStage(nn.Module):
         pre = pre + centre.unsqueeze(2)
         if self.local.bn is not None:
             pre = self.local.bn(pre)
-        return F.relu(pre.amax(dim=2)) + f[:, :m]
+        return F.relu(pool_max(pre, 2)) + f[:, :m]
 
     def _local_chunked(self, f, pos, idx, m):
         """Eval form of ``_local_factorized`` (BN folded): every per-centre term moves past the max
@@ -414,7 +415,7 @@ class HierarchicalStage(nn.Module):
             sq = (f * f).sum(-1)
             gram = torch.gather(f[:, :m] @ f.transpose(1, 2), 2, idx)
             dist2 = sq[:, :m, None] + torch.gather(sq.unsqueeze(1).expand(-1, m, -1), 2, idx) - 2 * gram
-            return dist2.clamp_min(0).amax(dim=2).sqrt() + self.eps
+            return pool_max(dist2.clamp_min(0), 2).sqrt() + self.eps
 
 
 def _gemm_acc(out: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -536,7 +537,7 @@ class PFF(nn.Module):
         for b, c in zip(self.blocks, conds):
             y = b["fc1"](F.relu(b["bn1"](net)))
             net = net + b["fc2"](F.relu(b["bn2"](y))) + c
-        return self.out(F.relu(self.out_bn(net))).amax(dim=2)
+        return pool_max(self.out(F.relu(self.out_bn(net))), 2)
 
     def _forward_eval(self, code, pr, idx):
         """Eval mode, in place on one (R, k, H) residual stream per slice of ``edge_chunk`` edges
@@ -609,7 +610,7 @@ class WNP(nn.Module):
     def forward(self, f):
         hf = self.conv1(f)
         w = 0.01 + torch.sigmoid(self.weight(hf))  # (B, M, 1)
-        n = self.normal(self.conv2(hf * w).amax(dim=1))
+        n = self.normal(pool_max(self.conv2(hf * w), 1))
         return F.normalize(n, dim=-1, eps=1e-12), w.squeeze(-1)
 
 
