@@ -751,3 +751,33 @@ def test_training_gradients_with_pool_max_equal_those_with_amax(monkeypatch):
         grads.append(torch.cat([p.grad.flatten() for p in m.parameters() if p.grad is not None]))
     assert grads[0].shape == grads[1].shape and grads[0].abs().max() > 0
     assert (grads[0] - grads[1]).abs().max() < 1e-4 * max(1.0, grads[0].abs().max().item())
+
+
+def test_estimator_normal_filter_follows_the_metadata_and_its_noise_gate(tmp_path):
+    from cmgpipe.geometry.neighbours import cloud_noise_ratio
+    from cmgpipe.geometry.normal_filter import bilateral_normal_filter
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+
+    torch.manual_seed(5)
+    m = CMGNet(STRIDED).eval()
+    rule = {"k": 8, "angle_deg": 30, "iterations": 1}
+    save_weights(tmp_path / "f.pt", m, "tiny", {"inference": {"normal_filter": {**rule, "skip_below": 0.01}}})
+    save_weights(tmp_path / "plain.pt", m, "tiny")
+    clean = sphere_points(2000)
+    noisy = (clean * (1 + 0.03 * np.random.default_rng(6).normal(size=(2000, 1)))).astype(np.float32)
+    assert cloud_noise_ratio(clean, 32) < 0.01 <= cloud_noise_ratio(noisy, 32)
+    est = CMGNetEstimator(weights=str(tmp_path / "f.pt"), device="cpu")
+    plain = CMGNetEstimator(weights=str(tmp_path / "plain.pt"), device="cpu")
+    stats = {}
+    assert np.allclose(est.estimate(clean, stats=stats), plain.estimate(clean), atol=1e-6)  # below the gate
+    assert stats["normal_filter"] is False
+    raw = plain.estimate(noisy)
+    out = est.estimate(noisy, stats=stats)
+    assert stats["normal_filter"] is True
+    assert np.allclose(out, bilateral_normal_filter(noisy, raw, **rule), atol=1e-5)
+    q = np.arange(0, 2000, 50)
+    assert np.allclose(est.estimate(noisy, q), out[q], atol=1e-5)  # query rows: the same normals
+    off = CMGNetEstimator(weights=str(tmp_path / "f.pt"), device="cpu", normal_filter=False)
+    assert np.allclose(off.estimate(noisy), raw, atol=1e-6)
+    with pytest.raises(ConfigError, match="normal_filter"):
+        CMGNetEstimator(normal_filter="yes")

@@ -18,6 +18,7 @@ from cmgpipe.geometry.points import check_points
 
 log = logging.getLogger(__name__)
 FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
+FILTER_NOISE_K = 32  # neighbours of the normal filter's noise gate (the denoise gate's)
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
@@ -73,6 +74,11 @@ class CMGNetEstimator:
             those two disagree by at least this many degrees. None: the weights' metadata
             ``inference.refine_deg`` (chosen on validation shapes), else every view everywhere;
             0 runs every view on every point.
+        normal_filter: the bilateral normal filter after the network (``geometry.normal_filter``, with
+            the weights' metadata ``inference.normal_filter``: k, angle, passes, chosen on validation
+            shapes) on clouds whose noise ratio (``cloud_noise_ratio``, 32 neighbours) is at least its
+            ``skip_below``. None: as the metadata says (no filter when it names none); False: off.
+            With query points, the network also runs on the neighbours the filter reads.
     """
 
     weights: Optional[str] = None
@@ -88,6 +94,7 @@ class CMGNetEstimator:
     batch_size: int = 0
     views: Optional[int] = None
     refine_deg: Optional[float] = None
+    normal_filter: Optional[bool] = None
     name = "cmgnet"
 
     def __post_init__(self):
@@ -125,6 +132,8 @@ class CMGNetEstimator:
             not isinstance(self.refine_deg, (int, float)) or not self.refine_deg >= 0
         ):
             raise ConfigError(f"cmgnet: refine_deg must be an angle >= 0 degrees, got {self.refine_deg!r}")
+        if self.normal_filter is not None and not isinstance(self.normal_filter, bool):
+            raise ConfigError(f"cmgnet: normal_filter must be true or false, got {self.normal_filter!r}")
 
     def load(self):
         """(model, metadata) of the weights, from the process's model cache (``weights.MODELS``)."""
@@ -210,6 +219,26 @@ class CMGNetEstimator:
         d = default_sparse(meta)
         return int(d.get("seed_views") or views), int(d.get("refine_views") or views)
 
+    def filter_settings(self, points: np.ndarray, stats: Optional[dict] = None) -> dict:
+        """The normal filter's parameters for (N, 3) ``points`` ({} when it does not run): the weights'
+        ``inference.normal_filter`` unless ``normal_filter`` is False, and only where the cloud's noise
+        ratio reaches its ``skip_below``. ``stats`` receives ``normal_filter`` and, when measured,
+        ``filter_noise_ratio``."""
+        from cmgpipe.geometry.neighbours import cloud_noise_ratio
+        from cmgpipe.models.cmgnet.weights import default_normal_filter
+
+        d = {} if self.normal_filter is False else default_normal_filter(self.load()[1])
+        gate = float(d.pop("skip_below", 0.0))
+        if d and gate > 0 and len(points) > 2:
+            ratio = cloud_noise_ratio(points, FILTER_NOISE_K)
+            if stats is not None:
+                stats["filter_noise_ratio"] = ratio
+            if ratio < gate:
+                d = {}
+        if stats is not None:
+            stats["normal_filter"] = bool(d)
+        return d
+
     def estimate(
         self,
         points: np.ndarray,
@@ -218,10 +247,27 @@ class CMGNetEstimator:
         index=None,
     ):
         """(N, 3) points → (Q, 3) float32 unit normals (unoriented). ``stats`` receives
-        ``network_fraction`` (network runs per queried point), ``support_scale``, and with sparse
-        inference ``seeds``, ``refined`` and ``threshold_deg``. ``index``: ``self.patch_index(points)``
-        when the caller already built it."""
+        ``network_fraction`` (network runs per queried point), ``support_scale``, ``normal_filter``, and
+        with sparse inference ``seeds``, ``refined`` and ``threshold_deg``. ``index``:
+        ``self.patch_index(points)`` when the caller already built it."""
+        from cmgpipe.geometry.normal_filter import bilateral_normal_filter, filtered_at
+
         start = time.perf_counter()  # a time budget counts from here, torch's first import included
+        pts = check_points(points, 3)
+        smooth = self.filter_settings(pts, stats)
+        if not smooth:
+            return self._network_normals(pts, query, stats, index, start)
+        if query is None:
+            return bilateral_normal_filter(
+                pts, self._network_normals(pts, None, stats, index, start), **smooth
+            )
+        q = np.asarray(query, np.int64)
+        return filtered_at(
+            pts, q, lambda rows: self._network_normals(pts, rows, stats, index, start), **smooth
+        )
+
+    def _network_normals(self, points, query, stats, index, start):
+        """``estimate`` without the normal filter: the network (sparse where it applies) at ``query``."""
         from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used
         from cmgpipe.models.cmgnet.network import with_patch_support
         from cmgpipe.models.cmgnet.sparse import predict_sparse

@@ -65,6 +65,14 @@ def default_geodesic(meta: dict) -> int:
     return int(meta.get("inference", {}).get("geodesic", {}).get("degree", 0))
 
 
+def default_normal_filter(meta: dict) -> dict:
+    """Bilateral normal filter after the network an entry's metadata asks for (``inference.normal_filter``:
+    ``k``, ``angle_deg``, ``iterations``, ``skip_below``, chosen on validation shapes); {} when it names
+    none (no filter)."""
+    d = dict(meta.get("inference", {}).get("normal_filter", {}))
+    return {key: d[key] for key in ("k", "angle_deg", "iterations", "skip_below") if key in d}
+
+
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
     """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns
     the metadata."""

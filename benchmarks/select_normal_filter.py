@@ -1,0 +1,150 @@
+"""Choose the bilateral normal filter applied after an estimator (``geometry.normal_filter``) on the
+validation shapes (prints a table; ``--json``).
+
+Clouds: the validation shapes (``heldout.val_specs``) and the seed-99 procedural CAD parts (``--cad-parts``;
+none trained on), as ``--points`` area samples with Gaussian noise σ and as simulated multi-view laser
+scans (``scan:`` sources), for each σ of ``--noise``. Normals at every point from each estimator of
+``--estimators`` (CMG-Net: the weights' default inference; cached under ``--cache``), then every
+candidate filter (k neighbours, range angle θ₀, passes) with every noise gate (filter only a cloud whose
+``cloud_noise_ratio`` is at least the gate), scored by CND (RMS angle to the CND target over all points).
+Rule, per estimator: the lowest mean CND over every cloud; within 0.01° of it, the candidate that changes
+least (no filter, then the smaller k, fewer passes, the higher gate).
+
+    python benchmarks/select_normal_filter.py [--points 20000] [--noise 0,0.00125,0.006,0.012]
+        [--cad-parts 2] [--estimators cmgnet,pca] [--cache runs/nf] [--weights W.pt]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+from heldout import VAL_SEED, val_specs
+
+CAD_SEED = 99
+KS = (8, 16, 32)
+ANGLES = (15, 30, 45)
+PASSES = (1, 2)
+GATES = (0.0, 0.02, 0.05, 0.1)
+TIE_DEG = 0.01
+
+
+def candidates():
+    """[(name, params or None, gate, changes)]: ``changes`` orders ties (fewer first)."""
+    out = [("none", None, 0.0, (0,))]
+    for k, a, it, g in itertools.product(KS, ANGLES, PASSES, GATES):
+        p = {"k": k, "angle_deg": a, "iterations": it}
+        out.append((f"k={k} θ₀={a} passes={it} gate={g:g}", p, g, (1, k, it, -g)))
+    return out
+
+
+def validation_clouds(points, noise, cad_parts):
+    from cmgpipe.models.cmgnet.data import load_sources
+
+    specs = val_specs() + ([f"procedural:cad:{cad_parts}:{CAD_SEED}"] if cad_parts else [])
+    return load_sources(specs + [f"scan:{s}" for s in specs], points, noise, seed=VAL_SEED)
+
+
+def predict(name, est, cloud, cache):
+    """(N, 3) normals at every point of ``cloud``, from ``cache`` when it holds them."""
+    path = None
+    if cache is not None:
+        key = hashlib.sha256(f"{name}|{cloud.name}|{len(cloud.points)}|{cloud.points[:4]}".encode())
+        path = Path(cache) / f"{key.hexdigest()[:20]}.npy"
+        if path.exists():
+            return np.load(path)
+    n = est.estimate(cloud.points)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, n)
+    return n
+
+
+def file_sha(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def default_weights() -> Path:
+    from cmgpipe.models.cmgnet.weights import shipped_weights
+
+    return shipped_weights("fast")
+
+
+def rms_cnd(normals, cloud):
+    from cmgpipe.geometry.metrics import unoriented_angles_deg
+
+    return float(np.sqrt(np.mean(unoriented_angles_deg(normals, cloud.cnd) ** 2)))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--points", type=int, default=20_000)
+    ap.add_argument("--noise", default="0,0.00125,0.006,0.012")
+    ap.add_argument("--cad-parts", type=int, default=2)
+    ap.add_argument("--estimators", default="cmgnet,pca")
+    ap.add_argument("--weights", help="CMG-Net weights (default: the shipped entry)")
+    ap.add_argument("--cache", help="folder for the estimators' normals (reused across runs)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+
+    from cmgpipe.core.registry import ESTIMATORS
+    from cmgpipe.geometry.neighbours import cloud_noise_ratio, knn
+    from cmgpipe.geometry.normal_filter import bilateral_normal_filter
+    from cmgpipe.stages.denoise import NOISE_K
+
+    noise = [float(x) for x in a.noise.split(",") if x]
+    clouds = validation_clouds(a.points, noise, a.cad_parts)
+    ratios = [cloud_noise_ratio(c.points, NOISE_K) for c in clouds]
+    cands = candidates()
+    result = {"clouds": [c.name for c in clouds], "noise_ratio": ratios, "estimators": {}}
+    for name in a.estimators.split(","):
+        params = {"device": "cpu"} if name == "cmgnet" else {}
+        if name == "cmgnet" and a.weights:
+            params["weights"] = a.weights
+        est = ESTIMATORS.build(name, params)
+        tag = f"{name}:{file_sha(a.weights or default_weights()) if name == 'cmgnet' else ''}"
+        scores = {c[0]: [] for c in cands}
+        for cloud, ratio in zip(clouds, ratios):
+            base = predict(tag, est, cloud, a.cache)
+            nb = knn(cloud.points, cloud.points, max(KS))
+            filtered = {}
+            for cname, p, gate, _ in cands:
+                if p is None or ratio < gate:
+                    scores[cname].append(rms_cnd(base, cloud))
+                    continue
+                key = tuple(sorted(p.items()))
+                if key not in filtered:
+                    filtered[key] = rms_cnd(
+                        bilateral_normal_filter(cloud.points, base, neighbours=nb, **p), cloud
+                    )
+                scores[cname].append(filtered[key])
+        means = {c: float(np.mean(v)) for c, v in scores.items()}
+        best = min(means.values())
+        order = {c[0]: c[3] for c in cands}
+        chosen = min((c for c in means if means[c] <= best + TIE_DEG), key=lambda c: order[c])
+        result["estimators"][name] = {"per_cloud": scores, "mean": means, "chosen": chosen}
+    if a.json:
+        print(json.dumps(result))
+        return
+    print("| cloud | noise ratio |\n|---|---|")
+    for c, r in zip(clouds, ratios):
+        print(f"| {c.name} | {r:.4f} |")
+    for name, res in result["estimators"].items():
+        print(f"\n{name}: chosen {res['chosen']!r}\n")
+        top = sorted(res["mean"], key=res["mean"].get)[:12]
+        shown = ["none"] + [c for c in top if c != "none"]
+        levels = sorted({c.noise for c in clouds})
+        print("| candidate | " + " | ".join(f"σ={s:g}" for s in levels) + " | mean CND |")
+        print("|---|" + "---|" * (len(levels) + 1))
+        for c in shown:
+            per = res["per_cloud"][c]
+            by = [np.mean([v for v, cl in zip(per, clouds) if cl.noise == s]) for s in levels]
+            print(f"| {c} | " + " | ".join(f"{v:.2f}" for v in by) + f" | {res['mean'][c]:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
