@@ -3,13 +3,16 @@ shapes (prints markdown; ``--json`` for the raw result; ``--update-metadata`` wr
 weights' JSON metadata).
 
     python benchmarks/eval_normals.py [--weights PATH] [--queries 2000] [--points 100000] [--views 1,4]
-    [--seed 0] [--noise 0,0.00125,0.006,0.012] [--density stripes,gradient]
+    [--seed 0] [--noise 0,0.00125,0.006,0.012] [--density stripes,gradient] [--no-filter-row]
 
 Columns: PCPNet's four noise levels (``--noise``), then the noise-free density variants (``--density``;
 ``""``: none).
 
 The CMG-Net row "default" uses the weights' own inference settings (test-time views, adaptive
-``refine_deg``). ``--views``: one more row per view count, every view on every point.
+``refine_deg``, the normal filter where the cloud's noise ratio reaches its gate; with query points the
+network also runs on the neighbours the filter reads, up to k times the network time of the filter-free
+row). ``--views``: one more row per view count, every view on every point, otherwise the default.
+``--no-filter-row``: one more row, the default without its normal filter.
 """
 
 from __future__ import annotations
@@ -37,13 +40,24 @@ def main():
     ap.add_argument(
         "--density", default="stripes,gradient", help="comma-separated density variants, one column each"
     )
+    ap.add_argument(
+        "--no-filter-row",
+        action="store_true",
+        help="one more cmgnet row: the default without its normal filter",
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true")
     a = ap.parse_args()
 
     from cmgpipe.app.evaluate import evaluate, markdown_table
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
-    from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views, load_weights, shipped_weights
+    from cmgpipe.models.cmgnet.weights import (
+        default_normal_filter,
+        default_refine_deg,
+        default_views,
+        load_weights,
+        shipped_weights,
+    )
     from cmgpipe.models.jet import JetEstimator
 
     weights = a.weights or str(shipped_weights("fast"))
@@ -52,10 +66,17 @@ def main():
     label = f"{views} view{'s' if views > 1 else ''}"
     if refine is not None and views > 2:
         label += f", refine ≥ {refine:g}°"
+    smooth = default_normal_filter(meta)
+    if smooth:
+        label += f", normal filter k={smooth['k']} where noise ratio ≥ {smooth.get('skip_below', 0):g}"
     est = {
         "jet (k=64)": JetEstimator(k=64),
         f"cmgnet fast, default ({label})": CMGNetEstimator(weights=weights, device="cpu"),
     }
+    if a.no_filter_row and smooth:
+        est["cmgnet fast, default without the normal filter"] = CMGNetEstimator(
+            weights=weights, device="cpu", normal_filter=False
+        )
     for v in [int(x) for x in a.views.split(",")] if a.views else []:
         est[f"cmgnet fast, {v} view{'s' if v > 1 else ''}"] = CMGNetEstimator(
             weights=weights, device="cpu", views=v, refine_deg=0.0

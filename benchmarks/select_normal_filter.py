@@ -8,10 +8,13 @@ scans (``scan:`` sources), for each σ of ``--noise``. Normals at every point fr
 candidate filter (k neighbours, range angle θ₀, passes) with every noise gate (filter only a cloud whose
 ``cloud_noise_ratio`` is at least the gate), scored by CND (RMS angle to the CND target over all points).
 Rule, per estimator: the lowest mean CND over every cloud; within 0.01° of it, the candidate that changes
-least (no filter, then the smaller k, fewer passes, the higher gate).
+least (no filter, then the smaller k, fewer passes, the smaller θ₀, the higher gate).
 
     python benchmarks/select_normal_filter.py [--points 20000] [--noise 0,0.00125,0.006,0.012]
-        [--cad-parts 2] [--estimators cmgnet,pca] [--cache runs/nf] [--weights W.pt]
+        [--cad-parts 2] [--estimators cmgnet,pca] [--cache runs/nf] [--weights W.pt] [--update-metadata]
+
+``--update-metadata`` writes CMG-Net's choice into the weights' ``inference.normal_filter`` (which the
+``cmgnet`` estimator applies by default); no filter chosen removes it.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import argparse
 import hashlib
 import itertools
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +42,7 @@ def candidates():
     out = [("none", None, 0.0, (0,))]
     for k, a, it, g in itertools.product(KS, ANGLES, PASSES, GATES):
         p = {"k": k, "angle_deg": a, "iterations": it}
-        out.append((f"k={k} θ₀={a} passes={it} gate={g:g}", p, g, (1, k, it, -g)))
+        out.append((f"k={k} θ₀={a} passes={it} gate={g:g}", p, g, (1, k, it, a, -g)))
     return out
 
 
@@ -89,6 +93,7 @@ def main():
     ap.add_argument("--weights", help="CMG-Net weights (default: the shipped entry)")
     ap.add_argument("--cache", help="folder for the estimators' normals (reused across runs)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--update-metadata", action="store_true", help="write CMG-Net's choice into the weights")
     a = ap.parse_args()
 
     from cmgpipe.core.registry import ESTIMATORS
@@ -126,7 +131,14 @@ def main():
         best = min(means.values())
         order = {c[0]: c[3] for c in cands}
         chosen = min((c for c in means if means[c] <= best + TIE_DEG), key=lambda c: order[c])
-        result["estimators"][name] = {"per_cloud": scores, "mean": means, "chosen": chosen}
+        result["estimators"][name] = {
+            "per_cloud": scores,
+            "mean": means,
+            "chosen": chosen,
+            "params": next({**c[1], "skip_below": c[2]} if c[1] else None for c in cands if c[0] == chosen),
+        }
+    if a.update_metadata and "cmgnet" in result["estimators"]:
+        update_metadata(a.weights or default_weights(), result, " ".join(sys.argv[1:]))
     if a.json:
         print(json.dumps(result))
         return
@@ -144,6 +156,23 @@ def main():
             per = res["per_cloud"][c]
             by = [np.mean([v for v, cl in zip(per, clouds) if cl.noise == s]) for s in levels]
             print(f"| {c} | " + " | ".join(f"{v:.2f}" for v in by) + f" | {res['mean'][c]:.3f} |")
+
+
+def update_metadata(weights, result: dict, args: str) -> None:
+    """Write CMG-Net's chosen filter into the weights' ``inference.normal_filter`` (none: removed)."""
+    path = Path(weights).with_suffix(".json")
+    m = json.loads(path.read_text())
+    res = result["estimators"]["cmgnet"]
+    inference = m.setdefault("inference", {})
+    inference.pop("normal_filter", None)
+    if res["params"] is not None:
+        inference["normal_filter"] = {
+            **res["params"],
+            "selected_by": f"python benchmarks/select_normal_filter.py {args}".strip(),
+            "rule": f"lowest mean validation CND over every cloud; within {TIE_DEG:g} deg, fewest changes",
+            "validation_mean_cnd": {"none": res["mean"]["none"], "chosen": res["mean"][res["chosen"]]},
+        }
+    path.write_text(json.dumps(m, indent=2))
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from cmgpipe.geometry.points import check_points
 log = logging.getLogger(__name__)
 FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
 FILTER_NOISE_K = 32  # neighbours of the normal filter's noise gate (the denoise gate's)
+FILTER_SECONDS_PER_POINT = 2e-5  # time a budget keeps for the normal filter (1M points: 20 s; ~10 s here)
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
@@ -257,17 +258,18 @@ class CMGNetEstimator:
         smooth = self.filter_settings(pts, stats)
         if not smooth:
             return self._network_normals(pts, query, stats, index, start)
+        start -= FILTER_SECONDS_PER_POINT * len(pts)  # a time budget leaves the filter its time
+
+        def network(rows):
+            return self._network_normals(pts, rows, stats, index, start)
+
         if query is None:
-            return bilateral_normal_filter(
-                pts, self._network_normals(pts, None, stats, index, start), **smooth
-            )
-        q = np.asarray(query, np.int64)
-        return filtered_at(
-            pts, q, lambda rows: self._network_normals(pts, rows, stats, index, start), **smooth
-        )
+            return bilateral_normal_filter(pts, network(None), **smooth)
+        return filtered_at(pts, np.asarray(query, np.int64), network, **smooth)
 
     def _network_normals(self, points, query, stats, index, start):
-        """``estimate`` without the normal filter: the network (sparse where it applies) at ``query``."""
+        """``estimate`` without the normal filter: the network (sparse where it applies) at ``query``;
+        a time budget counts from ``start``."""
         from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used
         from cmgpipe.models.cmgnet.network import with_patch_support
         from cmgpipe.models.cmgnet.sparse import predict_sparse
