@@ -249,10 +249,10 @@ def test_fine_tune_keeps_the_init_entry_unless_an_epoch_validates_better(tmp_pat
     base.fit(progress=False)
     base.export(tmp_path / "base.pt")
     before = base.validate()["val_cnd"]
-    ruin = Trainer(config(init=str(tmp_path / "base.pt"), lr=50.0), train, val, tmp_path / "ruin")
+    ruin = Trainer(config(init=str(tmp_path / "base.pt"), lr=5000.0), train, val, tmp_path / "ruin")
     ruin.fit(progress=False)
     assert ruin.history[0]["epoch"] == -1 and abs(ruin.history[0]["val_cnd"] - before) < 1e-6
-    assert all(not h["val_cnd"] < before for h in ruin.history[1:])  # lr 50 destroys the weights
+    assert all(not h["val_cnd"] < before for h in ruin.history[1:])  # lr 5000 (50 in warm-up) destroys them
     info = ruin.export(tmp_path / "ruin.pt")
     assert info["training"]["selected"].startswith("init")
     assert info["training"]["samples_seen_total"] == 1 * 3 * 8  # the init entry's state: its patches only
