@@ -78,7 +78,7 @@ class CMGNetEstimator:
         normal_filter: the bilateral normal filter after the network (``geometry.normal_filter``, with
             the weights' metadata ``inference.normal_filter``: k, angle, passes, chosen on validation
             shapes) on clouds whose noise ratio (``cloud_noise_ratio``, 32 neighbours) is at least its
-            ``skip_below``. None: as the metadata says (no filter when it names none); False: off.
+            ``skip_below``. None or True: as the metadata says (no filter when it names none); False: off.
             With query points, the network also runs on the neighbours the filter reads.
     """
 
