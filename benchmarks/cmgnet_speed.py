@@ -76,6 +76,18 @@ def noisy_fandisk(n_points: int):
     return s.cloud.points, reference_normals(s)
 
 
+def network_rows(est, pts, q) -> int:
+    """Rows the network ran on for ``est.estimate(pts, q)``: ``q``, or with the normal filter their
+    neighbour rings (``normal_filter.filtered_at``), which a whole-cloud run does not pay per point."""
+    from cmgpipe.geometry.neighbours import knn
+
+    smooth = est.filter_settings(pts)
+    rows = np.unique(q)
+    for _ in range(int(smooth.get("iterations", 0)) if smooth else 0):
+        rows = np.union1d(rows, knn(pts, pts[rows], int(smooth["k"])).ravel())
+    return len(rows)
+
+
 def million(wpath, time_budget=None, default=True) -> dict:
     """The shipped default on 1M points of fandisk (noise 0.006): seconds, network fraction, and CND
     against the network on every point with the default views, both at 4,000 random points; with
@@ -87,12 +99,13 @@ def million(wpath, time_budget=None, default=True) -> dict:
     pts, ref = noisy_fandisk(1_000_000)
     q = np.sort(np.random.default_rng(3).choice(len(pts), 4000, replace=False))
     t = time.perf_counter()
-    dense = CMGNetEstimator(weights=str(wpath), device="cpu", seeds=1.0).estimate(pts, q)
+    every = CMGNetEstimator(weights=str(wpath), device="cpu", seeds=1.0)
+    dense = every.estimate(pts, q)
     dense_seconds = time.perf_counter() - t
     cnd_dense = rms(unoriented_angles_deg(dense, ref[q]))
     res = {
         "all_points_1m_cnd_deg": cnd_dense,
-        "all_points_1m_seconds_estimate": dense_seconds * len(pts) / len(q),
+        "all_points_1m_seconds_estimate": dense_seconds * len(pts) / network_rows(every, pts, q),
     }
     runs = (["default"] if default else []) + (["budget"] if time_budget else [])
     for run in runs:
