@@ -79,13 +79,12 @@ def noisy_fandisk(n_points: int):
 def network_rows(est, pts, q) -> int:
     """Rows the network ran on for ``est.estimate(pts, q)``: ``q``, or with the normal filter their
     neighbour rings (``normal_filter.filtered_at``), which a whole-cloud run does not pay per point."""
-    from cmgpipe.geometry.neighbours import knn
+    from cmgpipe.geometry.normal_filter import query_rings
 
     smooth = est.filter_settings(pts)
-    rows = np.unique(q)
-    for _ in range(int(smooth.get("iterations", 0)) if smooth else 0):
-        rows = np.union1d(rows, knn(pts, pts[rows], int(smooth["k"])).ravel())
-    return len(rows)
+    if not smooth:
+        return len(np.unique(q))
+    return len(query_rings(pts, q, int(smooth["k"]), int(smooth["iterations"]))[0][-1])
 
 
 def million(wpath, time_budget=None, default=True) -> dict:

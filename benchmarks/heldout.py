@@ -5,11 +5,14 @@ so a script that loads them itself sees exactly the clouds of ``eval_normals.py`
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List
+from typing import List, Optional
+
+import numpy as np
 
 from cmgpipe.app.evaluate import TEST_SEED, VAL_SEED  # noqa: F401  (re-exported for the scripts)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "meshes"
+CAD_SEED = 99  # validation CAD parts; the shipped weights were trained on procedural:cad:8:1
 
 
 def test_specs() -> List[str]:
@@ -20,3 +23,34 @@ def test_specs() -> List[str]:
 
 def val_specs() -> List[str]:
     return ["builtin:star"] + ([str(SHARED / "spot.obj")] if SHARED.exists() else [])
+
+
+def cad_specs(parts: int) -> List[str]:
+    """The ``parts`` procedural CAD parts the ``select_*`` scripts validate on (none: [])."""
+    return [f"procedural:cad:{parts}:{CAD_SEED}"] if parts else []
+
+
+def cached_normals(
+    name: str, params: dict, points: np.ndarray, cache: Optional[Path], key: str
+) -> np.ndarray:
+    """(N, 3) normals of ``points`` from the registered estimator ``name`` with ``params``, kept as a
+    ``.npy`` under ``cache`` (None: not kept) named by ``key``, the estimator and, for CMG-Net, its
+    weights' sha256, so a re-shipped entry is never read from an older entry's file."""
+    from cmgpipe.core.registry import ESTIMATORS
+
+    est = ESTIMATORS.build(name, params)
+    f = None
+    if cache is not None:
+        tag = name
+        if name == "cmgnet":
+            from cmgpipe.models.cmgnet.weights import MODELS, shipped_weights
+
+            tag += "_" + MODELS.digest(Path(est.weights or shipped_weights(est.preset)))[:16]
+        f = Path(cache) / f"{key.replace(' ', '_').replace('=', '')}_{tag}.npy"
+        if f.exists():
+            return np.load(f)
+    n = est.estimate(points)
+    if f is not None:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        np.save(f, n)
+    return n

@@ -26,12 +26,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from heldout import val_specs
+from heldout import cached_normals, cad_specs, val_specs
 
 from cmgpipe.geometry.neighbours import cloud_noise_ratio
 from cmgpipe.stages.denoise import NOISE_K
 
-CAD_SEED = 99  # the shipped weights were trained on procedural:cad:8:1
 GATES = (0.01, 0.02, 0.03, 0.05, 0.1, 0.2)
 CANDIDATES = {  # bilateral parameters (skip_below: the stage's noise gate); None: no denoising
     "none": None,
@@ -58,7 +57,7 @@ def clouds(points_list, noises, cad_parts: int):
     from cmgpipe.geometry.scanner import simulate_scan
     from cmgpipe.models.cmgnet.data import meshes_from_spec
 
-    specs = val_specs() + ([f"procedural:cad:{cad_parts}:{CAD_SEED}"] if cad_parts else [])
+    specs = val_specs() + cad_specs(cad_parts)
     meshes = [m for spec in specs for m in meshes_from_spec(spec)]
     for i, (mesh, name) in enumerate(meshes):
         diag = mesh.bbox_diagonal()
@@ -70,19 +69,6 @@ def clouds(points_list, noises, cad_parts: int):
             p, _, _ = sample_mesh(mesh, points, rng)
             p = (p + rng.normal(0, s * diag, p.shape)).astype(np.float32)
             yield tag, PointCloud(p), mesh
-
-
-def normals_for(est: str, cloud, cache: Path, key: str) -> np.ndarray:
-    from cmgpipe.core.registry import ESTIMATORS
-
-    f = cache / f"{key.replace(' ', '_').replace('=', '')}_{est}.npy" if cache else None
-    if f is not None and f.exists():
-        return np.load(f)
-    n = ESTIMATORS.build(est, {"device": "cpu"} if est == "cmgnet" else {}).estimate(cloud.points)
-    if f is not None:
-        f.parent.mkdir(parents=True, exist_ok=True)
-        np.save(f, n)
-    return n
 
 
 def run(points, noises, cad_parts, cache, estimators, candidates):
@@ -97,7 +83,7 @@ def run(points, noises, cad_parts, cache, estimators, candidates):
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
         ratio = cloud_noise_ratio(cloud.points, NOISE_K)
         for est in estimators:
-            n = normals_for(est, cloud, cache, name)
+            n = cached_normals(est, {"device": "cpu"} if est == "cmgnet" else {}, cloud.points, cache, name)
             oriented = S("orient", {"method": "propagate"}).apply(
                 base.replace(cloud=cloud.replace(normals=n))
             )

@@ -20,16 +20,14 @@ least (no filter, then the smaller k, fewer passes, the smaller θ₀, the highe
 from __future__ import annotations
 
 import argparse
-import hashlib
 import itertools
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
-from heldout import VAL_SEED, val_specs
+from heldout import VAL_SEED, cached_normals, cad_specs, val_specs
 
-CAD_SEED = 99
 KS = (8, 16, 32)
 ANGLES = (15, 30, 45)
 PASSES = (1, 2)
@@ -49,27 +47,8 @@ def candidates():
 def validation_clouds(points, noise, cad_parts):
     from cmgpipe.models.cmgnet.data import load_sources
 
-    specs = val_specs() + ([f"procedural:cad:{cad_parts}:{CAD_SEED}"] if cad_parts else [])
+    specs = val_specs() + cad_specs(cad_parts)
     return load_sources(specs + [f"scan:{s}" for s in specs], points, noise, seed=VAL_SEED)
-
-
-def predict(name, est, cloud, cache):
-    """(N, 3) normals at every point of ``cloud``, from ``cache`` when it holds them."""
-    path = None
-    if cache is not None:
-        key = hashlib.sha256(f"{name}|{cloud.name}|{len(cloud.points)}|{cloud.points[:4]}".encode())
-        path = Path(cache) / f"{key.hexdigest()[:20]}.npy"
-        if path.exists():
-            return np.load(path)
-    n = est.estimate(cloud.points)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.save(path, n)
-    return n
-
-
-def file_sha(path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def default_weights() -> Path:
@@ -78,10 +57,10 @@ def default_weights() -> Path:
     return shipped_weights("fast")
 
 
-def rms_cnd(normals, cloud):
-    from cmgpipe.geometry.metrics import unoriented_angles_deg
+def rms_cnd(normals, cloud) -> float:
+    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
 
-    return float(np.sqrt(np.mean(unoriented_angles_deg(normals, cloud.cnd) ** 2)))
+    return rms(unoriented_angles_deg(normals, cloud.cnd))
 
 
 def main():
@@ -96,7 +75,6 @@ def main():
     ap.add_argument("--update-metadata", action="store_true", help="write CMG-Net's choice into the weights")
     a = ap.parse_args()
 
-    from cmgpipe.core.registry import ESTIMATORS
     from cmgpipe.geometry.neighbours import cloud_noise_ratio, knn
     from cmgpipe.geometry.normal_filter import bilateral_normal_filter
     from cmgpipe.stages.denoise import NOISE_K
@@ -104,18 +82,16 @@ def main():
     noise = [float(x) for x in a.noise.split(",") if x]
     clouds = validation_clouds(a.points, noise, a.cad_parts)
     ratios = [cloud_noise_ratio(c.points, NOISE_K) for c in clouds]
+    neighbours = [knn(c.points, c.points, max(KS)) for c in clouds]
     cands = candidates()
     result = {"clouds": [c.name for c in clouds], "noise_ratio": ratios, "estimators": {}}
     for name in a.estimators.split(","):
         params = {"device": "cpu"} if name == "cmgnet" else {}
         if name == "cmgnet" and a.weights:
             params["weights"] = a.weights
-        est = ESTIMATORS.build(name, params)
-        tag = f"{name}:{file_sha(a.weights or default_weights()) if name == 'cmgnet' else ''}"
         scores = {c[0]: [] for c in cands}
-        for cloud, ratio in zip(clouds, ratios):
-            base = predict(tag, est, cloud, a.cache)
-            nb = knn(cloud.points, cloud.points, max(KS))
+        for cloud, ratio, nb in zip(clouds, ratios, neighbours):
+            base = cached_normals(name, params, cloud.points, a.cache, f"{cloud.name}_{len(cloud.points)}")
             filtered = {}
             for cname, p, gate, _ in cands:
                 if p is None or ratio < gate:

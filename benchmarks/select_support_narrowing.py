@@ -27,11 +27,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from heldout import VAL_SEED, val_specs
+from heldout import VAL_SEED, cad_specs, val_specs
 
 TRAINING_POINTS = 100_000
 FINE_K = 64
-CAD_SEED = 99  # the shipped weights were trained on procedural:cad:8:1
 STEP = 16  # supports rounded to this many ranks (fewer distinct networks to score)
 
 
@@ -72,7 +71,7 @@ def main():
     candidates = [
         (t, c, f) for f in _floats(a.fine_maxes) for t in _floats(a.targets) for c in _floats(a.cleans)[::-1]
     ]  # least narrowing first: np.argmin keeps the first of equal means
-    val = val_specs() + ([f"procedural:cad:{a.cad_parts}:{CAD_SEED}"] if a.cad_parts else [])
+    val = val_specs() + cad_specs(a.cad_parts)
     specs = val + ["scan:" + s for s in val]
     sizes = [TRAINING_POINTS] + ([a.points] if a.points != TRAINING_POINTS else [])
     rows = []

@@ -1,7 +1,8 @@
 """Weights entries side by side on the validation shapes (never the test shapes): CND per sampling density
-and noise level, one view, the entry's own patch support (widened where its support rule says so), the
-same query points for every entry. What "ship when validation improves" is decided on. ``--scans`` adds
-the validation shapes as simulated multi-view laser scans (``scan:`` sources, columns ``scan_N@σ``).
+and noise level, one view, no normal filter, the entry's own patch support (widened where its support rule
+says so), the same query points for every entry. What "ship when validation improves" is decided on.
+``--scans`` adds the validation shapes as simulated multi-view laser scans (``scan:`` sources,
+columns ``scan_N@σ``).
 
     python benchmarks/val_weights.py --weights OLD.pt,NEW.pt [--points 100000,20000] [--queries 1000]
     [--scans] [--sources procedural:cad:2:99]
@@ -41,7 +42,9 @@ def main():
     from cmgpipe.models.cmgnet.data import load_sources
 
     weights = [w for w in a.weights.split(",") if w]
-    estimators = {w: ESTIMATORS.build("cmgnet", {"device": "cpu", "weights": w, "views": 1}) for w in weights}
+    # the network alone: views and the normal filter are inference settings an entry inherits from its init
+    net = {"device": "cpu", "views": 1, "normal_filter": False}
+    estimators = {w: ESTIMATORS.build("cmgnet", {**net, "weights": w}) for w in weights}
     table = {w: {} for w in weights}
     specs = a.sources.split(",") if a.sources else val_specs()
     kinds = [("", specs)] + ([("scan_", [f"scan:{v}" for v in specs])] if a.scans else [])

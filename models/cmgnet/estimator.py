@@ -19,7 +19,7 @@ from cmgpipe.geometry.points import check_points
 log = logging.getLogger(__name__)
 FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
 FILTER_NOISE_K = 32  # neighbours of the normal filter's noise gate (the denoise gate's)
-FILTER_SECONDS_PER_POINT = 2e-5  # time a budget keeps for the normal filter (1M points: 20 s; ~10 s here)
+FILTER_SECONDS_PER_POINT = 2e-5  # time a budget keeps for the normal filter (500k points: 8.0 s here, shared)
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:

@@ -80,21 +80,28 @@ def filtered_at(
     ``bilateral_normal_filter`` of every point's normals at those rows, where ``estimate(idx)`` gives
     the unfiltered (len(idx), 3) normals and is asked only for the rows the passes read: the query's
     neighbours, and for each further pass their neighbours (rings grow by up to k per pass)."""
-    from cmgpipe.geometry.neighbours import knn
-
     pts = np.asarray(points, np.float32)
     k = int(min(k, len(pts)))
     query = np.asarray(query, np.int64)
     if k < 2 or iterations < 1:
         return estimate(query)
-    rings = [np.unique(query)]  # rings[i]: the rows pass (iterations − i) must produce
-    tables = []
-    for _ in range(iterations):
-        nb = knn(pts, pts[rings[-1]], k)
-        tables.append(nb)
-        rings.append(np.union1d(rings[-1], nb.ravel()))
+    rings, tables = query_rings(pts, query, k, iterations)
     normals = np.zeros((len(pts), 3), np.float32)
     normals[rings[-1]] = estimate(rings[-1])
     for i in range(iterations - 1, -1, -1):
         normals[rings[i]] = filter_pass(pts, normals, rings[i], tables[i], angle_deg)
     return normals[query]
+
+
+def query_rings(points: np.ndarray, query: np.ndarray, k: int, iterations: int):
+    """(rings, tables) for ``iterations`` filter passes at ``query`` rows of (N, 3) ``points``: rings[0]
+    the unique query rows, rings[i + 1] rings[i] with their k nearest neighbours (tables[i], (len(rings[i]),
+    k)). Pass ``iterations − i`` produces rings[i]; the last ring is every row the passes read."""
+    from cmgpipe.geometry.neighbours import knn
+
+    rings, tables = [np.unique(np.asarray(query, np.int64))], []
+    for _ in range(iterations):
+        nb = knn(points, points[rings[-1]], k)
+        tables.append(nb)
+        rings.append(np.union1d(rings[-1], nb.ravel()))
+    return rings, tables
