@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -26,6 +27,9 @@ class EstimateNormals(Stage):
     the other points keep no normal (zeros) and the cloud is not fit for reconstruction.
     ``tile_points``: a larger cloud is processed in tiles of about this many points
     (``cmgpipe.stages.tiled``; the same normals, bounded memory per tile).
+    The run's record gets what the estimator measured and decided (``details``: e.g. CMG-Net's
+    ``normal_filter``, ``filter_noise_ratio``, ``support_scale``, ``network_fraction``; with tiles,
+    ``tiles``, ``reruns`` and ``halo``).
     """
 
     method: str = "pca"
@@ -41,21 +45,44 @@ class EstimateNormals(Stage):
         cloud = state.require_cloud()
         est = build_estimator(self.method, self.params, state.device)
         query = cloud.indices if self.queries_only else None
+        stats: dict = {}
         if self.tile_points and len(cloud) > self.tile_points and query is None:
             normals = tiled_normals(
-                cloud.points, self.method, self.params, self.tile_points, device=state.device
+                cloud.points, self.method, self.params, self.tile_points, device=state.device, stats=stats
             )
         elif getattr(est, "needs_reference", False):
             normals = est.estimate(cloud.points, query, reference=reference_normals(state))
+        elif "stats" in inspect.signature(est.estimate).parameters:
+            normals = est.estimate(cloud.points, query, stats=stats)
         else:
             normals = est.estimate(cloud.points, query)
         if query is not None:
             full = np.zeros_like(cloud.points)
             full[query] = normals
             normals = full
-        return state.replace(
-            cloud=cloud.replace(normals=normals, meta={**cloud.meta, "normals": self.method})
-        )
+        meta = {**cloud.meta, "normals": self.method, "normals_stats": stats}
+        return state.replace(cloud=cloud.replace(normals=normals, meta=meta))
+
+    def details(self, state):
+        return dict(state.cloud.meta.get("normals_stats", {}))
 
     def summary(self, state):
-        return f"{describe(self.method, self.params)} normals for {len(state.cloud)} points"
+        line = f"{describe(self.method, self.params)} normals for {len(state.cloud)} points"
+        facts = _facts(self.details(state))
+        return f"{line} ({facts})" if facts else line
+
+
+def _facts(stats: dict) -> str:
+    """The estimator's decisions in words: ``"normal filter on (noise ratio 0.36), network on 6.2 %"``."""
+    out = []
+    if "normal_filter" in stats:
+        ratio = stats.get("filter_noise_ratio")
+        measured = f" (noise ratio {ratio:.3g})" if ratio is not None else ""
+        out.append(f"normal filter {'on' if stats['normal_filter'] else 'off'}{measured}")
+    if stats.get("support_scale", 1) != 1:
+        out.append(f"support ×{stats['support_scale']:.3g}")
+    if "network_fraction" in stats and stats["network_fraction"] < 1:
+        out.append(f"network on {100 * stats['network_fraction']:.1f} % of the points")
+    if stats.get("tiles"):
+        out.append(f"{stats['tiles']} tiles")
+    return ", ".join(out)

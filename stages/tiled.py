@@ -40,13 +40,31 @@ def estimate_tile(
     # index it builds for that serves the estimate too
     index = est.patch_index(points) if hasattr(est, "patch_index") else None
     reach_kw = index.halo_reach() if index is not None and hasattr(index, "halo_reach") else {}
+    reads, filter_short = filter_reads(est, points, owned, box, bounds)
     short, reach = halo_shortfall(
-        points, owned, box, bounds, k, None if index is None else index.kept, **reach_kw
+        points, reads, box, bounds, k, None if index is None else index.kept, **reach_kw
     )
+    short = max(short, filter_short)
     if short > 0:
         return {"short": short, "reach": reach}
     kw = {} if index is None else {"index": index}
     return {"normals": est.estimate(points, owned, **kw), "reach": reach}
+
+
+def filter_reads(est, points: np.ndarray, owned: np.ndarray, box: np.ndarray, bounds: np.ndarray):
+    """(rows, shortfall) for an estimator that filters its normals over neighbour rings (CMG-Net's normal
+    filter, decided before the tiles): the candidate rows whose estimate the owned points' filtered
+    normals read, and how far the halo falls short for the filter's own neighbour reads; (owned, 0.0)
+    for an estimator without one."""
+    from cmgpipe.geometry.normal_filter import query_rings
+
+    smooth = est.filter_settings(points) if hasattr(est, "filter_settings") else {}
+    if not smooth or len(owned) == 0:
+        return owned, 0.0
+    k = int(min(smooth["k"], len(points)))
+    rings, _ = query_rings(points, owned, k, int(smooth["iterations"]))
+    short, _ = halo_shortfall(points, rings[-2], box, bounds, k)
+    return rings[-1], short
 
 
 def bounding_box(points: np.ndarray, chunk: int = 4_000_000) -> np.ndarray:
@@ -143,7 +161,8 @@ def tiled_normals(
     untiled run's.
 
     ``out``: an (N, 3) float32 array (e.g. a memmap) to write into. ``stats`` receives ``tiles``,
-    ``reruns`` (tasks rerun with a wider halo) and ``halo`` (the widest halo used). An estimator's
+    ``reruns`` (tasks rerun with a wider halo) and ``halo`` (the widest halo used), and for CMG-Net
+    ``normal_filter``: whether its normal filter runs, decided once on the whole cloud. An estimator's
     ``time_budget`` is shared among the tiles by their owned points, as many at a time as the executor
     has workers."""
     params = dict(params or {})
@@ -151,6 +170,8 @@ def tiled_normals(
     if not hasattr(est, "support"):
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
+    if hasattr(est, "filter_settings"):  # one decision for the whole cloud, not one per tile
+        params["normal_filter"] = bool(est.filter_settings(points, stats))
     per_point = None
     if params.get("time_budget"):
         executor = executor or InProcess()

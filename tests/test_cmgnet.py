@@ -779,5 +779,46 @@ def test_estimator_normal_filter_follows_the_metadata_and_its_noise_gate(tmp_pat
     assert np.allclose(est.estimate(noisy, q), out[q], atol=1e-5)  # query rows: the same normals
     off = CMGNetEstimator(weights=str(tmp_path / "f.pt"), device="cpu", normal_filter=False)
     assert np.allclose(off.estimate(noisy), raw, atol=1e-6)
+    forced = CMGNetEstimator(weights=str(tmp_path / "f.pt"), device="cpu", normal_filter=True)  # no gate
+    assert np.allclose(
+        forced.estimate(clean), bilateral_normal_filter(clean, plain.estimate(clean), **rule), atol=1e-5
+    )
+    bare = CMGNetEstimator(
+        weights=str(tmp_path / "plain.pt"), device="cpu", normal_filter=True
+    )  # names no rule
+    assert np.allclose(bare.estimate(noisy), bilateral_normal_filter(noisy, raw, 16, 30.0, 1), atol=1e-5)
     with pytest.raises(ConfigError, match="normal_filter"):
         CMGNetEstimator(normal_filter="yes")
+
+
+def test_run_record_gives_the_estimators_decisions(tmp_path):
+    from cmgpipe.core.composition import Pipeline
+    from cmgpipe.core.data import PointCloud, State
+    from cmgpipe.stages.normals import EstimateNormals
+
+    torch.manual_seed(5)
+    rule = {"k": 8, "angle_deg": 30, "iterations": 1}
+    save_weights(
+        tmp_path / "f.pt",
+        CMGNet(STRIDED).eval(),
+        "tiny",
+        {"inference": {"normal_filter": {**rule, "skip_below": 0.01}}},
+    )
+    clean = sphere_points(2000)
+    noisy = (clean * (1 + 0.03 * np.random.default_rng(6).normal(size=(2000, 1)))).astype(np.float32)
+    params = {"weights": str(tmp_path / "f.pt"), "device": "cpu"}
+    for cloud, filtered in ((clean, False), (noisy, True)):
+        pipe = Pipeline([("n", EstimateNormals("cmgnet", params))])
+        _, report = pipe.run(State(cloud=PointCloud(cloud)))
+        rec = report.stages[0]
+        assert rec.details["normal_filter"] is filtered
+        assert (
+            rec.details["filter_noise_ratio"] >= 0.01
+            if filtered
+            else rec.details["filter_noise_ratio"] < 0.01
+        )
+        assert rec.details["network_fraction"] == 1.0
+        assert f"normal filter {'on' if filtered else 'off'} (noise ratio" in rec.summary
+        assert json.loads(report.to_json())["stages"][0]["details"]["normal_filter"] is filtered
+    _, report = Pipeline([("n", EstimateNormals("pca"))]).run(State(cloud=PointCloud(noisy)))
+    assert report.stages[0].details == {} and "(" not in report.stages[0].summary

@@ -122,15 +122,18 @@ def test_tiled_runs_share_a_time_budget_among_their_tiles_by_points(monkeypatch)
     assert np.allclose([b / m for b, m in seen], 2 * 40.0 / 20_000)
 
 
-@pytest.mark.parametrize("support_scale,geodesic", [(None, 0), (3.0, 0), (None, 10)])
-def test_tiled_cmgnet_gives_the_untiled_normals(support_scale, geodesic):
+@pytest.mark.parametrize(
+    "support_scale,geodesic,normal_filter",
+    [(None, 0, False), (3.0, 0, False), (None, 10, False), (None, 0, True)],
+)
+def test_tiled_cmgnet_gives_the_untiled_normals(support_scale, geodesic, normal_filter):
     p = noisy_shape("torus", 5000)
-    params = {"views": 1, "device": "cpu", "geodesic": geodesic}
+    params = {"views": 1, "device": "cpu", "geodesic": geodesic, "normal_filter": normal_filter}
     if support_scale:  # patches from a third of the points: the halo must hold their kept neighbours
         params["support_scale"] = support_scale
     stats = {}
     tiled = tiled_normals(p, "cmgnet", params, tile_points=600, stats=stats)
-    assert stats["tiles"] >= 8
+    assert stats["tiles"] >= 8 and stats["normal_filter"] is normal_filter
     assert unoriented_gap(tiled, build_estimator("cmgnet", params).estimate(p)) <= 1e-5
 
 

@@ -19,6 +19,7 @@ from cmgpipe.geometry.points import check_points
 log = logging.getLogger(__name__)
 FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
 FILTER_NOISE_K = 32  # neighbours of the normal filter's noise gate (the denoise gate's)
+FILTER_DEFAULTS = {"k": 16, "angle_deg": 30.0, "iterations": 1}  # normal_filter=True, weights naming none
 FILTER_SECONDS_PER_POINT = 2e-5  # time a budget keeps for the normal filter (500k points: 8.0 s here, shared)
 
 
@@ -78,8 +79,9 @@ class CMGNetEstimator:
         normal_filter: the bilateral normal filter after the network (``geometry.normal_filter``, with
             the weights' metadata ``inference.normal_filter``: k, angle, passes, chosen on validation
             shapes) on clouds whose noise ratio (``cloud_noise_ratio``, 32 neighbours) is at least its
-            ``skip_below``. None or True: as the metadata says (no filter when it names none); False: off.
-            With query points, the network also runs on the neighbours the filter reads.
+            ``skip_below``. None: as the metadata says (no filter when it names none); True: on whatever
+            the cloud's noise (the metadata's k, angle and passes, else 16, 30° and 1); False: off. With
+            query points, the network also runs on the neighbours the filter reads.
     """
 
     weights: Optional[str] = None
@@ -222,14 +224,16 @@ class CMGNetEstimator:
 
     def filter_settings(self, points: np.ndarray, stats: Optional[dict] = None) -> dict:
         """The normal filter's parameters for (N, 3) ``points`` ({} when it does not run): the weights'
-        ``inference.normal_filter`` unless ``normal_filter`` is False, and only where the cloud's noise
-        ratio reaches its ``skip_below``. ``stats`` receives ``normal_filter`` and, when measured,
-        ``filter_noise_ratio``."""
+        ``inference.normal_filter`` unless ``normal_filter`` is False, and (``normal_filter`` None) only
+        where the cloud's noise ratio reaches its ``skip_below``. ``stats`` receives ``normal_filter``
+        and, when measured, ``filter_noise_ratio``."""
         from cmgpipe.geometry.neighbours import cloud_noise_ratio
         from cmgpipe.models.cmgnet.weights import default_normal_filter
 
         d = {} if self.normal_filter is False else default_normal_filter(self.load()[1])
         gate = float(d.pop("skip_below", 0.0))
+        if self.normal_filter is True:
+            d, gate = {**FILTER_DEFAULTS, **d}, 0.0
         if d and gate > 0 and len(points) > 2:
             ratio = cloud_noise_ratio(points, FILTER_NOISE_K)
             if stats is not None:

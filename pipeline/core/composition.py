@@ -74,7 +74,8 @@ class Pipeline:
             dt = time.perf_counter() - t0
             summary = stage.summary(state)
             log.info("%-12s %-12s %6.2fs  %s", name, stage.type_name, dt, summary)
-            report.stages.append(StageRecord(name, stage.type_name, stage.get_params(), dt, summary))
+            details = jsonable(stage.details(state))
+            report.stages.append(StageRecord(name, stage.type_name, stage.get_params(), dt, summary, details))
         report.metrics = dict(state.metrics)
         return state, report
 

@@ -32,6 +32,7 @@ class StageRecord:
     params: Dict[str, Any]
     seconds: float
     summary: str
+    details: Dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass

@@ -3,7 +3,8 @@
 A stage is a small frozen dataclass: its fields are its parameters (set only in the
 constructor) and ``apply(state) -> state`` does the work, usually by calling a provider of one of
 the families (estimators, orienters, denoisers, reconstructors) or a pure array function.
-``summary(state)`` gives a one-line description of the result for the report.
+``summary(state)`` gives a one-line description of the result for the report, ``details(state)`` the
+figures behind it (a flat dict, e.g. what an estimator measured and decided).
 """
 
 from __future__ import annotations
@@ -27,6 +28,10 @@ class Stage:
     def summary(self, state: State) -> str:
         c = state.cloud
         return f"{len(c)} points" if c is not None else ""
+
+    def details(self, state: State) -> Dict[str, Any]:
+        """Figures of this stage's result for the run's record (empty unless a stage has some)."""
+        return {}
 
     def get_params(self) -> Dict[str, Any]:
         """The constructor parameters (scikit-learn's ``get_params``)."""
