@@ -172,6 +172,8 @@ def tiled_normals(
     k = est.support()
     if hasattr(est, "filter_settings"):  # one decision for the whole cloud, not one per tile
         params["normal_filter"] = bool(est.filter_settings(points, stats))
+        if stats is not None:
+            stats["normal_filter"] = params["normal_filter"]
     per_point = None
     if params.get("time_budget"):
         executor = executor or InProcess()

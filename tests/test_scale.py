@@ -137,6 +137,42 @@ def test_tiled_cmgnet_gives_the_untiled_normals(support_scale, geodesic, normal_
     assert unoriented_gap(tiled, build_estimator("cmgnet", params).estimate(p)) <= 1e-5
 
 
+def test_tiles_hold_a_normal_filters_reads(monkeypatch):
+    """An estimator that filters its normals over neighbour rings (as CMG-Net's normal filter does) reads
+    its neighbours' neighbourhoods too: the halo must hold them, and the filter is decided once."""
+    from cmgpipe.geometry.normal_filter import bilateral_normal_filter, filtered_at
+    from cmgpipe.stages import tiled
+
+    pca = build_estimator("pca", {"k": 8})
+    rule = {"k": 16, "angle_deg": 30.0, "iterations": 2}  # reads reach 2 rings of 16 beyond the 8 of PCA
+    decided = []
+
+    class Filtered:  # PCA k = 8, then two passes of the bilateral filter over 16 neighbours
+        def __init__(self, params):
+            self.on = params.get("normal_filter")
+
+        def support(self):
+            return 8
+
+        def filter_settings(self, points, stats=None):
+            decided.append(self.on)
+            return dict(rule) if self.on is not False else {}
+
+        def estimate(self, points, owned):
+            return filtered_at(points, owned, lambda idx: pca.estimate(points, idx), **rule)
+
+    monkeypatch.setattr(tiled, "build_estimator", lambda method, params, device: Filtered(dict(params)))
+    p = noisy_shape("fandisk", 9000)
+    stats = {}
+    out = tiled_normals(p, "cmgnet", {}, tile_points=1000, stats=stats)
+    assert stats["tiles"] >= 8 and stats["normal_filter"] is True
+    assert decided[0] is None and set(decided[1:]) == {True}  # measured on the cloud, then forced per tile
+    assert unoriented_gap(out, bilateral_normal_filter(p, pca.estimate(p), **rule)) <= 1e-5
+    monkeypatch.setattr(tiled, "filter_reads", lambda est, points, owned, box, bounds: (owned, 0.0))
+    short = tiled_normals(p, "cmgnet", {}, tile_points=1000)  # a halo for the owned points' reads alone
+    assert unoriented_gap(short, bilateral_normal_filter(p, pca.estimate(p), **rule)) > 1e-3
+
+
 def test_methods_without_a_bounded_neighbourhood_refuse_tiles():
     from cmgpipe.core.errors import ConfigError
 
