@@ -353,3 +353,39 @@ def test_geodesic_training_gathers_the_patches_inference_gathers():
         Trainer(config(), [TrainingCloud("s", p, n, n, 0.002)], [], "unused").train_clouds[0].index.geodesic
         == 0
     )
+
+
+def test_precise_bn_replaces_running_statistics_by_their_average_over_batches():
+    from cmgpipe.models.cmgnet.layers import Dense
+    from cmgpipe.models.cmgnet.train import precise_bn
+
+    torch.manual_seed(0)
+    layer = Dense(3, 4).eval()
+    layer.bn.running_mean.fill_(7.0)  # stale statistics
+    batches = [torch.randn(16, 3) * (i + 1) + i for i in range(5)]
+    assert precise_bn(layer, iter(batches)) == 5
+    with torch.no_grad():
+        pre = [layer.linear(x) for x in batches]
+    assert torch.allclose(layer.bn.running_mean, torch.stack([p.mean(0) for p in pre]).mean(0), atol=1e-5)
+    assert torch.allclose(layer.bn.running_var, torch.stack([p.var(0) for p in pre]).mean(0), atol=1e-4)
+    assert not layer.training and layer.bn.momentum == 0.1  # mode and momentum restored
+
+
+def test_export_with_precise_bn_records_it_and_keeps_the_weights(tmp_path):
+    train, val = clouds()
+    t = Trainer(config(epochs=1), train, val, tmp_path / "run")
+    t.fit(progress=False)
+    before = {k: v.detach().clone() for k, v in t.model.state_dict().items()}
+    info = t.export(tmp_path / "w.pt", use_best=False, bn_batches=2)
+    rec = info["training"]["precise_bn"]
+    assert rec["batches"] == 2 and rec["patches"] == 16 and rec["val_after"] > 0
+    model, _ = load_weights(tmp_path / "w.pt")
+    stats = ("running_mean", "running_var", "num_batches_tracked")
+    for name, b in model.state_dict().items():
+        assert torch.equal(t.model.state_dict()[name].cpu(), b)  # the entry holds the recomputed state
+        if not name.endswith(stats):
+            assert torch.equal(before[name].cpu(), b)  # learned parameters untouched
+    assert not torch.equal(
+        before["encoder.qstn.point_mlp.0.bn.running_mean"].cpu(),
+        model.state_dict()["encoder.qstn.point_mlp.0.bn.running_mean"],
+    )

@@ -29,6 +29,7 @@ from cmgpipe.models.cmgnet.weights import load_weights, save_weights, sha256
 
 log = logging.getLogger(__name__)
 INHERITED = ("inference", "inference_patch_support")  # init-entry metadata a fine-tune's export keeps
+BN_DRAW = 1_000_000  # the patch draw precise BatchNorm reads: beyond every epoch's draw
 
 
 def lr_factor(epoch: int, epochs: int) -> float:
@@ -61,6 +62,30 @@ class TrainConfig:
     init: Optional[str] = None  # weights entry to start from (fine-tuning); recorded with its sha256
     phase_jitter: bool = False  # each batch's strided patch ranks at a random phase (the test-time views)
     geodesic: int = 0  # patches on the query's own sheet along this neighbour graph (inference's --geodesic)
+
+
+def precise_bn(model: torch.nn.Module, batches) -> int:
+    """Replace every BatchNorm's running statistics by their plain average over ``batches`` (an iterable
+    of model inputs, e.g. (B, N, 3) patches), computed with the model's current weights in training
+    mode without gradients: the population statistics eval mode assumes, instead of the momentum
+    average of the last training steps. Returns how many batches were read; the model's mode and
+    each layer's momentum are restored."""
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    momenta, mode, n = [m.momentum for m in bns], model.training, 0
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average: every batch counts the same
+    model.train()
+    try:
+        with torch.no_grad():
+            for x in batches:
+                model(x)
+                n += 1
+    finally:
+        for m, mom in zip(bns, momenta):
+            m.momentum = mom
+        model.train(mode)
+    return n
 
 
 class Trainer:
@@ -295,12 +320,16 @@ class Trainer:
         use_best: bool = True,
         half: bool = False,
         command: Optional[str] = None,
+        bn_batches: int = 0,
     ) -> dict:
         """Write a weights entry (best validation state by default) with its training record
-        (``command``: the command line that started the run, when known)."""
+        (``command``: the command line that started the run, when known). ``bn_batches``: first
+        recompute the exported state's BatchNorm statistics over that many training batches
+        (``precise_bn``), recorded with the validation before and after in ``training.precise_bn``."""
         best = self.run_dir / "best.pt"
         if use_best and best.exists():
             self.model.load_state_dict(torch.load(best, map_location=self.device, weights_only=True))
+        precise = self.recompute_bn(bn_batches) if bn_batches else None
         init = dict(self.init_meta or {})
         inherit = init.pop("inherit", None) or {}
         model = with_patch_support(
@@ -324,11 +353,34 @@ class Trainer:
                 **({"init": init} if init else {}),
                 **({"command": command} if command else {}),
                 "selected": self._selected(use_best and best.exists()),
+                **({"precise_bn": precise} if precise else {}),
             },
             **kept,
             **(meta or {}),
         }
         return save_weights(path, model, self.cfg.preset, info, half=half)
+
+    def recompute_bn(self, batches: int) -> dict:
+        """``precise_bn`` on the model over ``batches`` training batches (one draw of patches that no
+        epoch of this run draws) → {"batches", "patches", "val_before", "val_after"} (validation CND)."""
+        cfg = self.cfg
+        before = self.validate().get("val_cnd")
+        draw = self.sampler.epoch_draw(BN_DRAW)
+        n = max(1, min(int(batches), len(draw) // cfg.batch_size))
+
+        def patches():
+            for i in range(n):
+                p, _, _ = self.sampler.patches(
+                    draw[i * cfg.batch_size : (i + 1) * cfg.batch_size], self.ranks, cfg.target
+                )
+                yield p.to(self.device)
+
+        with torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(self.torch_rng)
+            read = precise_bn(self.model, patches())
+        after = self.validate().get("val_cnd")
+        log.info("precise BatchNorm over %d batches: validation CND %s -> %s", read, before, after)
+        return {"batches": read, "patches": read * cfg.batch_size, "val_before": before, "val_after": after}
 
     def _best_entry(self) -> Optional[dict]:
         """The history entry whose state ``best.pt`` holds: the first with the lowest validation CND

@@ -50,7 +50,13 @@ FINITE_POSITIVE = _FinitePositive()
     "--val", "val", multiple=True, help="Validation source (held-out shapes), same forms as --data."
 )
 @click.option("--preset", type=click.Choice(["paper", "fast"]), default="fast", show_default=True)
-@click.option("--epochs", type=click.IntRange(min=1), default=20, show_default=True)
+@click.option(
+    "--epochs",
+    type=click.IntRange(min=0),
+    default=20,
+    show_default=True,
+    help="0 with --init: no training step (validate the init entry; e.g. for --precise-bn).",
+)
 @click.option("--iters-per-epoch", type=click.IntRange(min=1), default=200, show_default=True)
 @click.option(
     "--batch-size", type=click.IntRange(min=2), default=64, show_default=True, help="At least 2 (BatchNorm)."
@@ -124,6 +130,14 @@ FINITE_POSITIVE = _FinitePositive()
     help="Gather patches on the query's own sheet along this degree's neighbour graph (0: Euclidean).",
 )
 @click.option("--half", is_flag=True, help="Store exported weights as float16.")
+@click.option(
+    "--precise-bn",
+    "bn_batches",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Before --export: recompute BatchNorm statistics over this many training batches.",
+)
 def train(
     data,
     val,
@@ -149,6 +163,7 @@ def train(
     select,
     geodesic,
     half,
+    bn_batches,
 ):
     """Train CMG-Net with the CND target (full loss, Adam, warm-up + cosine), checkpointing and resuming."""
     import torch
@@ -186,6 +201,8 @@ def train(
             raise CmgpipeError(f"{folder}: already holds a run; use --resume {folder}")
         if not data:
             raise CmgpipeError("give at least one --data source")
+        if epochs == 0 and not init:
+            raise CmgpipeError("--epochs 0 trains nothing: give --init ENTRY to validate or re-export")
         noise_levels, val_levels = _levels("--noise", noise), _levels("--val-noise", val_noise)
         points = _counts("--points", points)
         val_counts = _counts("--val-points", val_points) if val_points else points
@@ -237,7 +254,9 @@ def train(
     result = trainer.fit(progress=not o.quiet)
     click.echo(json.dumps(result))
     if export_path:
-        info = trainer.export(Path(export_path), half=half, command=command, use_best=select == "best")
+        info = trainer.export(
+            Path(export_path), half=half, command=command, use_best=select == "best", bn_batches=bn_batches
+        )
         click.echo(f"exported {export_path} ({info['num_params']} parameters, sha256 {info['sha256'][:12]})")
 
 
