@@ -1,7 +1,8 @@
 """Orientation on noisy multi-view scans: shapes × estimators × orientation methods → orientation errors,
 uncertainty (no ground truth needed), and the reconstructed surface (each ``--denoise`` setting: ``gated``,
 the default bilateral denoising skipped on clouds below the stage's noise gate, ``always`` or ``none``;
-Open3D Poisson depth 8; SMD and F-score against the exact mesh).
+Open3D Poisson depth 8; SMD and F-score against the exact mesh, F at 1 % of the diagonal and at the tighter
+0.5 % and 0.2%, where the headline one saturates).
 Prints a markdown table; ``--json`` one object.
 
 Scans are simulated (``cmgpipe.geometry.scanner``: 6 scanners, range noise and misregistration as given)
@@ -64,6 +65,7 @@ DENOISE = {  # --denoise names → denoise stage settings ("none": no stage)
 def run(points: int, noise: float, estimators, orienters, denoisers=("gated",)):
     from cmgpipe.core.composition import Pipeline
     from cmgpipe.core.data import State
+    from cmgpipe.core.metric_table import FSCORE_THRESHOLDS, fscore_key
     from cmgpipe.core.registry import ESTIMATORS
     from cmgpipe.core.specs import parse_spec
     from cmgpipe.core.stage import stage_from_config as S
@@ -103,6 +105,7 @@ def run(points: int, noise: float, estimators, orienters, denoisers=("gated",)):
                         "orientation_uncertainty": m.get("orientation_uncertainty"),
                         "smd": m.get("smd"),
                         "fscore": m.get("fscore"),
+                        **{fscore_key(t): m.get(fscore_key(t)) for t in FSCORE_THRESHOLDS},
                     }
                 )
                 print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
@@ -110,9 +113,15 @@ def run(points: int, noise: float, estimators, orienters, denoisers=("gated",)):
 
 
 def markdown(rows) -> str:
+    from cmgpipe.core.metric_table import FSCORE_THRESHOLDS, fscore_key
+
+    tight = [fscore_key(t) for t in sorted(FSCORE_THRESHOLDS, reverse=True)]
     head = (
         "| scan | points | normals | CND | normals s | orientation | denoise | errors | uncertain | "
-        "orient s | SMD | F-score |\n|---|---|---|---|---|---|---|---|---|---|---|---|"
+        "orient s | SMD | F-score | "
+        + " | ".join(f"F@{t * 100:g}%" for t in sorted(FSCORE_THRESHOLDS, reverse=True))
+        + " |\n|"
+        + "---|" * (12 + len(tight))
     )
     lines = [head]
     for r in rows:
@@ -121,7 +130,7 @@ def markdown(rows) -> str:
             f"{r['normals_seconds']:.1f} | {r['orient']} | {r['denoise']} | "
             f"{100 * r['orientation_error_rate']:.2f} % | "
             f"{100 * r['orientation_uncertainty']:.2f} % | {r['orient_seconds']:.2f} | {r['smd']:.5f} | "
-            f"{r['fscore']:.4f} |"
+            f"{r['fscore']:.4f} | " + " | ".join(f"{r[k]:.4f}" for k in tight) + " |"
         )
     for est in dict.fromkeys(r["estimator"] for r in rows):
         for orient, den in dict.fromkeys((r["orient"], r["denoise"]) for r in rows):
@@ -131,7 +140,9 @@ def markdown(rows) -> str:
                 f"{orient} | {den} | "
                 f"{100 * np.mean([r['orientation_error_rate'] for r in sel]):.2f} % | "
                 f"{100 * np.mean([r['orientation_uncertainty'] for r in sel]):.2f} % | | "
-                f"{np.mean([r['smd'] for r in sel]):.5f} | {np.mean([r['fscore'] for r in sel]):.4f} |"
+                f"{np.mean([r['smd'] for r in sel]):.5f} | {np.mean([r['fscore'] for r in sel]):.4f} | "
+                + " | ".join(f"{np.mean([r[k] for r in sel]):.4f}" for k in tight)
+                + " |"
             )
     return "\n".join(lines)
 
