@@ -171,9 +171,9 @@ def tiled_normals(
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
     if hasattr(est, "filter_settings"):  # one decision for the whole cloud, not one per tile
-        params["normal_filter"] = bool(est.filter_settings(points, stats))
+        params["normal_filter"] = decided = bool(est.filter_settings(points, stats))
         if stats is not None:
-            stats["normal_filter"] = params["normal_filter"]
+            stats["normal_filter"] = decided
     per_point = None
     if params.get("time_budget"):
         executor = executor or InProcess()

@@ -375,9 +375,7 @@ class Trainer:
                 )
                 yield p.to(self.device)
 
-        with torch.random.fork_rng(devices=[]):
-            torch.set_rng_state(self.torch_rng)
-            read = precise_bn(self.model, patches())
+        read = precise_bn(self.model, patches())  # draws no torch random numbers
         after = self.validate().get("val_cnd")
         log.info("precise BatchNorm over %d batches: validation CND %s -> %s", read, before, after)
         return {"batches": read, "patches": read * cfg.batch_size, "val_before": before, "val_after": after}
