@@ -73,7 +73,7 @@ class EstimateNormals(Stage):
 
 
 def _facts(stats: dict) -> str:
-    """The estimator's decisions in words: ``"normal filter on (noise ratio 0.36), network on 6.2 %"``."""
+    """The estimator's decisions in words, e.g. ``"normal filter on (noise ratio R), network on F %"``."""
     out = []
     if "normal_filter" in stats:
         ratio = stats.get("filter_noise_ratio")
