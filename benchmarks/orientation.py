@@ -6,12 +6,16 @@ Open3D Poisson depth 8; SMD and F-score against the exact mesh, F at 1 % of the 
 Prints a markdown table; ``--json`` one object.
 
 Scans are simulated (``cmgpipe.geometry.scanner``: 6 scanners, range noise and misregistration as given)
-from meshes that no shipped weights were trained or selected on, plus the Stanford bunny's real range
-scans (``bun.conf``, subsampled) when ``../shared`` is present. ``--million``: seconds to orient a
-1M-point cloud with ``propagate`` and with Open3D's ``orient_normals_consistent_tangent_plane`` (same k),
-each in its own process with a time limit.
+from meshes that no shipped weights were trained on: ``--split test`` (the default) the built-in cylinder
+and genus2, the shared fandisk and rocker arm and ``--cad`` procedural CAD parts (``SPLITS``), plus the
+Stanford bunny's real range scans (``bun.conf``, subsampled) when ``../shared`` is present; ``--split val``
+the validation shapes (star, spot, CAD parts of the validation seed) that orientation settings are
+selected on. ``--orient`` takes orienter specs (``propagate:vote_rounds=0``). ``--million``: seconds to
+orient a 1M-point cloud with ``propagate`` and with Open3D's ``orient_normals_consistent_tangent_plane``
+(same k), each in its own process with a time limit.
 
     python benchmarks/orientation.py [--points 40000] [--noise 0.006] [--estimators pca,cmgnet] [--million]
+        [--cad 4] [--split test|val]
     python benchmarks/orientation.py --estimators "pca:k=64,cmgnet:views=1,cmgnet:weights=my.pt"
     python benchmarks/orientation.py --million --no-table
     python benchmarks/orientation.py --orient propagate,oracle --denoise gated,always,none
@@ -28,23 +32,31 @@ import time
 from pathlib import Path
 
 import numpy as np
+from heldout import CAD_SEED
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-TEST_MESHES = ("meshes/libigl_fandisk.off", "meshes/rocker-arm.obj")  # held out of training and validation
-BUILTIN = ("cylinder", "genus2")
+SPLITS = {  # split → (built-in shapes, ../shared meshes, seed of its procedural CAD parts)
+    "test": (("cylinder", "genus2"), ("meshes/libigl_fandisk.off", "meshes/rocker-arm.obj"), 2027),
+    "val": (("star",), ("meshes/spot.obj",), CAD_SEED),
+}  # no training stage draws any of them; the test parts' seed (2027) no selection script draws either
 
 
-def scans(points: int, noise: float):
+def scans(points: int, noise: float, cad: int = 0, split: str = "test"):
     from cmgpipe.core.data import PointCloud
     from cmgpipe.core.io import read_cloud, read_mesh
+    from cmgpipe.geometry.procedural import random_cad_parts
     from cmgpipe.geometry.scanner import simulate_scan
     from cmgpipe.geometry.shapes import make_shape
 
-    meshes = [(name, make_shape(name)) for name in BUILTIN]
-    meshes += [(Path(m).stem, read_mesh(SHARED / m)) for m in TEST_MESHES if (SHARED / m).exists()]
+    builtin, shared, cad_seed = SPLITS[split]
+    meshes = [(name, make_shape(name)) for name in builtin]
+    meshes += [(Path(m).stem, read_mesh(SHARED / m)) for m in shared if (SHARED / m).exists()]
+    meshes += [(m.meta["shape"], m) for m in random_cad_parts(cad, cad_seed)]
     for i, (name, mesh) in enumerate(meshes):
-        s = simulate_scan(mesh, points, 6, noise, noise / 3, seed=10 + i)
+        s = simulate_scan(mesh, points, 6, noise, noise / 3, seed=(10 if split == "test" else 1010) + i)
         yield name, PointCloud(s["points"], gt_normals=s["normals"], origin=s["origins"]), mesh
+    if split != "test":
+        return
     conf = SHARED / "scans" / "stanford_bunny_range" / "bun.conf"
     if conf.exists():
         c = read_cloud(conf)
@@ -62,7 +74,7 @@ DENOISE = {  # --denoise names → denoise stage settings ("none": no stage)
 }
 
 
-def run(points: int, noise: float, estimators, orienters, denoisers=("gated",)):
+def run(points: int, noise: float, estimators, orienters, denoisers=("gated",), cad: int = 0, split="test"):
     from cmgpipe.core.composition import Pipeline
     from cmgpipe.core.data import State
     from cmgpipe.core.metric_table import FSCORE_THRESHOLDS, fscore_key
@@ -71,7 +83,7 @@ def run(points: int, noise: float, estimators, orienters, denoisers=("gated",)):
     from cmgpipe.core.stage import stage_from_config as S
 
     rows = []
-    for name, cloud, mesh in scans(points, noise):
+    for name, cloud, mesh in scans(points, noise, cad, split):
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
         for est in estimators:
             method, params = parse_spec(est)
@@ -83,7 +95,7 @@ def run(points: int, noise: float, estimators, orienters, denoisers=("gated",)):
             with_normals = base.replace(cloud=cloud.replace(normals=normals))
             for orient, denoise in itertools.product(orienters, denoisers):
                 steps = [
-                    ("orient", S("orient", {"method": orient})),
+                    ("orient", S("orient", dict(zip(("method", "params"), parse_spec(orient))))),
                     ("score_normals", S("score_normals")),
                     *([] if denoise == "none" else [("denoise", S("denoise", DENOISE[denoise]))]),
                     ("reconstruct", S("reconstruct")),
@@ -102,6 +114,7 @@ def run(points: int, noise: float, estimators, orienters, denoisers=("gated",)):
                         "normals_seconds": est_s,
                         "orient_seconds": rep.stages[0].seconds,
                         "orientation_error_rate": m.get("orientation_error_rate"),
+                        "orientation_flip_rate": m.get("orientation_flip_rate"),
                         "orientation_uncertainty": m.get("orientation_uncertainty"),
                         "smd": m.get("smd"),
                         "fscore": m.get("fscore"),
@@ -117,18 +130,18 @@ def markdown(rows) -> str:
 
     tight = [fscore_key(t) for t in sorted(FSCORE_THRESHOLDS, reverse=True)]
     head = (
-        "| scan | points | normals | CND | normals s | orientation | denoise | errors | uncertain | "
+        "| scan | points | normals | CND | normals s | orientation | denoise | errors | flips | uncertain | "
         "orient s | SMD | F-score | "
         + " | ".join(f"F@{t * 100:g}%" for t in sorted(FSCORE_THRESHOLDS, reverse=True))
         + " |\n|"
-        + "---|" * (12 + len(tight))
+        + "---|" * (13 + len(tight))
     )
     lines = [head]
     for r in rows:
         lines.append(
             f"| {r['scan']} | {r['points']} | {r['estimator']} | {r['normal_cnd_deg']:.1f}° | "
             f"{r['normals_seconds']:.1f} | {r['orient']} | {r['denoise']} | "
-            f"{100 * r['orientation_error_rate']:.2f} % | "
+            f"{100 * r['orientation_error_rate']:.2f} % | {100 * r['orientation_flip_rate']:.2f} % | "
             f"{100 * r['orientation_uncertainty']:.2f} % | {r['orient_seconds']:.2f} | {r['smd']:.5f} | "
             f"{r['fscore']:.4f} | " + " | ".join(f"{r[k]:.4f}" for k in tight) + " |"
         )
@@ -139,6 +152,7 @@ def markdown(rows) -> str:
                 f"| **mean** | | {est} | {np.mean([r['normal_cnd_deg'] for r in sel]):.1f}° | | "
                 f"{orient} | {den} | "
                 f"{100 * np.mean([r['orientation_error_rate'] for r in sel]):.2f} % | "
+                f"{100 * np.mean([r['orientation_flip_rate'] for r in sel]):.2f} % | "
                 f"{100 * np.mean([r['orientation_uncertainty'] for r in sel]):.2f} % | | "
                 f"{np.mean([r['smd'] for r in sel]):.5f} | {np.mean([r['fscore'] for r in sel]):.4f} | "
                 + " | ".join(f"{np.mean([r[k] for r in sel]):.4f}" for k in tight)
@@ -192,6 +206,8 @@ def main():
     ap.add_argument("--estimators", default="pca,cmgnet")
     ap.add_argument("--orient", default="mst,viewpoint,propagate")
     ap.add_argument("--denoise", default="gated", help="gated (the default), always, none; comma-separated")
+    ap.add_argument("--cad", type=int, default=4, help="held-out procedural CAD parts to scan (0: none)")
+    ap.add_argument("--split", choices=sorted(SPLITS), default="test", help="val: the shapes to select on")
     ap.add_argument("--million", action="store_true")
     ap.add_argument("--no-table", action="store_true", help="only the 1M-point timing (with --million)")
     ap.add_argument("--limit", type=float, default=600.0, help="seconds allowed per 1M-point orientation")
@@ -207,7 +223,15 @@ def main():
     rows = (
         []
         if a.no_table
-        else run(a.points, a.noise, split_specs(a.estimators), a.orient.split(","), a.denoise.split(","))
+        else run(
+            a.points,
+            a.noise,
+            split_specs(a.estimators),
+            split_specs(a.orient),
+            a.denoise.split(","),
+            a.cad,
+            a.split,
+        )
     )
     res = {"rows": rows}
     if a.million:

@@ -3,7 +3,8 @@
 - ``mst``: sign propagation over a minimum spanning tree of the kNN graph (Hoppe et al. 1992) within each
   smooth patch (neighbours within 32°, near each other's tangent planes); across creases and thin parts,
   each pair of patches takes the sign that the reflection rule votes for over all the edges between them
-  (``orient_patches``). Assumes a sampled surface; O(N k log N). Each connected part's highest point faces +z.
+  (``orient_patches``). Assumes a sampled surface; O(N k log N). Each connected part faces +z at its
+  top: its highest 5 % of points' normals point up on the whole.
 - ``propagate``: ``mst``, then each part's sign from its scanners when they are known (the |cos|-weighted
   majority of its points faces the scanner that saw them), then a local sign vote that removes isolated
   flips; parts whose signs stay uncertain are named in a warning. Same cost as ``mst`` plus two kNN passes.
@@ -30,6 +31,8 @@ from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
 
 log = logging.getLogger(__name__)
 CREASE_COS = 0.85  # neighbours whose normals are more than 32° apart are in different patches
+INTERIOR = 0.5  # a point joins a patch only when this fraction of its neighbours joins it smoothly
+TOP_CAP = 0.05  # each part's highest 5 % of points decide which way is up
 EDGE_BLOCK = 1 << 20  # edges per block of the tree's weight computation
 ROW_BLOCK = 1 << 16  # points per block of the sign vote
 
@@ -112,13 +115,17 @@ def orient_patches(
     points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray
 ) -> Tuple[np.ndarray, np.ndarray]:
     """Consistent signs in two levels. Smooth patches: connected by the edges whose normals are within 32°
-    (|cos| ≥ ``CREASE_COS``) and that lie near both points' tangent planes (``rise`` < 0.5); inside each,
-    Hoppe propagation over the minimum spanning tree, which is reliable there. Across creases and thin
-    parts a single edge's dot product is near zero or wrong, so each pair of neighbouring patches sums
-    ``reflection_agreement`` over every edge between them, and a maximum spanning tree of those sums
-    (most confident first) fixes the patches' relative signs. Each connected part's highest point then
-    faces +z. Normals that turn gradually across creases (PCA's) leave few edges between patches, and
-    the result is close to one Hoppe tree's.
+    (|cos| ≥ ``CREASE_COS``) and that lie near both points' tangent planes (``rise`` < 0.5), between
+    interior points (at least ``INTERIOR`` of a point's neighbours joined to it so); inside each, Hoppe
+    propagation over the minimum spanning tree, which is reliable there. Points along a crease, whose
+    normals scatter between the two faces', stay out: a chain of them turns in small steps from one face's
+    normal to the other's negative at an acute edge, and would join the two faces with opposite signs.
+    Across creases and thin parts a single edge's dot product is near zero or wrong, so each pair of
+    neighbouring patches (a point left out is a patch of its own) sums ``reflection_agreement`` over every
+    edge between them, and a maximum spanning tree of those sums (most confident first) fixes the
+    patches' relative signs. Each connected part then faces +z at its top (``upward_flips``). Normals that
+    turn gradually across creases (PCA's) leave few edges between patches, and the result is close to
+    one Hoppe tree's.
     points, normals (N, 3); idx, rise (N, K) → ((N, 3) oriented normals, (N,) part label of each point)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
@@ -127,6 +134,8 @@ def orient_patches(
     cos = edge_cos(normals, idx)
     smooth = (cos >= CREASE_COS) & (rise < 0.5)
     smooth &= _reverse(smooth, idx)  # both ways: one point with a wrong normal must not join two patches
+    interior = smooth.sum(1) >= INTERIOR * k  # not a crease point, whose neighbours mix two faces' normals
+    smooth &= interior[:, None] & interior[idx]
     inside, patch = propagate_signs(points, normals, _mst(points, idx, rise, cos, keep=smooth))
     rows = np.repeat(np.arange(n), k)[~smooth.ravel()]
     cols = idx[~smooth]
@@ -162,9 +171,7 @@ def orient_patches(
         )
         parts = comp[patch]
     out = inside * sign[patch, None]
-    tops = _tops(points, parts)
-    flip = np.zeros(parts.max() + 1, bool)
-    flip[parts[tops]] = out[tops, 2] < 0
+    flip = upward_flips(points, out, parts)
     return (out * np.where(flip[parts], -1, 1)[:, None]).astype(np.float32), parts
 
 
@@ -172,6 +179,20 @@ def _tops(points: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """Index of the highest point (largest z) of each part, in label order; (N, 3), (N,) labels 0..P−1."""
     order = np.lexsort((points[:, 2], labels))  # by part, then height: the last of each part is its top
     return order[np.r_[np.flatnonzero(np.diff(labels[order])), len(points) - 1]]
+
+
+def upward_flips(points: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(P,) bool: the parts (labels 0..P−1 of (N, 3) points) whose normals face down at their top: the
+    z-components of the normals of each part's highest ``TOP_CAP`` of points (its highest point at least)
+    sum below zero. For outward normals of a closed surface that sum is the area of the part's section
+    at that height (divergence theorem), positive whatever the normals of single points near the top (a
+    corner's, a face leaning out below it); on a height field every outward normal points up."""
+    order = np.lexsort((points[:, 2], labels))  # by part, then height
+    counts = np.bincount(labels)
+    size = counts[labels[order]]
+    rank = np.arange(len(order)) - (np.cumsum(counts) - counts)[labels[order]]  # height rank in its part
+    sel = order[rank >= np.floor((1.0 - TOP_CAP) * size)]  # the part's top point always among them
+    return np.bincount(labels[sel], weights=normals[sel, 2], minlength=len(counts)) < 0
 
 
 def _tree_signs(tree, roots: np.ndarray, root_sign: np.ndarray, relation) -> np.ndarray:

@@ -1,7 +1,8 @@
 """The orient stage: any registered orienter (``auto``, ``mst``, ``viewpoint``, ``oracle``, ``none``, …).
 
 It records ``orientation_uncertainty`` (no ground truth needed) and, with ground truth at hand,
-``orientation_error_rate``.
+``orientation_error_rate`` and ``orientation_flip_rate`` (sign errors only: normals within 60° of the
+reference line).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from cmgpipe.core.errors import InputError
 from cmgpipe.core.registry import ORIENTERS, STAGES
 from cmgpipe.core.stage import Stage
 from cmgpipe.geometry.closest import reference_normals
-from cmgpipe.geometry.metrics import orientation_error_rate, orientation_uncertainty
+from cmgpipe.geometry.metrics import orientation_error_rate, orientation_flip_rate, orientation_uncertainty
 
 
 @STAGES.register("orient")
@@ -43,7 +44,10 @@ class Orient(Stage):
         if self.method != "none":
             ref = ref if ref is not None else reference_normals(state)
             if ref is not None:
-                state = state.with_metrics(orientation_error_rate=orientation_error_rate(n, ref))
+                state = state.with_metrics(
+                    orientation_error_rate=orientation_error_rate(n, ref),
+                    orientation_flip_rate=orientation_flip_rate(n, ref),
+                )
         return state
 
     def summary(self, state):

@@ -8,14 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cmgpipe.core.data import PointCloud
+from cmgpipe.core.data import Mesh, PointCloud
 from cmgpipe.core.errors import InputError
 from cmgpipe.geometry.closest import closest_on_mesh
-from cmgpipe.geometry.metrics import orientation_error_rate, orientation_uncertainty
+from cmgpipe.geometry.metrics import orientation_error_rate, orientation_flip_rate, orientation_uncertainty
 from cmgpipe.geometry.neighbours import knn
+from cmgpipe.geometry.sampling import sample_mesh
 from cmgpipe.geometry.scanner import simulate_scan
 from cmgpipe.geometry.shapes import make_shape
-from cmgpipe.models.orient import orient_mst, orient_propagate, orient_viewpoint
+from cmgpipe.models.orient import orient_mst, orient_propagate, orient_viewpoint, upward_flips
 from cmgpipe.models.pca import PCAEstimator
 from tests.conftest import run_cli, sphere_points
 
@@ -170,6 +171,7 @@ def test_reconstruct_a_simulated_scan_from_the_cli(tmp_path):
     assert r.exit_code == 0, r.output
     m = json.loads(r.stdout)
     assert m["orientation_error_rate"] < 0.01 and m["orientation_uncertainty"] < 0.05 and m["smd"] < 0.005
+    assert 0 <= m["orientation_flip_rate"] <= m["orientation_error_rate"]
     report = json.loads((tmp_path / "o" / "report.json").read_text())
     assert report["stages"][0]["type"] == "scan" and "propagate" in report["stages"][2]["summary"]
 
@@ -211,3 +213,54 @@ def test_orienting_a_handful_of_points(count):
         out = method(p, -p)
         assert out.shape == (count, 3) and np.isfinite(out).all()
         assert np.allclose(np.abs(np.sum(out * p, axis=1)), 1.0, atol=1e-5)  # signs changed, directions kept
+
+
+def test_flip_rate_counts_wrong_signs_not_normals_off_by_more_than_60_degrees():
+    p = sphere_points(4000, seed=5)  # outward normals are the positions
+    n = p.copy()
+    n[:400] *= -1  # flipped: 10 %
+    tangent = np.cross(p[400:800], [0.0, 0.0, 1.0])  # 80° off the true line, on its wrong side: 10 %
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    n[400:800] = -(np.cos(np.radians(80)) * p[400:800] + np.sin(np.radians(80)) * tangent)
+    assert orientation_error_rate(n, p) == pytest.approx(0.2)
+    assert orientation_flip_rate(n, p) == pytest.approx(0.1)
+    assert orientation_flip_rate(n, p, min_cos=0.1) == pytest.approx(0.2)
+    ref = p.copy()
+    ref[:400] = np.nan  # rows without a reference are left out
+    assert orientation_flip_rate(n, ref) == 0.0
+
+
+def wedge_prism(angle_deg: float, length: float = 2.0) -> Mesh:
+    """A triangular prism whose cross-section has angles ``angle_deg`` and two of (180 − angle) / 2: every
+    long edge acute. Outward faces."""
+    a = np.radians(angle_deg)
+    tri = np.array([[0.0, 0.0], [1.0, 0.0], [np.cos(a), np.sin(a)]])
+    v = np.r_[np.c_[tri, np.zeros(3)], np.c_[tri, np.full(3, length)]]
+    f = [[0, 2, 1], [3, 4, 5]]
+    for i in range(3):
+        j = (i + 1) % 3
+        f += [[i, j, j + 3], [i, j + 3, i + 3]]
+    return Mesh(v.astype(np.float32), np.array(f))
+
+
+@pytest.mark.parametrize("angle", [50, 70])
+def test_faces_meeting_at_acute_edges_keep_their_signs(angle):
+    # exact normals, random signs: at an acute edge the crease points' normals line up from one face's
+    # normal to the other's negative in steps under 32°; patches that let them in flip whole faces
+    # (about a third of the points wrong on these prisms before crease points were kept out)
+    rng = np.random.default_rng(angle)
+    p, n, _ = sample_mesh(wedge_prism(angle), 8000, rng)
+    scrambled = n * np.where(rng.random(len(p)) < 0.5, -1, 1)[:, None]
+    assert orientation_error_rate(orient_propagate(p, scrambled.astype(np.float32)), n) < 0.01
+
+
+def test_the_top_of_a_part_faces_up_whatever_its_highest_normal():
+    p = sphere_points(4000, seed=2)
+    labels = np.zeros(len(p), np.int64)
+    assert not upward_flips(p, p, labels)[0] and upward_flips(p, -p, labels)[0]
+    wrong_top = p.copy()
+    top = np.argmax(p[:, 2])
+    wrong_top[top] *= -1  # one bad normal at the very top does not decide the part
+    assert not upward_flips(p, wrong_top, labels)[0]
+    two = np.r_[p, p + [3.0, 0, 0]]  # each part on its own
+    assert list(upward_flips(two, np.r_[p, -p], np.r_[labels, labels + 1])) == [False, True]

@@ -50,6 +50,7 @@ ROW_METRICS = (
     "normal_cnd_deg",
     "normal_rmse_deg",
     "orientation_error_rate",
+    "orientation_flip_rate",
 )
 
 

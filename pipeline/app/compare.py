@@ -39,12 +39,22 @@ from cmgpipe.geometry.shapes import SHAPES
 log = logging.getLogger(__name__)
 PGP_CURVE = list(range(0, 31))
 NORMAL_KEYS = tuple(by_family("normals"))
-SURFACE_KEYS = ("cd", "smd", "hausdorff", "fscore", "fscore_t005", "fscore_t002", "orientation_error_rate")
+SURFACE_KEYS = (
+    "cd",
+    "smd",
+    "hausdorff",
+    "fscore",
+    "fscore_t005",
+    "fscore_t002",
+    "orientation_error_rate",
+    "orientation_flip_rate",
+)
 TABLE_METRICS = (
     "normal_cnd_deg",
     "normal_rmse_deg",
     "pgp_auc",
     "orientation_error_rate",
+    "orientation_flip_rate",
     "orientation_uncertainty",
     "smd",
     "cd",

@@ -166,6 +166,18 @@ METRICS: Dict[str, Metric] = {
             True,
         ),
         Metric(
+            "orientation_flip_rate",
+            "sign flips",
+            "fraction of oriented normals pointing against the ground-truth normal among those whose line "
+            "lies within 60° of it (a normal further off, e.g. the adjacent face's at a crease, has no sign "
+            "to get wrong)",
+            "",
+            "lower",
+            "{:.4g}",
+            "orientation",
+            True,
+        ),
+        Metric(
             "orientation_uncertainty",
             "orientation uncertainty",
             "fraction of points whose sign their 16 nearest neighbours do not confirm (|cos|-weighted "

@@ -132,6 +132,18 @@ def orientation_error_rate(normals: np.ndarray, reference: np.ndarray) -> float:
     return float(np.mean(np.sum(normals[ok] * reference[ok], axis=1) < 0)) if ok.any() else float("nan")
 
 
+def orientation_flip_rate(normals: np.ndarray, reference: np.ndarray, min_cos: float = 0.5) -> float:
+    """Fraction of (N, 3) normals with a flipped sign: pointing against the (N, 3) reference among the
+    normals whose line lies within arccos(``min_cos``) (60°) of it. A normal further off (at a crease, the
+    adjacent face's normal) has no sign to get wrong: ``orientation_error_rate`` counts it, this does not.
+    Rows with a NaN reference or a zero normal are left out."""
+    ok = np.isfinite(reference).all(axis=1) & (np.abs(normals).sum(axis=1) > 0)
+    a = np.asarray(normals[ok], np.float64)
+    b = np.asarray(reference[ok], np.float64)
+    cos = np.sum(a * b, 1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-30)
+    return float(np.mean(cos <= -min_cos)) if ok.any() else float("nan")
+
+
 def orientation_uncertainty(
     points: np.ndarray, normals: np.ndarray, k: int = 16, per_point: bool = False, neighbours=None
 ):
