@@ -184,9 +184,10 @@ def _tops(points: np.ndarray, labels: np.ndarray) -> np.ndarray:
 def upward_flips(points: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """(P,) bool: the parts (labels 0..P−1 of (N, 3) points) whose normals face down at their top: the
     z-components of the normals of each part's highest ``TOP_CAP`` of points (its highest point at least)
-    sum below zero. For outward normals of a closed surface that sum is the area of the part's section
-    at that height (divergence theorem), positive whatever the normals of single points near the top (a
-    corner's, a face leaning out below it); on a height field every outward normal points up."""
+    sum below zero. For outward normals of an evenly sampled closed surface that sum is proportional to
+    the area of the part's section at that height (divergence theorem), positive whatever the normals of
+    single points near the top (a corner's, a face leaning out below it); on a height field every outward
+    normal points up."""
     order = np.lexsort((points[:, 2], labels))  # by part, then height
     counts = np.bincount(labels)
     size = counts[labels[order]]
@@ -239,8 +240,9 @@ def propagate_signs(points: np.ndarray, normals: np.ndarray, tree) -> Tuple[np.n
 
 
 def orient_mst(points: np.ndarray, normals: np.ndarray, k: int = 16) -> np.ndarray:
-    """Consistent orientation over a minimum spanning tree (Hoppe et al. 1992): signs flow from each
-    connected part's highest point, whose normal is set to point up (+z). points, normals (N, 3) → (N, 3).
+    """Consistent orientation over minimum spanning trees (Hoppe et al. 1992) inside smooth patches, and
+    between patches by their votes (``orient_patches``); each part faces up at its top.
+    points, normals (N, 3) → (N, 3).
     (Open3D's orient_normals_consistent_tangent_plane does the same but can stall on planes.)"""
     return orient_patches(points, normals, *_neighbourhood(points, normals, k))[0]
 
@@ -282,9 +284,9 @@ def orient_propagate(
 ) -> np.ndarray:
     """Minimum-spanning-tree propagation per connected part; each part's sign then comes from its scanners
     when they are known (the |cos|-weighted majority of its points faces the scanner that saw them), else
-    from its highest point facing +z; then a local sign vote. (Letting scanners decide smaller patches cut
-    at weak links of the tree measured worse: grazing views outvote the tree.) A part with more than
-    ``warn_above`` of its points uncertain (``orientation_uncertainty``) is named in a warning.
+    from its top facing +z (``upward_flips``); then a local sign vote. (Letting scanners decide smaller
+    patches cut at weak links of the tree measured worse: grazing views outvote the tree.) A part with
+    more than ``warn_above`` of its points uncertain (``orientation_uncertainty``) is named in a warning.
     points, normals (N, 3); viewpoint (3,) or (N, 3) or None → (N, 3)."""
     idx, rise = _neighbourhood(points, normals, k)
     near = (idx, rise < 0.5)  # tangent_neighbours, from the same query
