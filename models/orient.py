@@ -31,7 +31,8 @@ from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
 
 log = logging.getLogger(__name__)
 CREASE_COS = 0.85  # neighbours whose normals are more than 32° apart are in different patches
-INTERIOR = 0.5  # a point joins a patch only when this fraction of its neighbours joins it smoothly
+INTERIOR = 0.5  # a point joins a patch only when at least this fraction of the cloud's median count of
+# smoothly joined neighbours joins it
 TOP_CAP = 0.05  # each part's highest 5 % of points decide which way is up
 EDGE_BLOCK = 1 << 20  # edges per block of the tree's weight computation
 ROW_BLOCK = 1 << 16  # points per block of the sign vote
@@ -116,7 +117,8 @@ def orient_patches(
 ) -> Tuple[np.ndarray, np.ndarray]:
     """Consistent signs in two levels. Smooth patches: connected by the edges whose normals are within 32°
     (|cos| ≥ ``CREASE_COS``) and that lie near both points' tangent planes (``rise`` < 0.5), between
-    interior points (at least ``INTERIOR`` of a point's neighbours joined to it so); inside each, Hoppe
+    interior points (joined so to at least ``INTERIOR`` times the cloud's median count of such
+    neighbours); inside each, Hoppe
     propagation over the minimum spanning tree, which is reliable there. Points along a crease, whose
     normals scatter between the two faces', stay out: a chain of them turns in small steps from one face's
     normal to the other's negative at an acute edge, and would join the two faces with opposite signs.
@@ -134,7 +136,8 @@ def orient_patches(
     cos = edge_cos(normals, idx)
     smooth = (cos >= CREASE_COS) & (rise < 0.5)
     smooth &= _reverse(smooth, idx)  # both ways: one point with a wrong normal must not join two patches
-    interior = smooth.sum(1) >= INTERIOR * k  # not a crease point, whose neighbours mix two faces' normals
+    joined = smooth.sum(1)  # a crease point's neighbours mix two faces' normals: fewer join it than usual
+    interior = joined >= INTERIOR * np.median(joined)  # relative: noise alone also breaks smooth edges
     smooth &= interior[:, None] & interior[idx]
     inside, patch = propagate_signs(points, normals, _mst(points, idx, rise, cos, keep=smooth))
     rows = np.repeat(np.arange(n), k)[~smooth.ravel()]
