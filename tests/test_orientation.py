@@ -264,3 +264,13 @@ def test_the_top_of_a_part_faces_up_whatever_its_highest_normal():
     assert not upward_flips(p, wrong_top, labels)[0]
     two = np.r_[p, p + [3.0, 0, 0]]  # each part on its own
     assert list(upward_flips(two, np.r_[p, -p], np.r_[labels, labels + 1])) == [False, True]
+
+
+def test_a_cloud_whose_noise_breaks_most_smooth_edges_keeps_its_patches():
+    # noise large against the spacing: few neighbours join smoothly anywhere, so a crease point is one with
+    # fewer than the cloud's usual count; a fixed half of k left most points out (57 % wrong here)
+    mesh = make_shape("sphere")
+    p, g, _ = sample_mesh(mesh, 30000, np.random.default_rng(0))
+    p = (p + np.random.default_rng(1).normal(0, 0.01 * mesh.bbox_diagonal(), p.shape)).astype(np.float32)
+    n = PCAEstimator(k=16).estimate(p)
+    assert orientation_error_rate(orient_propagate(p, n), g) < 0.1
