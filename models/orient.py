@@ -99,6 +99,21 @@ def reflection_agreement(
     return np.sum(nr * nc, axis=1) - 2.0 * np.sum(nr * e, axis=1) * np.sum(nc * e, axis=1)
 
 
+def _entries(matrix, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(E,) entries ``matrix[rows, cols]`` of a sparse (M, M) matrix (0 where none), by a sorted search of
+    its keys: scipy's fancy indexing scans each row, which is quadratic in a patch with many neighbours."""
+    c = matrix.tocoo()
+    m = np.int64(matrix.shape[1])
+    keys = c.row.astype(np.int64) * m + c.col
+    order = np.argsort(keys)
+    keys, data = keys[order], c.data[order]
+    want = rows.astype(np.int64) * m + cols
+    if not len(keys):
+        return np.zeros(len(want))
+    at = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
+    return np.where(keys[at] == want, data[at], 0.0)
+
+
 def _reverse(flags: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """(N, K) bool: ``flags`` of the reverse edge, j → i, for each edge i → idx[i, k] (False where i is not
     among j's neighbours)."""
@@ -136,8 +151,8 @@ def orient_patches(
     cos = edge_cos(normals, idx)
     smooth = (cos >= CREASE_COS) & (rise < 0.5)
     smooth &= _reverse(smooth, idx)  # both ways: one point with a wrong normal must not join two patches
-    joined = smooth.sum(1)  # a crease point's neighbours mix two faces' normals: fewer join it than usual
-    interior = joined >= INTERIOR * np.median(joined)  # relative: noise alone also breaks smooth edges
+    joined = smooth.sum(1)  # a crease point's neighbours mix two faces' normals: fewer join it smoothly
+    interior = joined >= min(INTERIOR * k, np.median(joined))  # noise alone may break most smooth edges
     smooth &= interior[:, None] & interior[idx]
     inside, patch = propagate_signs(points, normals, _mst(points, idx, rise, cos, keep=smooth))
     rows = np.repeat(np.arange(n), k)[~smooth.ravel()]
@@ -170,7 +185,7 @@ def orient_patches(
             tree,
             roots,
             np.ones(len(roots), np.int8),
-            lambda a, b: np.where(np.asarray(agree[b, a]).ravel() < 0, -1, 1),
+            lambda a, b: np.where(_entries(agree, b, a) < 0, -1, 1),
         )
         parts = comp[patch]
     out = inside * sign[patch, None]
