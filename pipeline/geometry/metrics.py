@@ -125,10 +125,15 @@ def _fscore(precision: float, recall: float) -> float:
     return 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
 
 
+def _scorable(normals: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(N,) bool: rows with a finite reference and a non-zero normal."""
+    return np.isfinite(reference).all(axis=1) & (np.abs(normals).sum(axis=1) > 0)
+
+
 def orientation_error_rate(normals: np.ndarray, reference: np.ndarray) -> float:
     """Fraction of (N, 3) normals pointing against the (N, 3) reference (negative dot); rows with a
     NaN reference or a zero normal are left out."""
-    ok = np.isfinite(reference).all(axis=1) & (np.abs(normals).sum(axis=1) > 0)
+    ok = _scorable(normals, reference)
     return float(np.mean(np.sum(normals[ok] * reference[ok], axis=1) < 0)) if ok.any() else float("nan")
 
 
@@ -137,7 +142,7 @@ def orientation_flip_rate(normals: np.ndarray, reference: np.ndarray, min_cos: f
     normals whose line lies within arccos(``min_cos``) (60°) of it. A normal further off (at a crease, the
     adjacent face's normal) has no sign to get wrong: ``orientation_error_rate`` counts it, this does not.
     Rows with a NaN reference or a zero normal are left out."""
-    ok = np.isfinite(reference).all(axis=1) & (np.abs(normals).sum(axis=1) > 0)
+    ok = _scorable(normals, reference)
     a = np.asarray(normals[ok], np.float64)
     b = np.asarray(reference[ok], np.float64)
     cos = np.sum(a * b, 1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-30)
