@@ -31,6 +31,7 @@ from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
 
 log = logging.getLogger(__name__)
 CREASE_COS = 0.85  # neighbours whose normals are more than 32° apart are in different patches
+CREASE_SIN = float(np.sqrt(1.0 - CREASE_COS**2))
 INTERIOR = 0.5  # a point joins a patch only when at least this fraction of the cloud's median count of
 # smoothly joined neighbours joins it
 TOP_CAP = 0.05  # each part's highest 5 % of points decide which way is up
@@ -88,15 +89,25 @@ def reflection_agreement(
     centres: np.ndarray, normals: np.ndarray, r: np.ndarray, c: np.ndarray
 ) -> np.ndarray:
     """(E,) sign agreement of the normals of points ``r`` and ``c`` (E,) across a crease or a thin part:
-    ``<n_r, n_c> − 2 <n_r, e> <n_c, e>``, e the unit edge between their local ``centres`` (N, 3). It is
+    ``w (<n_r, n_c> − 2 <n_r, e> <n_c, e>)``, e the unit edge between their local ``centres`` (N, 3). It is
     <n_r, R n_c> with R the reflection in the plane that bisects the edge: > 0 for consistent signs where the
     surface between the points is symmetric about that plane (an arc, a crease, the two sides of a sheet),
     where Hoppe's <n_r, n_c> is near zero or has the wrong sign (König & Gumhold 2009 reason alike). Centres,
-    not the points, give e: on a noisy scan the edge between two neighbours points along the noise."""
+    not the points, give e: on a noisy scan the edge between two neighbours points along the noise. Where the
+    normals are a crease apart (more than 32°), e loses its component along the crease line n_r × n_c, and
+    w is the fraction of e left: two points hugging an edge lie along it, and their e says nothing of which
+    way the surface folds (with all of e the rule falls back to Hoppe's, which is wrong at acute edges)."""
     nr, nc = normals[r], normals[c]
     e = centres[c] - centres[r]
-    e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-30)
-    return np.sum(nr * nc, axis=1) - 2.0 * np.sum(nr * e, axis=1) * np.sum(nc * e, axis=1)
+    length = np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-30)
+    line = np.cross(nr, nc)
+    sin = np.linalg.norm(line, axis=1, keepdims=True)
+    line = np.where(sin > CREASE_SIN, line / np.maximum(sin, 1e-30), 0.0)
+    e = e - np.sum(e * line, axis=1, keepdims=True) * line
+    across = np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-30)
+    e /= across
+    dots = np.sum(nr * nc, axis=1) - 2.0 * np.sum(nr * e, axis=1) * np.sum(nc * e, axis=1)
+    return (across / length).ravel() * dots
 
 
 def _entries(matrix, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -127,22 +138,45 @@ def _reverse(flags: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return (np.asarray(g.T.tocsr()[rows, idx.ravel()]).ravel() == 2).reshape(n, k)
 
 
+def interior_points(joined: np.ndarray, k: int) -> np.ndarray:
+    """(N,) bool: the points with enough smoothly joined neighbours (``joined`` (N,) counts of k) to join
+    a patch. A crease point's neighbours mix two faces' normals, so fewer join it smoothly; noise alone
+    may break most smooth edges, so the count is min(``INTERIOR`` · k, the cloud's median count)."""
+    return joined >= min(INTERIOR * k, np.median(joined))
+
+
+def attach_leaves(
+    normals: np.ndarray, patch: np.ndarray, idx: np.ndarray, cos: np.ndarray, leaf_edges: np.ndarray
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Each point left out of the patches that has a smooth edge (``leaf_edges`` (N, K) bool) to a patch's
+    point joins that patch as a leaf: it takes Hoppe's sign from the neighbour it agrees with most (largest
+    ``cos`` (N, K)) and passes it to nobody, so a chain of crease points cannot bridge two patches.
+    normals (N, 3) signed within their ``patch`` (N,) labels; idx (N, K) → (normals, patch) with leaves."""
+    rows = np.flatnonzero(leaf_edges.any(1))
+    if not len(rows):
+        return normals, patch
+    best = idx[rows, np.argmax(np.where(leaf_edges[rows], cos[rows], -1.0), axis=1)]
+    out, labels = normals.copy(), patch.copy()
+    out[rows[np.sum(out[rows] * out[best], axis=1) < 0]] *= -1
+    labels[rows] = patch[best]
+    return out, labels
+
+
 def orient_patches(
     points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray
 ) -> Tuple[np.ndarray, np.ndarray]:
     """Consistent signs in two levels. Smooth patches: connected by the edges whose normals are within 32°
-    (|cos| ≥ ``CREASE_COS``) and that lie near both points' tangent planes (``rise`` < 0.5), between
-    interior points (joined so to at least ``INTERIOR`` times the cloud's median count of such
-    neighbours); inside each, Hoppe
-    propagation over the minimum spanning tree, which is reliable there. Points along a crease, whose
-    normals scatter between the two faces', stay out: a chain of them turns in small steps from one face's
-    normal to the other's negative at an acute edge, and would join the two faces with opposite signs.
+    (|cos| ≥ ``CREASE_COS``) and that lie near both points' tangent planes (``rise`` < 0.5), both ways,
+    between interior points (``interior_points``); inside each, Hoppe propagation over the minimum spanning
+    tree, which is reliable there. Points along a crease, whose normals scatter between the two faces',
+    stay out of the trees: a chain of them turns in small steps from one face's normal to the other's
+    negative at an acute edge, and would join the two faces with opposite signs. Each of them that has a
+    smooth edge to a patch joins it as a leaf (``attach_leaves``); the others are patches of their own.
     Across creases and thin parts a single edge's dot product is near zero or wrong, so each pair of
-    neighbouring patches (a point left out is a patch of its own) sums ``reflection_agreement`` over every
-    edge between them, and a maximum spanning tree of those sums (most confident first) fixes the
-    patches' relative signs. Each connected part then faces +z at its top (``upward_flips``). Normals that
-    turn gradually across creases (PCA's) leave few edges between patches, and the result is close to
-    one Hoppe tree's.
+    neighbouring patches sums ``reflection_agreement`` over every edge between them, and a maximum spanning
+    tree of those sums (most confident first) fixes the patches' relative signs. Each connected part then
+    faces +z at its top (``upward_flips``). Normals that turn gradually across creases (PCA's) leave few
+    edges between patches, and the result is close to one Hoppe tree's.
     points, normals (N, 3); idx, rise (N, K) → ((N, 3) oriented normals, (N,) part label of each point)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
@@ -151,10 +185,11 @@ def orient_patches(
     cos = edge_cos(normals, idx)
     smooth = (cos >= CREASE_COS) & (rise < 0.5)
     smooth &= _reverse(smooth, idx)  # both ways: one point with a wrong normal must not join two patches
-    joined = smooth.sum(1)  # a crease point's neighbours mix two faces' normals: fewer join it smoothly
-    interior = joined >= min(INTERIOR * k, np.median(joined))  # noise alone may break most smooth edges
+    interior = interior_points(smooth.sum(1), k)
+    leaf_edges = smooth & ~interior[:, None] & interior[idx]
     smooth &= interior[:, None] & interior[idx]
     inside, patch = propagate_signs(points, normals, _mst(points, idx, rise, cos, keep=smooth))
+    inside, patch = attach_leaves(inside, patch, idx, cos, leaf_edges)
     rows = np.repeat(np.arange(n), k)[~smooth.ravel()]
     cols = idx[~smooth]
     across = patch[rows] != patch[cols]

@@ -16,7 +16,13 @@ from cmgpipe.geometry.neighbours import knn
 from cmgpipe.geometry.sampling import sample_mesh
 from cmgpipe.geometry.scanner import simulate_scan
 from cmgpipe.geometry.shapes import make_shape
-from cmgpipe.models.orient import orient_mst, orient_propagate, orient_viewpoint, upward_flips
+from cmgpipe.models.orient import (
+    orient_mst,
+    orient_propagate,
+    orient_viewpoint,
+    reflection_agreement,
+    upward_flips,
+)
 from cmgpipe.models.pca import PCAEstimator
 from tests.conftest import run_cli, sphere_points
 
@@ -274,3 +280,32 @@ def test_a_cloud_whose_noise_breaks_most_smooth_edges_keeps_its_patches():
     p = (p + np.random.default_rng(1).normal(0, 0.01 * mesh.bbox_diagonal(), p.shape)).astype(np.float32)
     n = PCAEstimator(k=16).estimate(p)
     assert orientation_error_rate(orient_propagate(p, n), g) < 0.1
+
+
+def test_points_hugging_an_acute_edge_agree_when_their_signs_do():
+    # two faces of a 50° wedge meet along the z axis; the points lie near the edge, 0.2 apart along it and
+    # 0.01 across: the edge between them runs along the crease, where Hoppe's dot product (cos 130°) is
+    # negative for outward normals; the part of it across the crease says which way the surface folds
+    half = np.radians(25.0)
+    n1 = np.array([np.sin(half), np.cos(half), 0.0])  # outward normals of the faces y = ±x tan(25°), x > 0
+    n2 = np.array([np.sin(half), -np.cos(half), 0.0])
+    a = 0.01 * np.array([np.cos(half), np.sin(half), 0.0])  # on face 1, 0.01 from the edge
+    b = 0.01 * np.array([np.cos(half), -np.sin(half), 0.0]) + [0.0, 0.0, 0.2]  # on face 2
+    centres = np.array([a, b], np.float32)
+    normals = np.array([n1, n2], np.float32)
+    r, c = np.array([0]), np.array([1])
+    assert np.dot(n1, n2) < -0.6
+    assert reflection_agreement(centres, normals, r, c)[0] > 0
+    assert reflection_agreement(centres, normals * [[1], [-1]], r, c)[0] < 0
+
+
+def test_a_dense_noisy_part_with_sharp_edges_keeps_its_signs():
+    # noise large against the spacing leaves half the points out of the patches (few smooth neighbours);
+    # as leaves of the patches they cannot chain into wrongly signed clusters: exact normals of the
+    # fandisk-like part at noisy positions, 0.3 % wrong (0.7 % as patches of their own)
+    mesh = make_shape("fandisk")
+    rng = np.random.default_rng(0)
+    p, g, _ = sample_mesh(mesh, 100_000, rng)
+    p = (p + rng.normal(0, 0.006 * mesh.bbox_diagonal(), p.shape)).astype(np.float32)
+    scrambled = (g * np.where(rng.random(len(p)) < 0.5, -1, 1)[:, None]).astype(np.float32)
+    assert orientation_error_rate(orient_propagate(p, scrambled), g) < 0.005
