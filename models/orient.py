@@ -37,6 +37,7 @@ INTERIOR = 0.5  # a point joins a patch only when at least this fraction of the 
 TOP_CAP = 0.05  # each part's highest 5 % of points decide which way is up
 EDGE_BLOCK = 1 << 20  # edges per block of the tree's weight computation
 ROW_BLOCK = 1 << 16  # points per block of the sign vote
+VOTE_COS = 0.5  # neighbours more than 60° apart (as lines) do not vote on a sign
 
 
 def edge_cos(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -304,15 +305,19 @@ def sign_vote(
     points: np.ndarray, normals: np.ndarray, k: int = 16, rounds: int = 5, neighbours=None
 ) -> np.ndarray:
     """Flip each normal that disagrees with the sum of its k nearest neighbours' near its tangent plane
-    (|cos|-weighted vote; ``tangent_neighbours``, or ``neighbours`` when the caller has them), ``rounds``
-    times or until none flips: removes isolated sign errors. (N, 3) → (N, 3)."""
+    (``tangent_neighbours``, or ``neighbours`` when the caller has them), ``rounds`` times or until none
+    flips: removes isolated sign errors. A |cos|-weighted vote among the neighbours whose normals lie
+    within 60° of the point's as lines (|cos| ≥ ``VOTE_COS``): one further off, across a crease, says
+    nothing of the sign, and many of them (a sparse cap's rim among a dense wall's points, each at
+    cos −0.2) outvote the cap's own. (N, 3) → (N, 3)."""
     idx, near = neighbours if neighbours is not None else tangent_neighbours(points, normals, k)
     out = normals.astype(np.float32).copy()
     flip = np.zeros(len(out), bool)
     for _ in range(rounds):
         for s in range(0, len(out), ROW_BLOCK):  # blocks: temporaries of ROW_BLOCK × k × 3
             blk = slice(s, s + ROW_BLOCK)
-            flip[blk] = (np.einsum("nd,nkd->nk", out[blk], out[idx[blk]]) * near[blk]).sum(1) < 0
+            dots = np.einsum("nd,nkd->nk", out[blk], out[idx[blk]])
+            flip[blk] = (dots * (near[blk] & (np.abs(dots) >= VOTE_COS))).sum(1) < 0
         if not flip.any():
             break
         out[flip] = -out[flip]

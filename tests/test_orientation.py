@@ -309,3 +309,21 @@ def test_a_dense_noisy_part_with_sharp_edges_keeps_its_signs():
     p = (p + rng.normal(0, 0.006 * mesh.bbox_diagonal(), p.shape)).astype(np.float32)
     scrambled = (g * np.where(rng.random(len(p)) < 0.5, -1, 1)[:, None]).astype(np.float32)
     assert orientation_error_rate(orient_propagate(p, scrambled), g) < 0.005
+
+
+def test_a_sparse_cap_keeps_its_rim_against_a_dense_wall():
+    # a closed cylinder scanned from the side: 20,000 wall points, 400 on each cap, normals 6° noisy. A cap's
+    # rim points have mostly wall neighbours, whose normals are nearly perpendicular (cos about ±0.1); those
+    # must not outvote the cap's own in the final sign vote (16–20 rim points flipped when they did)
+    rng = np.random.default_rng(0)
+    t, z = rng.uniform(0, 2 * np.pi, 20000), rng.uniform(-1, 1, 20000)
+    r, a = np.sqrt(rng.uniform(0, 1, 800)), rng.uniform(0, 2 * np.pi, 800)
+    top = np.r_[np.ones(400), -np.ones(400)]
+    p = np.r_[np.c_[np.cos(t), np.sin(t), z], np.c_[r * np.cos(a), r * np.sin(a), top]].astype(np.float32)
+    g = np.r_[np.c_[np.cos(t), np.sin(t), 0 * t], np.c_[0 * r, 0 * r, top]].astype(np.float32)
+    n = g + rng.normal(0, 0.1, g.shape)
+    n = n / np.linalg.norm(n, axis=1, keepdims=True) * np.where(rng.random(len(p)) < 0.5, -1, 1)[:, None]
+    out = orient_propagate(p, n.astype(np.float32))
+    cap = np.abs(g[:, 2]) > 0.5
+    assert np.sum((np.sum(out * g, axis=1) < 0) & cap) <= 4
+    assert orientation_error_rate(out, g) < 0.001
