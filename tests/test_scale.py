@@ -15,7 +15,8 @@ import pytest
 from conftest import run_cli
 
 from cmgpipe.core.data import PointCloud
-from cmgpipe.core.executors import DaskExecutor, InProcess, make_executor
+from cmgpipe.core.errors import CmgpipeError
+from cmgpipe.core.executors import DaskExecutor, InProcess, _local_cluster, make_executor
 from cmgpipe.core.io import read_cloud, write_cloud, write_mesh
 from cmgpipe.geometry.sampling import sample_mesh
 from cmgpipe.geometry.shapes import make_shape
@@ -652,3 +653,22 @@ def test_json_output_of_normals_compare_and_batch(tmp_path):
     )
     got = json.loads(r.stdout)
     assert got["scans"] == 1 and got["failed"] == 0 and got["rows"][0]["fscore"] > 0.9
+
+
+def test_a_local_cluster_whose_worker_dies_at_start_is_started_again():
+    starts = []
+
+    class Flaky:  # distributed's LocalCluster raises RuntimeError when a worker dies while it starts
+        def __init__(self, n_workers, **kw):
+            starts.append(n_workers)
+            if len(starts) == 1:
+                raise RuntimeError("Nanny failed to start.")
+
+    assert isinstance(_local_cluster(Flaky, 2), Flaky) and starts == [2, 2]
+
+    class Dead:
+        def __init__(self, **kw):
+            raise RuntimeError("Nanny failed to start.")
+
+    with pytest.raises(CmgpipeError, match="could not start 3 local worker"):
+        _local_cluster(Dead, 3)

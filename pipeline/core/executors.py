@@ -16,7 +16,7 @@ import os
 from collections import deque
 from typing import Any, Callable, Dict, Iterator, Optional, Tuple
 
-from cmgpipe.core.errors import ConfigError
+from cmgpipe.core.errors import CmgpipeError, ConfigError
 
 log = logging.getLogger(__name__)
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
@@ -98,13 +98,7 @@ class DaskExecutor(_Executor):
             except (OSError, TimeoutError) as e:
                 raise ConfigError(f"cannot reach the Dask scheduler at {address}: {e}") from None
         else:
-            self._cluster = LocalCluster(
-                n_workers=int(workers or 1),
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=":0",
-                silence_logs=logging.ERROR,
-            )
+            self._cluster = _local_cluster(LocalCluster, int(workers or 1))
             self.client = Client(self._cluster)
         self.workers = max(1, len(self.client.scheduler_info().get("workers", {})) or int(workers or 1))
         self.dashboard_link = _dashboard(self.client)
@@ -133,6 +127,25 @@ class DaskExecutor(_Executor):
         self.client.close()
         if self._cluster is not None:
             self._cluster.close()
+
+
+def _local_cluster(cluster_cls, workers: int, tries: int = 2):
+    """A local Dask cluster of ``workers`` single-threaded worker processes. A worker that dies while the
+    cluster starts (killed, out of memory) fails the whole start in ``distributed``; the start is tried
+    ``tries`` times, then reported in one line."""
+    for attempt in range(tries):
+        try:
+            return cluster_cls(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=":0",
+                silence_logs=logging.ERROR,
+            )
+        except RuntimeError as e:  # "Nanny failed to start."
+            log.warning("dask: the local cluster did not start (%s); attempt %d of %d", e, attempt + 1, tries)
+            last = e
+    raise CmgpipeError(f"dask: could not start {workers} local worker(s): {last}")
 
 
 def _large(a) -> bool:
