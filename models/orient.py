@@ -32,8 +32,8 @@ from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
 log = logging.getLogger(__name__)
 CREASE_COS = 0.85  # neighbours whose normals are more than 32° apart are in different patches
 CREASE_SIN = float(np.sqrt(1.0 - CREASE_COS**2))
-INTERIOR = 0.5  # a point joins a patch only when at least this fraction of the cloud's median count of
-# smoothly joined neighbours joins it
+INTERIOR = 0.5  # a point joins a patch's tree only with at least min(INTERIOR · k, the cloud's median)
+# smoothly joined neighbours (``interior_points``)
 TOP_CAP = 0.05  # each part's highest 5 % of points decide which way is up
 EDGE_BLOCK = 1 << 20  # edges per block of the tree's weight computation
 ROW_BLOCK = 1 << 16  # points per block of the sign vote
@@ -308,8 +308,8 @@ def sign_vote(
     (``tangent_neighbours``, or ``neighbours`` when the caller has them), ``rounds`` times or until none
     flips: removes isolated sign errors. A |cos|-weighted vote among the neighbours whose normals lie
     within 60° of the point's as lines (|cos| ≥ ``VOTE_COS``): one further off, across a crease, says
-    nothing of the sign, and many of them (a sparse cap's rim among a dense wall's points, each at
-    cos −0.2) outvote the cap's own. (N, 3) → (N, 3)."""
+    nothing of the sign, and many of them (a sparse cap's rim among a dense wall's points, each nearly
+    perpendicular to the cap's normal) outvote the cap's own. (N, 3) → (N, 3)."""
     idx, near = neighbours if neighbours is not None else tangent_neighbours(points, normals, k)
     out = normals.astype(np.float32).copy()
     flip = np.zeros(len(out), bool)

@@ -133,6 +133,7 @@ def _local_cluster(cluster_cls, workers: int, tries: int = 2):
     """A local Dask cluster of ``workers`` single-threaded worker processes. A worker that dies while the
     cluster starts (killed, out of memory) fails the whole start in ``distributed``; the start is tried
     ``tries`` times, then reported in one line."""
+    last: Optional[Exception] = None
     for attempt in range(tries):
         try:
             return cluster_cls(
