@@ -1,10 +1,10 @@
 """Orienters: Poisson needs consistently oriented normals; estimators give unoriented ones.
 
 - ``mst``: sign propagation over a minimum spanning tree of the kNN graph (Hoppe et al. 1992) within each
-  smooth patch (neighbours within 32°, near each other's tangent planes); across creases and thin parts,
-  each pair of patches takes the sign that the reflection rule votes for over all the edges between them
-  (``orient_patches``). Assumes a sampled surface; O(N k log N). Each connected part faces +z at its
-  top: its highest 5 % of points' normals point up on the whole.
+  smooth patch (neighbours within 32°, less where the normals are accurate, near each other's tangent planes);
+  across creases and thin parts, each pair of patches takes the sign that the reflection rule votes for over
+  all the edges between them (``orient_patches``). Assumes a sampled surface; O(N k log N). Each connected
+  part faces +z at its top: its highest 5 % of points' normals point up on the whole.
 - ``propagate``: ``mst``, then each part's sign from its scanners when they are known (the |cos|-weighted
   majority of its points faces the scanner that saw them), then a local sign vote that removes isolated
   flips; parts whose signs stay uncertain are named in a warning. Same cost as ``mst`` plus two kNN passes.
@@ -30,7 +30,7 @@ from cmgpipe.geometry.metrics import orientation_uncertainty
 from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
 
 log = logging.getLogger(__name__)
-CREASE_COS = 0.85  # neighbours whose normals are more than 32° apart are in different patches
+CREASE_COS = 0.85  # neighbours whose normals are more than 32° apart never join one patch tree (``tree_cos``)
 CREASE_SIN = float(np.sqrt(1.0 - CREASE_COS**2))
 INTERIOR = 0.5  # a point joins a patch's tree only with at least min(INTERIOR · k, the cloud's median)
 # smoothly joined neighbours (``interior_points``)
@@ -38,6 +38,8 @@ TOP_CAP = 0.05  # each part's highest 5 % of points decide which way is up
 EDGE_BLOCK = 1 << 20  # edges per block of the tree's weight computation
 ROW_BLOCK = 1 << 16  # points per block of the sign vote
 VOTE_COS = 0.5  # neighbours more than 60° apart (as lines) do not vote on a sign
+TREE_SPREAD = 4.0  # a patch tree's edge is within 4× the cloud's typical neighbour angle (``tree_cos``)
+TREE_MIN_DEG = 12.0  # ... and within 12° at least
 
 
 def edge_cos(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -51,6 +53,20 @@ def edge_cos(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
         r, c = rows[s : s + EDGE_BLOCK], cols[s : s + EDGE_BLOCK]
         cos[s : s + EDGE_BLOCK] = np.abs(np.sum(normals[r] * normals[c], axis=1))
     return cos.reshape(n, k)
+
+
+def tree_cos(cos: np.ndarray, near: np.ndarray) -> float:
+    """The |cos| an edge of a patch tree needs: its normals within min(32°, max(``TREE_MIN_DEG``,
+    ``TREE_SPREAD`` × the 75th percentile of the angles between tangent neighbours)). cos (N, K)
+    (``edge_cos``), near (N, K) bool (the tangent neighbours) → float. Where the normals are accurate
+    (a learned estimator's on flat faces: 1–2° between neighbours), a 19° step is a crease point's, and a
+    chain of such steps turns from one face's normal to the other's negative at an acute edge inside one
+    tree; noisy or sparsely sampled normals keep 32°."""
+    if not near.any():
+        return CREASE_COS
+    typical = np.degrees(np.arccos(np.clip(np.percentile(cos[near], 25), 0.0, 1.0)))
+    limit = np.clip(TREE_SPREAD * typical, TREE_MIN_DEG, np.degrees(np.arccos(CREASE_COS)))
+    return float(np.cos(np.radians(limit)))
 
 
 def _mst(points: np.ndarray, idx: np.ndarray, rise: np.ndarray, cos: np.ndarray, keep=None):
@@ -166,25 +182,27 @@ def attach_leaves(
 def orient_patches(
     points: np.ndarray, normals: np.ndarray, idx: np.ndarray, rise: np.ndarray
 ) -> Tuple[np.ndarray, np.ndarray]:
-    """Consistent signs in two levels. Smooth patches: connected by the edges whose normals are within 32°
-    (|cos| ≥ ``CREASE_COS``) and that lie near both points' tangent planes (``rise`` < 0.5), both ways,
-    between interior points (``interior_points``); inside each, Hoppe propagation over the minimum spanning
-    tree, which is reliable there. Points along a crease, whose normals scatter between the two faces',
-    stay out of the trees: a chain of them turns in small steps from one face's normal to the other's
-    negative at an acute edge, and would join the two faces with opposite signs. Each of them that has a
-    smooth edge to a patch joins it as a leaf (``attach_leaves``); the others are patches of their own.
-    Across creases and thin parts a single edge's dot product is near zero or wrong, so each pair of
-    neighbouring patches sums ``reflection_agreement`` over every edge between them, and a maximum spanning
-    tree of those sums (most confident first) fixes the patches' relative signs. Each connected part then
-    faces +z at its top (``upward_flips``). Normals that turn gradually across creases (PCA's) leave few
-    edges between patches, and the result is close to one Hoppe tree's.
+    """Consistent signs in two levels. Smooth patches: connected by the edges whose normals are within 32°, or
+    less where the normals are accurate (|cos| ≥ ``tree_cos``), and that lie near both points' tangent
+    planes (``rise`` < 0.5), both ways, between interior points (``interior_points``); inside each, Hoppe
+    propagation over the minimum spanning tree, which is reliable there. Points along a crease, whose
+    normals scatter between the two faces', stay out of the trees: a chain of them turns in small steps
+    from one face's normal to the other's negative at an acute edge, and would join the two faces with
+    opposite signs. Each of them that has a smooth edge to a patch joins it as a leaf (``attach_leaves``);
+    the others are patches of their own. Across creases and thin parts a single edge's dot product is near
+    zero or wrong, so each pair of neighbouring patches sums ``reflection_agreement`` over every edge
+    between them, and a maximum spanning tree of those sums (most confident first) fixes the patches'
+    relative signs. Each connected part then faces +z at its top (``upward_flips``). Normals that turn
+    gradually across creases (PCA's) leave few edges between patches, and the result is close to one Hoppe
+    tree's.
     points, normals (N, 3); idx, rise (N, K) → ((N, 3) oriented normals, (N,) part label of each point)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 
     n, k = idx.shape
     cos = edge_cos(normals, idx)
-    smooth = (cos >= CREASE_COS) & (rise < 0.5)
+    near = rise < 0.5
+    smooth = (cos >= tree_cos(cos, near)) & near
     smooth &= _reverse(smooth, idx)  # both ways: one point with a wrong normal must not join two patches
     interior = interior_points(smooth.sum(1), k)
     leaf_edges = smooth & ~interior[:, None] & interior[idx]

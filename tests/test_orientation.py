@@ -260,6 +260,23 @@ def test_faces_meeting_at_acute_edges_keep_their_signs(angle):
     assert orientation_error_rate(orient_propagate(p, scrambled.astype(np.float32)), n) < 0.01
 
 
+def test_a_sparse_chain_of_crease_normals_does_not_flip_a_face_of_accurate_ones():
+    # exact normals on a 70° prism, plus points along one acute edge whose normals lie a third and two
+    # thirds of the way from one face's normal to the other's negative (a learned estimator's crease
+    # points): steps of 23°, each under 32°; trees that take such steps flip a face (27 % wrong, checked)
+    rng = np.random.default_rng(0)
+    p, n, _ = sample_mesh(wedge_prism(70), 8000, rng)
+    a = np.radians(70.0)
+    face, other = np.array([0.0, -1.0, 0.0]), np.array([np.sin(a), -np.cos(a), 0.0])  # 70° apart as lines
+    t = np.where(np.arange(200) % 2 == 0, 1 / 3, 2 / 3)[:, None]
+    chain = np.sin((1 - t) * a) * face + np.sin(t * a) * other
+    points = np.r_[p, np.c_[np.zeros((200, 2)), rng.uniform(0, 2, 200)]].astype(np.float32)
+    normals = np.r_[n, chain / np.linalg.norm(chain, axis=1, keepdims=True)]
+    scrambled = normals * np.where(rng.random(len(points)) < 0.5, -1, 1)[:, None]
+    out = orient_propagate(points, scrambled.astype(np.float32))
+    assert orientation_error_rate(out[: len(p)], n) < 0.02
+
+
 def test_the_top_of_a_part_faces_up_whatever_its_highest_normal():
     p = sphere_points(4000, seed=2)
     labels = np.zeros(len(p), np.int64)
