@@ -6,7 +6,7 @@ CMG-Net's are sharp at creases too). Prints a markdown table of orientation erro
 ``--json`` one object.
 
     python benchmarks/orient_creases.py [--points 30000,8000] [--noise 0,0.004] [--parts 4]
-        [--normals exact,pca,cmgnet:views=1] [--surface]
+        [--normals exact,pca,cmgnet:views=1] [--surface] [--orient propagate:coarse=1]
 """
 
 from __future__ import annotations
@@ -50,16 +50,19 @@ def main():
     ap.add_argument("--parts", type=int, default=4)
     ap.add_argument("--normals", default="exact,pca", help="exact, or estimator specs")
     ap.add_argument("--surface", action="store_true", help="also SMD and F-score of the surface from each")
+    ap.add_argument(
+        "--orient", default="propagate", help="the orienter against one tree, e.g. propagate:coarse=1"
+    )
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
-    from cmgpipe.core.registry import ESTIMATORS
+    from cmgpipe.core.registry import ESTIMATORS, ORIENTERS
     from cmgpipe.core.specs import parse_spec, split_specs
     from cmgpipe.geometry.metrics import orientation_error_rate
     from cmgpipe.geometry.procedural import random_cad_parts
     from cmgpipe.geometry.sampling import sample_mesh
     from cmgpipe.geometry.shapes import make_shape
-    from cmgpipe.models.orient import orient_propagate
 
+    orienter = ORIENTERS.build(*parse_spec(a.orient))
     kinds = split_specs(a.normals)
     estimators = {}
     for spec in kinds:
@@ -81,7 +84,7 @@ def main():
                 )
                 for normals in kinds:
                     n = g.astype(np.float32) if normals == "exact" else estimators[normals].estimate(q)
-                    tree, patches = hoppe_tree(q, n), orient_propagate(q, n)
+                    tree, patches = hoppe_tree(q, n), orienter.orient(q, n)
                     row = {
                         "shape": name,
                         "points": count,
@@ -100,8 +103,8 @@ def main():
     if a.json:
         print(json.dumps(rows, indent=1))
         return
-    cols = " SMD, F (one tree) | SMD, F (propagate) |" if a.surface else ""
-    print(f"| shape | points | noise | normals | one tree (Hoppe) | propagate |{cols}")
+    cols = f" SMD, F (one tree) | SMD, F ({a.orient}) |" if a.surface else ""
+    print(f"| shape | points | noise | normals | one tree (Hoppe) | {a.orient} |{cols}")
     print("|---" * (8 if a.surface else 6) + "|")
     for r in rows:
         extra = "".join(

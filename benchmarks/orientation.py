@@ -166,34 +166,38 @@ import sys, time, numpy as np
 from cmgpipe.geometry.sampling import sample_mesh
 from cmgpipe.geometry.shapes import make_shape
 from cmgpipe.models.pca import PCAEstimator
-p, _, _ = sample_mesh(make_shape("fandisk"), 1_000_000, np.random.default_rng(0))
+from cmgpipe.geometry.metrics import orientation_error_rate
+p, g, _ = sample_mesh(make_shape("fandisk"), 1_000_000, np.random.default_rng(0))
 p = (p + np.random.default_rng(1).normal(0, 0.002 * 2.2, p.shape)).astype(np.float32)
 n = PCAEstimator(k=16).estimate(p)
 t = time.perf_counter()
 if sys.argv[1] == "propagate":
     from cmgpipe.models.orient import orient_propagate
-    orient_propagate(p, n)
+    out = orient_propagate(p, n)
 else:
     import open3d as o3d
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p.astype(np.float64)))
     pc.normals = o3d.utility.Vector3dVector(n.astype(np.float64))
     pc.orient_normals_consistent_tangent_plane(16)
-print(time.perf_counter() - t)
+    out = np.asarray(pc.normals)
+print(time.perf_counter() - t, orientation_error_rate(out, g))
 """
 
 
 def million(limit: float) -> dict:
+    """Seconds to orient 1M noisy fandisk points (PCA k = 16 normals) with ``propagate`` and with Open3D's
+    MST, and the orientation error rate each leaves (against the exact normals of the sampled points)."""
     out = {}
     for method in ("propagate", "open3d"):
         try:
             r = subprocess.run(
                 [sys.executable, "-c", MILLION, method], capture_output=True, text=True, timeout=limit
             )
-            out[method] = (
-                float(r.stdout.strip().splitlines()[-1])
-                if r.returncode == 0
-                else f"failed: {r.stderr[-200:]}"
-            )
+            if r.returncode == 0:
+                seconds, errors = map(float, r.stdout.strip().splitlines()[-1].split())
+                out[method], out[f"{method}_error_rate"] = seconds, errors
+            else:
+                out[method] = f"failed: {r.stderr[-200:]}"
         except subprocess.TimeoutExpired:
             out[method] = f"> {limit:.0f} s (stopped)"
     return out
@@ -242,7 +246,7 @@ def main():
         if rows:
             print(markdown(rows))
         if a.million:
-            print(f"\n1M points, seconds to orient: {res['million_seconds']}")
+            print(f"\n1M points, seconds to orient (and error rates): {res['million_seconds']}")
 
 
 if __name__ == "__main__":

@@ -6,8 +6,10 @@
   all the edges between them (``orient_patches``). Assumes a sampled surface; O(N k log N). Each connected
   part faces +z at its top: its highest 5 % of points' normals point up on the whole.
 - ``propagate``: ``mst``, then each part's sign from its scanners when they are known (the |cos|-weighted
-  majority of its points faces the scanner that saw them), then a local sign vote that removes isolated
-  flips; parts whose signs stay uncertain are named in a warning. Same cost as ``mst`` plus two kNN passes.
+  majority of its points faces the scanner that saw them), then a local sign vote that removes isolated flips;
+  parts whose signs stay uncertain are named in a warning. Where the noise is large against the point spacing,
+  all of it runs on 1 in f points (``coarse_factor``) and every point takes the sign of its nearest oriented
+  ones. Same cost as ``mst`` plus two kNN passes.
 - ``viewpoint``: each normal faces a sensor position: one for the cloud (PCD ``VIEWPOINT``, or given) or
   the scanner that saw each point. Assumes every normal is well away from the viewing ray's tangent
   plane; O(N). On noisy multi-view scans it is wrong at grazing views (benchmarks/orientation.py).
@@ -27,7 +29,8 @@ import numpy as np
 from cmgpipe.core.errors import ConfigError, InputError
 from cmgpipe.core.registry import ORIENTERS
 from cmgpipe.geometry.metrics import orientation_uncertainty
-from cmgpipe.geometry.neighbours import edge_rise, knn, tangent_neighbours
+from cmgpipe.geometry.neighbours import cloud_noise_ratio, edge_rise, knn, tangent_neighbours
+from cmgpipe.geometry.points import spatial_order
 
 log = logging.getLogger(__name__)
 CREASE_COS = 0.85  # neighbours whose normals are more than 32° apart never join one patch tree (``tree_cos``)
@@ -40,6 +43,8 @@ ROW_BLOCK = 1 << 16  # points per block of the sign vote
 VOTE_COS = 0.5  # neighbours more than 60° apart (as lines) do not vote on a sign
 TREE_SPREAD = 4.0  # a patch tree's edge is within 4× the cloud's typical neighbour angle (``tree_cos``)
 TREE_MIN_DEG = 12.0  # ... and within 12° at least
+COARSE_RATIO = 0.15  # a cloud whose noise ratio (32 neighbours) is f × this is oriented on 1 in f points
+COARSE_MIN_POINTS = 5000  # ... keeping at least this many
 
 
 def edge_cos(normals: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -350,20 +355,16 @@ def view_cosines(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray)
     )
 
 
-def orient_propagate(
-    points: np.ndarray,
-    normals: np.ndarray,
-    viewpoint: Optional[np.ndarray] = None,
-    k: int = 16,
-    vote_rounds: int = 5,
-    warn_above: float = 0.25,
+def _orient_every_point(
+    points, normals, viewpoint, k: int, vote_rounds: int, warn_above: float
 ) -> np.ndarray:
-    """Minimum-spanning-tree propagation per connected part; each part's sign then comes from its scanners
-    when they are known (the |cos|-weighted majority of its points faces the scanner that saw them), else
-    from its top facing +z (``upward_flips``); then a local sign vote. (Letting scanners decide smaller
-    patches cut at weak links of the tree measured worse: grazing views outvote the tree.) A part with
-    more than ``warn_above`` of its points uncertain (``orientation_uncertainty``) is named in a warning.
-    points, normals (N, 3); viewpoint (3,) or (N, 3) or None → (N, 3)."""
+    """``orient_propagate`` on every point: minimum-spanning-tree propagation per connected part; each part's
+    sign then comes from its scanners when they are known (the |cos|-weighted majority of its points faces
+    the scanner that saw them), else from its top facing +z (``upward_flips``); then a local sign vote.
+    (Letting scanners decide smaller patches cut at weak links of the tree measured worse: grazing views
+    outvote the tree.) A part with more than ``warn_above`` of its points uncertain
+    (``orientation_uncertainty``) is named in a warning. points, normals (N, 3); viewpoint (3,) or (N, 3)
+    or None → (N, 3)."""
     idx, rise = _neighbourhood(points, normals, k)
     near = (idx, rise < 0.5)  # tangent_neighbours, from the same query
     out, labels = orient_patches(points, normals, idx, rise)
@@ -386,6 +387,52 @@ def orient_propagate(
             100 * frac[part],
         )
     return out
+
+
+def coarse_factor(points: np.ndarray) -> int:
+    """How many points share one sign decision: f = ⌊noise ratio / ``COARSE_RATIO``⌋ (``cloud_noise_ratio``,
+    32 neighbours), at least 1, at most N / ``COARSE_MIN_POINTS``. The ratio is 2σ²/r² for noise σ in
+    neighbourhoods of radius r, and r² grows as f on 1 in f points. (N, 3) → int."""
+    if len(points) < 2 * COARSE_MIN_POINTS:
+        return 1
+    f = int(cloud_noise_ratio(points, 32) / COARSE_RATIO)
+    return max(1, min(f, len(points) // COARSE_MIN_POINTS))
+
+
+def normal_axes(normals: np.ndarray) -> np.ndarray:
+    """(Q, K, 3) unoriented normals → (Q, 3): the principal axis of each row's Σ n nᵀ, their mean line
+    whatever their signs."""
+    n = normals.astype(np.float64)
+    return np.linalg.eigh(np.einsum("qki,qkj->qij", n, n))[1][..., :, 2].astype(np.float32)
+
+
+def orient_propagate(
+    points: np.ndarray,
+    normals: np.ndarray,
+    viewpoint: Optional[np.ndarray] = None,
+    k: int = 16,
+    vote_rounds: int = 5,
+    warn_above: float = 0.25,
+    coarse: Optional[int] = None,
+) -> np.ndarray:
+    """``_orient_every_point`` at the scale the noise allows. Where the noise is large against the point
+    spacing (a dense noisy scan), a point's 16 nearest neighbours lie across the noisy shell rather than
+    along the surface, and propagation between them flips whole regions. Then 1 in f points along a Morton
+    curve (f = ``coarse``, or ``coarse_factor``) are oriented, each with the mean line of its 4f nearest
+    points' normals (``normal_axes``), and every point takes the sign that agrees with the sum of its 4
+    nearest oriented ones. points, normals (N, 3); viewpoint (3,) or (N, 3) or None → (N, 3)."""
+    f = coarse_factor(points) if coarse is None else int(coarse)
+    if f <= 1:
+        return _orient_every_point(points, normals, viewpoint, k, vote_rounds, warn_above)
+    sub = np.sort(spatial_order(points)[::f])
+    axes = normal_axes(normals[knn(points, points[sub], max(4 * f, 8))])
+    vp = viewpoint
+    if vp is not None and np.ndim(vp) == 2 and len(vp) == len(points):
+        vp = np.asarray(vp)[sub]
+    signs = _orient_every_point(points[sub], axes, vp, k, vote_rounds, warn_above)
+    ref = signs[knn(points[sub], points, 4)].sum(1)
+    log.info("orientation: signs from 1 in %d points (noisy cloud)", f)
+    return np.where((np.sum(normals * ref, 1) < 0)[:, None], -normals, normals).astype(np.float32)
 
 
 def orient_viewpoint(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
@@ -461,14 +508,17 @@ class PropagateOrienter:
 
     k: int = 16
     vote_rounds: int = 5
+    coarse: Optional[int] = None  # 1 in f points decide the signs; None: from the noise (coarse_factor)
 
     def __post_init__(self):
         MSTOrienter(self.k)
         if self.vote_rounds < 0:
             raise ConfigError("orient propagate: vote_rounds must be >= 0")
+        if self.coarse is not None and (not isinstance(self.coarse, int) or self.coarse < 1):
+            raise ConfigError(f"orient propagate: coarse must be a whole number >= 1, got {self.coarse!r}")
 
     def orient(self, points, normals, viewpoint=None, **kw) -> np.ndarray:
-        return orient_propagate(points, normals, viewpoint, self.k, self.vote_rounds)
+        return orient_propagate(points, normals, viewpoint, self.k, self.vote_rounds, coarse=self.coarse)
 
 
 @ORIENTERS.register("auto")

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from cmgpipe.core.data import Mesh, PointCloud
-from cmgpipe.core.errors import InputError
+from cmgpipe.core.errors import ConfigError, InputError
+from cmgpipe.core.registry import ORIENTERS
 from cmgpipe.geometry.closest import closest_on_mesh
 from cmgpipe.geometry.metrics import orientation_error_rate, orientation_flip_rate, orientation_uncertainty
 from cmgpipe.geometry.neighbours import knn
@@ -17,6 +18,7 @@ from cmgpipe.geometry.sampling import sample_mesh
 from cmgpipe.geometry.scanner import simulate_scan
 from cmgpipe.geometry.shapes import make_shape
 from cmgpipe.models.orient import (
+    coarse_factor,
     orient_mst,
     orient_propagate,
     orient_viewpoint,
@@ -275,6 +277,27 @@ def test_a_sparse_chain_of_crease_normals_does_not_flip_a_face_of_accurate_ones(
     scrambled = normals * np.where(rng.random(len(points)) < 0.5, -1, 1)[:, None]
     out = orient_propagate(points, scrambled.astype(np.float32))
     assert orientation_error_rate(out[: len(p)], n) < 0.02
+
+
+def test_a_dense_noisy_cloud_is_oriented_at_a_coarser_scale():
+    # 60,000 points with noise of 1 % of the diagonal: a point's 16 nearest neighbours lie across the noisy
+    # shell, and propagation between them leaves 53 % of the signs wrong (checked: coarse=1); signs decided
+    # on 1 in f points, each with its neighbours' mean normal line, and handed to the rest
+    mesh = make_shape("star")
+    p, _, _ = sample_mesh(mesh, 60000, np.random.default_rng(3))
+    noisy = (p + np.random.default_rng(4).normal(0, 0.01 * mesh.bbox_diagonal(), p.shape)).astype(np.float32)
+    normals = PCAEstimator().estimate(noisy)
+    assert coarse_factor(noisy) > 1
+    out = orient_propagate(noisy, normals)
+    assert orientation_error_rate(out, closest_on_mesh(mesh, noisy)[1]) < 0.08
+    assert np.allclose(np.abs(out), np.abs(normals))  # signs only
+
+
+def test_a_clean_cloud_is_oriented_on_every_point():
+    p, n, _ = sample_mesh(make_shape("fandisk"), 30000, np.random.default_rng(1))
+    assert coarse_factor(p) == 1
+    with pytest.raises(ConfigError, match="coarse"):
+        ORIENTERS.build("propagate", {"coarse": 0})
 
 
 def test_the_top_of_a_part_faces_up_whatever_its_highest_normal():
