@@ -418,19 +418,19 @@ def orient_propagate(
     """``_orient_every_point`` at the scale the noise allows. Where the noise is large against the point
     spacing (a dense noisy scan), a point's 16 nearest neighbours lie across the noisy shell rather than
     along the surface, and propagation between them flips whole regions. Then 1 in f points along a Morton
-    curve (f = ``coarse``, or ``coarse_factor``) are oriented, each with the mean line of its 4f nearest
-    points' normals (``normal_axes``), and every point takes the sign that agrees with the sum of its 4
+    curve (f = ``coarse``, or ``coarse_factor``) are oriented, each with the mean line of its 8f nearest
+    points' normals (``normal_axes``), and every point takes the sign that agrees with the sum of its 8
     nearest oriented ones. points, normals (N, 3); viewpoint (3,) or (N, 3) or None → (N, 3)."""
     f = coarse_factor(points) if coarse is None else int(coarse)
     if f <= 1:
         return _orient_every_point(points, normals, viewpoint, k, vote_rounds, warn_above)
     sub = np.sort(spatial_order(points)[::f])
-    axes = normal_axes(normals[knn(points, points[sub], max(4 * f, 8))])
+    axes = normal_axes(normals[knn(points, points[sub], 8 * f)])
     vp = viewpoint
     if vp is not None and np.ndim(vp) == 2 and len(vp) == len(points):
         vp = np.asarray(vp)[sub]
     signs = _orient_every_point(points[sub], axes, vp, k, vote_rounds, warn_above)
-    ref = signs[knn(points[sub], points, 4)].sum(1)
+    ref = signs[knn(points[sub], points, 8)].sum(1)
     log.info("orientation: signs from 1 in %d points (noisy cloud)", f)
     return np.where((np.sum(normals * ref, 1) < 0)[:, None], -normals, normals).astype(np.float32)
 
