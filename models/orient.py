@@ -425,14 +425,21 @@ def orient_propagate(
     if f <= 1:
         return _orient_every_point(points, normals, viewpoint, k, vote_rounds, warn_above)
     sub = np.sort(spatial_order(points)[::f])
-    axes = normal_axes(normals[knn(points, points[sub], 8 * f)])
+    axes = np.empty((len(sub), 3), np.float32)
+    step = max(1, 4 * EDGE_BLOCK // (8 * f))  # blocks: temporaries of 4 EDGE_BLOCK × 3 (one tree each)
+    for s in range(0, len(sub), step):
+        axes[s : s + step] = normal_axes(normals[knn(points, points[sub[s : s + step]], 8 * f)])
     vp = viewpoint
     if vp is not None and np.ndim(vp) == 2 and len(vp) == len(points):
         vp = np.asarray(vp)[sub]
     signs = _orient_every_point(points[sub], axes, vp, k, vote_rounds, warn_above)
-    ref = signs[knn(points[sub], points, 8)].sum(1)
+    out = np.asarray(normals, np.float32).copy()
+    for s in range(0, len(out), EDGE_BLOCK // 8):
+        blk = slice(s, s + EDGE_BLOCK // 8)
+        ref = signs[knn(points[sub], points[blk], 8)].sum(1)
+        out[blk] *= np.where(np.sum(out[blk] * ref, 1) < 0, -1.0, 1.0)[:, None].astype(np.float32)
     log.info("orientation: signs from 1 in %d points (noisy cloud)", f)
-    return np.where((np.sum(normals * ref, 1) < 0)[:, None], -normals, normals).astype(np.float32)
+    return out
 
 
 def orient_viewpoint(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
