@@ -294,8 +294,11 @@ def test_a_dense_noisy_cloud_is_oriented_at_a_coarser_scale():
 
 
 def test_a_clean_cloud_is_oriented_on_every_point():
-    p, n, _ = sample_mesh(make_shape("fandisk"), 30000, np.random.default_rng(1))
+    p, _, _ = sample_mesh(make_shape("fandisk"), 30000, np.random.default_rng(1))
     assert coarse_factor(p) == 1
+
+
+def test_a_coarse_factor_below_one_is_a_config_error():
     with pytest.raises(ConfigError, match="coarse"):
         ORIENTERS.build("propagate", {"coarse": 0})
 
