@@ -414,14 +414,18 @@ def orient_propagate(
     vote_rounds: int = 5,
     warn_above: float = 0.25,
     coarse: Optional[int] = None,
+    stats: Optional[dict] = None,
 ) -> np.ndarray:
     """``_orient_every_point`` at the scale the noise allows. Where the noise is large against the point
     spacing (a dense noisy scan), a point's 16 nearest neighbours lie across the noisy shell rather than
     along the surface, and propagation between them flips whole regions. Then 1 in f points along a Morton
     curve (f = ``coarse``, or ``coarse_factor``) are oriented, each with the mean line of its 8f nearest
     points' normals (``normal_axes``), and every point takes the sign that agrees with the sum of its 8
-    nearest oriented ones. points, normals (N, 3); viewpoint (3,) or (N, 3) or None → (N, 3)."""
+    nearest oriented ones. points, normals (N, 3); viewpoint (3,) or (N, 3) or None → (N, 3).
+    ``stats``, when given, receives ``coarse_factor``: f (1: every point oriented)."""
     f = coarse_factor(points) if coarse is None else int(coarse)
+    if stats is not None:
+        stats["coarse_factor"] = max(f, 1)
     if f <= 1:
         return _orient_every_point(points, normals, viewpoint, k, vote_rounds, warn_above)
     sub = np.sort(spatial_order(points)[::f])
@@ -524,8 +528,11 @@ class PropagateOrienter:
         if self.coarse is not None and (not isinstance(self.coarse, int) or self.coarse < 1):
             raise ConfigError(f"orient propagate: coarse must be a whole number >= 1, got {self.coarse!r}")
 
-    def orient(self, points, normals, viewpoint=None, **kw) -> np.ndarray:
-        return orient_propagate(points, normals, viewpoint, self.k, self.vote_rounds, coarse=self.coarse)
+    def orient(self, points, normals, viewpoint=None, stats=None, **kw) -> np.ndarray:
+        """``stats``, when given, receives what was decided (``coarse_factor``)."""
+        return orient_propagate(
+            points, normals, viewpoint, self.k, self.vote_rounds, coarse=self.coarse, stats=stats
+        )
 
 
 @ORIENTERS.register("auto")

@@ -65,7 +65,8 @@ def test_reconstruct_shape_writes_outputs(tmp_path):
     )
     assert code == 0, stdout
     rep = json.loads((out / "report.json").read_text())
-    assert [s["name"] for s in rep["stages"]][:3] == ["load", "corrupt", "normals"]
+    assert [s["name"] for s in rep["stages"]][:4] == ["load", "corrupt", "outliers", "normals"]
+    assert rep["metrics"]["outliers_removed"] == 0  # a noisy sphere has no stray points
     assert {"name", "type", "params", "seconds"} <= set(rep["stages"][0])
     for k in ("cd", "smd", "hausdorff", "fscore", "normal_rmse_deg", "normal_cnd_deg"):
         assert k in rep["metrics"]
@@ -205,3 +206,17 @@ def test_bad_input_one_line_exit_2_no_output(tmp_path, monkeypatch, args, needle
     assert code == 2
     assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert set(p.name for p in tmp_path.rglob("*")) == before  # nothing written, not even a folder
+
+
+def test_reconstruct_takes_an_orienter_spec_and_records_its_coarse_factor(tmp_path):
+    base = ["reconstruct", "--shape", "sphere", "--points", "30000", "--noise", "0.01", "--depth", "6", "-o"]
+    details = []
+    for orient in ("auto", "propagate:coarse=1"):
+        out = tmp_path / orient.replace(":", "_")
+        r = run_cli([*base, str(out), "--orient", orient])
+        assert r.exit_code == 0, r.output
+        stages = json.loads((out / "report.json").read_text())["stages"]
+        details.append(next(s["details"] for s in stages if s["name"] == "orient"))
+    assert details[0]["coarse_factor"] >= 2 and details[1]["coarse_factor"] == 1
+    bad = run_cli([*base, str(tmp_path / "bad"), "--orient", "propagate:coarse=0"])
+    assert bad.exit_code == 2 and "coarse" in bad.stderr

@@ -24,7 +24,14 @@ from cmgpipe.core.errors import CmgpipeError
 from cmgpipe.core.executors import SCHEDULER_ENV, describe, make_executor
 from cmgpipe.core.io import atomic_folder, write_cloud, write_mesh, write_normals, write_text
 from cmgpipe.core.metric_table import METRICS, format_table
-from cmgpipe.core.registry import DENOISERS, ESTIMATORS, ORIENTERS, RECONSTRUCTORS, STAGES
+from cmgpipe.core.registry import (
+    DENOISERS,
+    ESTIMATORS,
+    ORIENTERS,
+    OUTLIER_FILTERS,
+    RECONSTRUCTORS,
+    STAGES,
+)
 from cmgpipe.core.specs import key_values
 from cmgpipe.geometry.shapes import SHAPES
 
@@ -172,7 +179,8 @@ def _announce(ex, o) -> None:
 
 
 def surface_options(f):
-    """--orient, --denoise, --reconstructor, --depth and --trim (reconstruct and batch)."""
+    """--outlier-filter, --orient, --denoise, --reconstructor, --depth, --trim, --max-points and
+    --tile-points (reconstruct and batch)."""
     for option in reversed(SURFACE_OPTIONS):
         f = option(f)
     return f
@@ -184,11 +192,21 @@ out_folder_option = click.option(
 
 SURFACE_OPTIONS = [
     click.option(
+        "--outlier-filter",
+        "outlier_filter",
+        type=SpecType(OUTLIER_FILTERS),
+        default="robust",
+        show_default=True,
+        help="Points removed before the normals: robust (isolated for their neighbourhood, or off their "
+        "neighbours' plane), statistical, radius, none (see `cmgpipe methods`).",
+    ),
+    click.option(
         "--orient",
-        type=RegistryChoice(ORIENTERS),
+        type=SpecType(ORIENTERS),
         default="auto",
         show_default=True,
-        help="auto: propagate, with the scan's sensor positions when it has them (see `cmgpipe methods`).",
+        help="auto: propagate, with the scan's sensor positions when it has them; a spec such as "
+        "propagate:coarse=1 sets its parameters (see `cmgpipe methods`).",
     ),
     click.option(
         "--denoise/--no-denoise", default=True, show_default=True, help="Bilateral normal-guided denoising."
@@ -295,6 +313,7 @@ def reconstruct(
     gt,
     estimator,
     estimator_params,
+    outlier_filter,
     orient,
     denoise,
     denoise_skip_below,
@@ -306,7 +325,8 @@ def reconstruct(
     as_json,
     out_dir,
 ):
-    """Load → normals → orient → denoise → Poisson → score; writes OUT/mesh.ply, points.ply, report.json."""
+    """Load → outliers → normals → orient → denoise → Poisson → score; writes OUT/mesh.ply, points.ply,
+    report.json."""
     o = _opts()
     if (input is None) == (shape is None):
         raise CmgpipeError("give exactly one of INPUT or --shape NAME")
@@ -322,7 +342,10 @@ def reconstruct(
         outliers=outliers,
         estimator=estimator,
         estimator_params=estimator_params,
-        orient=orient,
+        outlier_filter=outlier_filter[0],
+        outlier_params=outlier_filter[1],
+        orient=orient[0],
+        orient_params=orient[1],
         denoise=denoise,
         denoise_skip_below=denoise_skip_below,
         reconstructor=reconstructor,
@@ -445,6 +468,7 @@ def methods():
     for title, reg in (
         ("normal estimators (--normals)", ESTIMATORS),
         ("orienters (--orient)", ORIENTERS),
+        ("outlier filters (--outlier-filter)", OUTLIER_FILTERS),
         ("denoisers", DENOISERS),
         ("reconstructors (--reconstructor)", RECONSTRUCTORS),
         ("stages (pipeline YAML 'type')", STAGES),
@@ -626,6 +650,7 @@ def batch(
     points,
     estimator,
     estimator_params,
+    outlier_filter,
     orient,
     denoise,
     denoise_skip_below,
@@ -655,7 +680,10 @@ def batch(
                 "points": points,
                 "estimator": estimator,
                 "estimator_params": estimator_params,
-                "orient": orient,
+                "outlier_filter": outlier_filter[0],
+                "outlier_params": outlier_filter[1],
+                "orient": orient[0],
+                "orient_params": orient[1],
                 "denoise": denoise,
                 "denoise_skip_below": denoise_skip_below,
                 "reconstructor": reconstructor,

@@ -89,6 +89,7 @@ class Cell:
     seed: int
     downstream: bool = True
     scan: int = 0
+    outlier_filter: str = "robust"
 
     def input_identity(self) -> str:
         p = Path(self.shape)
@@ -116,7 +117,9 @@ class Cell:
             density=self.density,
             outliers=self.outliers,
             scan=self.scan,
-        ) + recipes.normal_steps(name, params, self.orient)
+        )
+        steps += recipes.outlier_steps(*parse_spec(self.outlier_filter))
+        steps += recipes.normal_steps(name, params, self.orient)
         if self.downstream:
             steps += recipes.surface_steps(
                 self.denoise,
@@ -169,6 +172,7 @@ class Grid:
     seed: int = 0
     downstream: bool = True
     scan: int = 0
+    outlier_filter: str = "robust"
 
     def __post_init__(self):
         for axis in ("shapes", "noises", "estimators", "densities", "outliers", "orients", "denoise"):

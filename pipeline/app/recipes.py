@@ -1,6 +1,6 @@
 """Ready-made runs: every command and every ``compare`` cell is built from these step lists.
 
-load → [corrupt] → normals → orient → score_normals → [denoise] → reconstruct → score
+load → [corrupt] → [outliers] → normals → orient → score_normals → [denoise] → reconstruct → score
 """
 
 from __future__ import annotations
@@ -67,6 +67,13 @@ def load_steps(
     if noise or density or outliers:
         steps.append(("corrupt", S("corrupt", {"noise": noise, "density": density, "outliers": outliers})))
     return steps
+
+
+def outlier_steps(method: Optional[str] = "robust", params: Optional[dict] = None) -> List[Step]:
+    """Remove outliers with the filter ``method`` (None or "none": no step)."""
+    if method in (None, "none"):
+        return []
+    return [("outliers", S("outliers", {"method": method, "params": dict(params or {})}))]
 
 
 def normal_steps(
@@ -151,14 +158,18 @@ def reconstruct_pipeline(
     max_points: Optional[int] = 2_000_000,
     tile_points: Optional[int] = None,
     denoise_skip_below: Optional[float] = None,
+    outlier_filter: Optional[str] = "robust",
+    outlier_params: Optional[dict] = None,
 ) -> Pipeline:
-    """The whole chain of ``cmgpipe reconstruct``: load → [corrupt] → normals → orient → score_normals
-    → [denoise] → reconstruct → score. ``source``: a built-in shape's name or a file; ``depth`` is
+    """The whole chain of ``cmgpipe reconstruct``: load → [corrupt] → [outliers] → normals → orient →
+    score_normals → [denoise] → reconstruct → score. ``source``: a built-in shape's name or a file;
+    ``outlier_filter``: the outlier filter's name (None or "none": every point kept); ``depth`` is
     shorthand for the reconstructor's ``depth`` parameter; ``max_points``: Poisson's point budget;
     ``tile_points``: normals and denoising in tiles of about this many points."""
     rparams = {**(reconstructor_params or {}), **({"depth": depth} if depth is not None else {})}
     return Pipeline(
         load_steps(source, points, gt, None, noise, density, outliers, scan)
+        + outlier_steps(outlier_filter, outlier_params)
         + normal_steps(estimator, estimator_params, orient, orient_params, tile_points=tile_points)
         + surface_steps(
             denoise,

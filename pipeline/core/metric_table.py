@@ -189,6 +189,26 @@ METRICS: Dict[str, Metric] = {
             True,
         ),
         Metric(
+            "outliers_removed",
+            "outliers removed",
+            "points the outlier filter removed before the normals (isolated for their neighbourhood, or off "
+            "their neighbours' plane, with the default robust filter)",
+            "points",
+            "",
+            "{:d}",
+            "cloud",
+            True,
+        ),
+        Metric(
+            "outlier_share",
+            "outlier share",
+            "the removed points' share of the cloud",
+            "",
+            "",
+            "{:.4g}",
+            "cloud",
+        ),
+        Metric(
             "noise_ratio",
             "noise ratio",
             "median λ3 / (λ1 + λ2 − 2λ3) of the 32-nearest neighbourhoods of 2,000 random points of the "
