@@ -23,7 +23,7 @@ import numpy as np
 
 from cmgpipe.core.errors import ConfigError
 from cmgpipe.core.registry import OUTLIER_FILTERS
-from cmgpipe.geometry.neighbours import knn, kth_distance
+from cmgpipe.geometry.neighbours import KnnIndex, knn
 
 SPACING_RANK = 8  # the neighbour whose distance is a point's spacing
 REFERENCE_K = 32  # neighbours whose median spacing a point is compared with
@@ -51,26 +51,15 @@ def plane_offsets(points: np.ndarray, query: np.ndarray, idx: np.ndarray) -> tup
     return offset, np.sqrt(np.maximum(w[:, 0], 0.0)), ratio
 
 
-def _one_round(
-    p: np.ndarray, density_ratio: float, global_ratio: float, offset_ratio: float, volume_ratio: float
-) -> np.ndarray:
-    """(N, 3) float64 distinct points → (N,) bool: one round of the tests of ``robust_outliers``, in blocks
-    of ``BLOCK`` queries (temporaries of BLOCK × REFERENCE_K)."""
-    spacing = np.concatenate(
-        [kth_distance(p, p[s : s + BLOCK], SPACING_RANK + 1) for s in range(0, len(p), BLOCK)]
-    )
-    far = global_ratio * np.median(spacing)
-    out = np.empty(len(p), bool)
-    for s in range(0, len(p), BLOCK):
-        q = p[s : s + BLOCK]
-        idx = knn(p, q, REFERENCE_K + 1)
-        reference = np.median(spacing[idx[:, 1:]], axis=1)
-        own = spacing[s : s + BLOCK]
-        offset, spread, ratio = plane_offsets(p, q, idx[:, : PLANE_K + 1])
-        isolated = own > density_ratio * reference
-        scattered = (own > far) & (ratio > volume_ratio)
-        out[s : s + BLOCK] = isolated | scattered | (offset > offset_ratio * spread + reference)
-    return out
+def _flags(p, spacing, far, idx, ratios) -> np.ndarray:
+    """The three tests for the queries whose neighbours (self first) are ``idx`` (Q, K)."""
+    density_ratio, offset_ratio, volume_ratio = ratios
+    reference = np.median(spacing[idx[:, 1:]], axis=1)
+    own = spacing[idx[:, 0]]
+    offset, spread, ratio = plane_offsets(p, p[idx[:, 0]], idx[:, : PLANE_K + 1])
+    isolated = own > density_ratio * reference
+    scattered = (own > far) & (ratio > volume_ratio)
+    return isolated | scattered | (offset > offset_ratio * spread + reference)
 
 
 def robust_outliers(
@@ -83,17 +72,46 @@ def robust_outliers(
 ) -> np.ndarray:
     """(N, 3) points → (N,) bool, True for an outlier (see the module docstring). Repeated positions are
     tested once (a duplicate shares its point's verdict), so stacked returns cannot make a spacing of 0.
-    Each round tests the points kept so far; it stops early when a round finds none."""
+    Each round tests the points kept so far; after the first, only the 64 nearest of each point it removed
+    (those that may have lost a neighbour; a removal only widens the references of points further away),
+    and it stops when a round finds none. Queries run in blocks of ``BLOCK`` against one search index per
+    round."""
     uniq, inverse = np.unique(np.asarray(points, np.float64), axis=0, return_inverse=True)
-    out = np.zeros(len(uniq), bool)
-    for _ in range(rounds):
+    n = len(uniq)
+    out = np.zeros(n, bool)
+    if n <= REFERENCE_K:
+        return out[inverse.reshape(-1)]
+    ratios = (density_ratio, offset_ratio, volume_ratio)
+    index = KnnIndex(uniq)
+    spacing = np.concatenate(
+        [index.query(uniq[s : s + BLOCK], SPACING_RANK + 1)[1][:, -1] for s in range(0, n, BLOCK)]
+    )
+    far = global_ratio * float(np.median(spacing))
+    test = np.arange(n)
+    for r in range(rounds):
         live = np.flatnonzero(~out)
-        if len(live) <= REFERENCE_K:
+        if len(live) <= REFERENCE_K or len(test) == 0:
             break
-        found = _one_round(uniq[live], density_ratio, global_ratio, offset_ratio, volume_ratio)
-        if not found.any():
+        p, where = uniq[live], np.full(n, -1, np.int64)
+        where[live] = np.arange(len(live))
+        if r > 0:
+            index = KnnIndex(p)
+        q = where[test]
+        if r > 0:  # the spacings that a removal may have widened, before any reference reads them
+            for s in range(0, len(q), BLOCK):
+                spacing[test[s : s + BLOCK]] = index.query(p[q[s : s + BLOCK]], SPACING_RANK + 1)[1][:, -1]
+        local_spacing = spacing[live]
+        found = []
+        for s in range(0, len(q), BLOCK):
+            idx, _ = index.query(p[q[s : s + BLOCK]], REFERENCE_K + 1)
+            found.append(idx[:, 0][_flags(p, local_spacing, far, idx, ratios)])
+        hit = live[np.concatenate(found)]
+        if len(hit) == 0:
             break
-        out[live[found]] = True
+        out[hit] = True
+        near = index.query(uniq[hit], 2 * REFERENCE_K + 1)[0]  # the points that may have lost a neighbour
+        test = np.unique(live[near.reshape(-1)])
+        test = test[~out[test]]
     return out[inverse.reshape(-1)]
 
 

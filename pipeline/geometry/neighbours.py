@@ -27,6 +27,25 @@ def knn(points: np.ndarray, query_points: np.ndarray, k: int) -> np.ndarray:
     return idx.numpy().astype(np.int64).reshape(len(query_points), k)
 
 
+class KnnIndex:
+    """One Open3D search index over (N, 3) ``points``, queried as often as needed (no rebuild per query)."""
+
+    def __init__(self, points: np.ndarray):
+        import open3d as o3d
+
+        self._nns = o3d.core.nns.NearestNeighborSearch(f32_tensor(points))
+        self._nns.knn_index()
+
+    def query(self, query_points: np.ndarray, k: int) -> tuple:
+        """(Q, 3) → ((Q, k) int64 indices, (Q, k) float64 distances), nearest first."""
+        idx, d2 = self._nns.knn_search(f32_tensor(query_points), int(k))
+        q = len(query_points)
+        return (
+            idx.numpy().astype(np.int64).reshape(q, k),
+            np.sqrt(d2.numpy().astype(np.float64).reshape(q, k)),
+        )
+
+
 def kth_distance(points: np.ndarray, query_points: np.ndarray, k: int) -> np.ndarray:
     """(Q,) float64 distance from each query to its k-th nearest of ``points`` (itself counted when it is
     one of them); Open3D's multithreaded search, float32 arithmetic (relative error ~1e-7)."""
