@@ -51,12 +51,12 @@ def plane_offsets(points: np.ndarray, query: np.ndarray, idx: np.ndarray) -> tup
     return offset, np.sqrt(np.maximum(w[:, 0], 0.0)), ratio
 
 
-def _flags(p, spacing, far, idx, ratios) -> np.ndarray:
-    """The three tests for the queries whose neighbours (self first) are ``idx`` (Q, K)."""
+def _flags(p, spacing, far, rows, idx, ratios) -> np.ndarray:
+    """The three tests for the points ``rows`` (Q,) of ``p``, whose neighbours (self first) are ``idx``."""
     density_ratio, offset_ratio, volume_ratio = ratios
     reference = np.median(spacing[idx[:, 1:]], axis=1)
-    own = spacing[idx[:, 0]]
-    offset, spread, ratio = plane_offsets(p, p[idx[:, 0]], idx[:, : PLANE_K + 1])
+    own = spacing[rows]
+    offset, spread, ratio = plane_offsets(p, p[rows], idx[:, : PLANE_K + 1])
     isolated = own > density_ratio * reference
     scattered = (own > far) & (ratio > volume_ratio)
     return isolated | scattered | (offset > offset_ratio * spread + reference)
@@ -103,8 +103,9 @@ def robust_outliers(
         local_spacing = spacing[live]
         found = []
         for s in range(0, len(q), BLOCK):
-            idx, _ = index.query(p[q[s : s + BLOCK]], REFERENCE_K + 1)
-            found.append(idx[:, 0][_flags(p, local_spacing, far, idx, ratios)])
+            rows = q[s : s + BLOCK]
+            idx, _ = index.query(p[rows], REFERENCE_K + 1)
+            found.append(rows[_flags(p, local_spacing, far, rows, idx, ratios)])
         hit = live[np.concatenate(found)]
         if len(hit) == 0:
             break

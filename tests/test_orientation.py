@@ -181,7 +181,8 @@ def test_reconstruct_a_simulated_scan_from_the_cli(tmp_path):
     assert m["orientation_error_rate"] < 0.01 and m["orientation_uncertainty"] < 0.05 and m["smd"] < 0.005
     assert 0 <= m["orientation_flip_rate"] <= m["orientation_error_rate"]
     report = json.loads((tmp_path / "o" / "report.json").read_text())
-    assert report["stages"][0]["type"] == "scan" and "propagate" in report["stages"][2]["summary"]
+    orient = next(s for s in report["stages"] if s["name"] == "orient")
+    assert report["stages"][0]["type"] == "scan" and "propagate" in orient["summary"]
 
 
 def test_compare_takes_orientation_as_an_axis(tmp_path):
