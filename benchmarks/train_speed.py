@@ -11,6 +11,7 @@ each, medians reported with their ratio), so that a change in the machine's load
 
     python benchmarks/train_speed.py [--presets paper,fast] [--batch 32] [--steps 3] [--json]
     python benchmarks/train_speed.py --presets fast --against HEAD~1 [--rounds 3]
+    python benchmarks/train_speed.py --presets fast --bf16 3      # fp32 against bf16 autocast, alternating
 """
 
 from __future__ import annotations
@@ -33,8 +34,10 @@ REPO = HERE.parent
 PACKAGE_DIRS = {"models": "models", "stages": "stages"}  # setup.cfg package_dir, under cmgpipe/
 
 
-def measure(presets, batch: int, steps: int) -> dict:
-    """{preset_samples_per_s, preset_efficiency, ...} of the cmgpipe that Python imports."""
+def measure(presets, batch: int, steps: int, bf16_rounds: int = 0) -> dict:
+    """{preset_samples_per_s, preset_efficiency, ...} of the cmgpipe that Python imports. ``bf16_rounds``
+    > 0: each preset is also trained with its forward under bf16 autocast (as ``cmgpipe train --precision
+    bf16``), fp32 and bf16 alternating that many rounds; medians and their ratio (``preset_bf16_speedup``)."""
     sys.path.insert(0, str(HERE))  # the sibling benchmark script
     from cmgnet_speed import matmul_gflops, nominal_gflop
 
@@ -57,18 +60,29 @@ def measure(presets, batch: int, steps: int) -> dict:
         x = x / x.norm(dim=-1).amax(1)[:, None, None]
         t = torch.nn.functional.normalize(torch.randn(batch, 3), dim=-1)
 
-        def step():
-            n, w, r = model(x)
-            loss = cmgnet_loss(n, w, r, t, x)["total"]
+        def step(bf16: bool):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                n, w, r = model(x)
+            loss = cmgnet_loss(n.float(), w.float(), r.float(), t, x)["total"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
 
-        step()
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            step()
-        sps = batch * steps / (time.perf_counter() - t0)
+        def rate(bf16: bool) -> float:
+            step(bf16)
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                step(bf16)
+            return batch * steps / (time.perf_counter() - t0)
+
+        if bf16_rounds:
+            pairs = [(rate(False), rate(True)) for _ in range(bf16_rounds)]
+            sps = statistics.median(a for a, _ in pairs)
+            res[f"{preset}_bf16_samples_per_s"] = statistics.median(b for _, b in pairs)
+            res[f"{preset}_bf16_speedup"] = res[f"{preset}_bf16_samples_per_s"] / sps
+            res[f"{preset}_rounds_fp32_bf16"] = [(round(a, 1), round(b, 1)) for a, b in pairs]
+        else:
+            sps = rate(False)
         res[f"{preset}_samples_per_s"] = sps
         res[f"{preset}_efficiency"] = 3 * g * sps / res["matmul_gflops"]
         if preset == "paper":
@@ -135,9 +149,10 @@ def main():
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--against", metavar="REV", help="also time git revision REV, alternating")
     ap.add_argument("--rounds", type=int, default=3, help="with --against: measurements of each")
+    ap.add_argument("--bf16", type=int, default=0, metavar="ROUNDS", help="also bf16 autocast, alternating")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
-    res = compare(a) if a.against else measure(a.presets.split(","), a.batch, a.steps)
+    res = compare(a) if a.against else measure(a.presets.split(","), a.batch, a.steps, a.bf16)
     print(json.dumps(res) if a.json else "\n".join(f"{k}: {fmt(v)}" for k, v in res.items()))
 
 

@@ -389,3 +389,28 @@ def test_export_with_precise_bn_records_it_and_keeps_the_weights(tmp_path):
         before["encoder.qstn.point_mlp.0.bn.running_mean"].cpu(),
         model.state_dict()["encoder.qstn.point_mlp.0.bn.running_mean"],
     )
+
+
+def test_bf16_training_runs_the_forward_in_bf16_and_keeps_fp32_weights(tmp_path):
+    train, val = clouds()
+    runs = {}
+    for precision in ("fp32", "bf16"):
+        tr = Trainer(config(epochs=1, precision=precision), train, val, tmp_path / precision)
+        with tr._autocast():
+            y = torch.nn.functional.linear(torch.ones(2, 4), torch.ones(3, 4))
+        assert y.dtype == (torch.bfloat16 if precision == "bf16" else torch.float32)
+        tr.fit(progress=False)
+        runs[precision] = tr.model.state_dict()
+        assert all(
+            v.dtype != torch.bfloat16 and torch.isfinite(v.float()).all() for v in runs[precision].values()
+        )
+    diff = [(runs["fp32"][k].float() - runs["bf16"][k].float()).abs().max() for k in runs["fp32"]]
+    assert max(diff) > 0  # the bf16 forward changed the steps
+
+
+def test_an_unknown_training_precision_is_a_config_error(tmp_path):
+    from cmgpipe.core.errors import ConfigError
+
+    train, val = clouds()
+    with pytest.raises(ConfigError, match="precision"):
+        Trainer(config(precision="fp16"), train, val, tmp_path / "r")

@@ -3,6 +3,7 @@ CSV log, checkpoints every few minutes, exact resume, export to a weights entry.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -62,6 +63,7 @@ class TrainConfig:
     init: Optional[str] = None  # weights entry to start from (fine-tuning); recorded with its sha256
     phase_jitter: bool = False  # each batch's strided patch ranks at a random phase (the test-time views)
     geodesic: int = 0  # patches on the query's own sheet along this neighbour graph (inference's --geodesic)
+    precision: str = "fp32"  # bf16: the forward under CPU/CUDA bf16 autocast (weights, loss and Adam in fp32)
 
 
 def precise_bn(model: torch.nn.Module, batches) -> int:
@@ -96,6 +98,8 @@ class Trainer:
     ``torch.random.fork_rng``. Nothing is written before ``fit()`` or ``save()``."""
 
     def __init__(self, cfg: TrainConfig, train: List[TrainingCloud], val: List[TrainingCloud], run_dir: Path):
+        if cfg.precision not in ("fp32", "bf16"):
+            raise ConfigError(f"train: precision must be fp32 or bf16, got {cfg.precision!r}")
         self.cfg, self.train_clouds, self.val_clouds, self.run_dir = cfg, train, val, Path(run_dir)
         for c in train + val:
             c.geodesic = cfg.geodesic
@@ -236,6 +240,13 @@ class Trainer:
             torch.set_rng_state(self.torch_rng)
             return self._fit(progress)
 
+    def _autocast(self):
+        """bf16 autocast for the forward when ``precision`` is bf16 (the network keeps distances, kNN and
+        its narrow edge layers in fp32, as in bf16 inference), else nothing."""
+        if self.cfg.precision == "bf16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
     def _fit(self, progress: bool) -> dict:
         from tqdm.auto import tqdm
 
@@ -271,8 +282,9 @@ class Trainer:
                 sl = draw[self.step_in_epoch * cfg.batch_size : (self.step_in_epoch + 1) * cfg.batch_size]
                 p, t, _ = self.sampler.patches(sl, self._batch_ranks(), cfg.target)
                 p, t = p.to(self.device), t.to(self.device)
-                n, w, r = self.model(p)
-                terms = cmgnet_loss(n, w, r, t, p)
+                with self._autocast():
+                    n, w, r = self.model(p)
+                terms = cmgnet_loss(n.float(), w.float(), r.float(), t, p)
                 self.opt.zero_grad(set_to_none=True)
                 terms["total"].backward()
                 self.opt.step()

@@ -129,6 +129,13 @@ FINITE_POSITIVE = _FinitePositive()
     show_default=True,
     help="Gather patches on the query's own sheet along this degree's neighbour graph (0: Euclidean).",
 )
+@click.option(
+    "--precision",
+    type=click.Choice(["fp32", "bf16"]),
+    default="fp32",
+    show_default=True,
+    help="bf16: the forward under bf16 autocast (weights, loss and Adam stay fp32; faster on bf16 CPUs).",
+)
 @click.option("--half", is_flag=True, help="Store exported weights as float16.")
 @click.option(
     "--precise-bn",
@@ -162,6 +169,7 @@ def train(
     phase_jitter,
     select,
     geodesic,
+    precision,
     half,
     bn_batches,
 ):
@@ -229,6 +237,7 @@ def train(
             model_config=model_config,
             phase_jitter=phase_jitter,
             geodesic=geodesic,
+            precision=precision,
         )
         command = _command_line(click.get_current_context())
         saved = {
