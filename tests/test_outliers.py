@@ -112,3 +112,15 @@ def test_a_filter_that_would_remove_most_of_the_cloud_is_refused(tmp_path):
     err = r.stderr.strip().splitlines()
     assert r.exit_code == 2 and len(err) == 1 and "does not look like a sampled surface" in err[0]
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_the_notebook_function_flags_what_the_filter_flags():
+    import open3d as o3d
+
+    import cmgpipe
+
+    rng = np.random.default_rng(5)
+    pts = np.vstack([sphere(5000, rng, 0.003), far_from_sphere(50, rng)]).astype(np.float32)
+    mask = cmgpipe.find_outliers(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64))))
+    np.testing.assert_array_equal(mask, robust_outliers(pts))
+    assert mask[5000:].all() and cmgpipe.find_outliers(pts, "none").sum() == 0

@@ -2,6 +2,7 @@
 
 import cmgpipe
 normals = cmgpipe.estimate_normals(points, method="cmgnet")          # (N, 3) in, (N, 3) out
+stray = cmgpipe.find_outliers(points)                                # (N, 3) in, (N,) bool out
 state, report = cmgpipe.reconstruct("fandisk", noise=0.006, estimator="jet")
 """
 
@@ -13,7 +14,7 @@ import numpy as np
 
 from cmgpipe.app import recipes
 from cmgpipe.core.data import State
-from cmgpipe.core.registry import ESTIMATORS, ORIENTERS
+from cmgpipe.core.registry import ESTIMATORS, ORIENTERS, OUTLIER_FILTERS
 from cmgpipe.core.report import Report
 from cmgpipe.geometry.points import check_points
 
@@ -37,8 +38,16 @@ def estimate_normals(
     return ORIENTERS.build(orient).orient(pts, normals, viewpoint=vp)
 
 
+def find_outliers(points, method: str = "robust", **params) -> np.ndarray:
+    """(N,) bool, True for the points of ``points`` ((N, 3) array, an ``open3d.geometry.PointCloud`` or a
+    cmgpipe ``PointCloud``) that the outlier filter ``method`` (``robust``, ``statistical``, ``radius``)
+    with its ``params`` flags; ``points[~mask]`` is what the ``outliers`` stage keeps."""
+    return np.asarray(OUTLIER_FILTERS.build(method, params).outliers(check_points(points, 1)), bool)
+
+
 def reconstruct(source: str, **options) -> Tuple[State, Report]:
     """The whole chain of ``cmgpipe reconstruct`` on a built-in shape's name or a file → (final state,
     report). ``options``: those of ``recipes.reconstruct_pipeline`` (``points``, ``noise``, ``scan``,
-    ``estimator``, ``estimator_params``, ``orient``, ``denoise``, ``reconstructor``, ``depth``, ``seed``…)."""
+    ``outlier_filter``, ``estimator``, ``estimator_params``, ``orient``, ``denoise``, ``reconstructor``,
+    ``depth``, ``seed``…)."""
     return recipes.reconstruct_pipeline(source, **options).run()
