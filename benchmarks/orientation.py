@@ -10,7 +10,10 @@ from meshes that no shipped weights were trained on: ``--split test`` (the defau
 and genus2, the shared fandisk and rocker arm and ``--cad`` procedural CAD parts (``SPLITS``), plus the
 Stanford bunny's real range scans (``bun.conf``, subsampled) when ``../shared`` is present; ``--split val``
 the validation shapes (star, spot, CAD parts of the validation seed) that orientation settings are
-selected on. ``--orient`` takes orienter specs (``propagate:vote_rounds=0``). ``--million``: seconds to
+selected on. ``--orient`` takes orienter specs (``propagate:vote_rounds=0``). ``--outliers F``: F × N
+stray points uniform in each scan's bounding box grown by 10 % (each seen by one of the scan's scanners, as
+the ``corrupt`` stage adds them), removed by ``--outlier-filter`` (default ``robust`` with ``--outliers``,
+else no filter step) before the normals. ``--million``: seconds to
 orient a 1M-point cloud with ``propagate`` and with Open3D's ``orient_normals_consistent_tangent_plane``
 (same k), each in its own process with a time limit.
 
@@ -74,16 +77,32 @@ DENOISE = {  # --denoise names → denoise stage settings ("none": no stage)
 }
 
 
-def run(points: int, noise: float, estimators, orienters, denoisers=("gated",), cad: int = 0, split="test"):
+def run(
+    points: int,
+    noise: float,
+    estimators,
+    orienters,
+    denoisers=("gated",),
+    cad: int = 0,
+    split="test",
+    outliers: float = 0.0,
+    outlier_filter: str = "none",
+):
     from cmgpipe.core.composition import Pipeline
     from cmgpipe.core.data import State
     from cmgpipe.core.metric_table import FSCORE_THRESHOLDS, fscore_key
-    from cmgpipe.core.registry import ESTIMATORS
+    from cmgpipe.core.registry import ESTIMATORS, OUTLIER_FILTERS
     from cmgpipe.core.specs import parse_spec
     from cmgpipe.core.stage import stage_from_config as S
+    from cmgpipe.stages.corrupt import add_outliers
 
     rows = []
-    for name, cloud, mesh in scans(points, noise, cad, split):
+    for i, (name, cloud, mesh) in enumerate(scans(points, noise, cad, split)):
+        stray = 0
+        if outliers > 0:
+            cloud = add_outliers(cloud, outliers, np.random.default_rng(500 + i))
+            flagged = OUTLIER_FILTERS.build(*parse_spec(outlier_filter)).outliers(cloud.points)
+            stray, cloud = int(flagged.sum()), cloud.subset(~flagged)
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
         for est in estimators:
             method, params = parse_spec(est)
@@ -107,6 +126,7 @@ def run(points: int, noise: float, estimators, orienters, denoisers=("gated",), 
                     {
                         "scan": name,
                         "points": len(cloud),
+                        "outliers_removed": stray,
                         "estimator": est,
                         "orient": orient,
                         "denoise": denoise,
@@ -212,6 +232,8 @@ def main():
     ap.add_argument("--denoise", default="gated", help="gated (the default), always, none; comma-separated")
     ap.add_argument("--cad", type=int, default=4, help="held-out procedural CAD parts to scan (0: none)")
     ap.add_argument("--split", choices=sorted(SPLITS), default="test", help="val: the shapes to select on")
+    ap.add_argument("--outliers", type=float, default=0.0, help="stray points, fraction of each scan's count")
+    ap.add_argument("--outlier-filter", help="spec (default: robust with --outliers, else no filter step)")
     ap.add_argument("--million", action="store_true")
     ap.add_argument("--no-table", action="store_true", help="only the 1M-point timing (with --million)")
     ap.add_argument("--limit", type=float, default=600.0, help="seconds allowed per 1M-point orientation")
@@ -235,6 +257,8 @@ def main():
             a.denoise.split(","),
             a.cad,
             a.split,
+            a.outliers,
+            a.outlier_filter or ("robust" if a.outliers > 0 else "none"),
         )
     )
     res = {"rows": rows}
@@ -245,6 +269,9 @@ def main():
     else:
         if rows:
             print(markdown(rows))
+        if a.outliers > 0:
+            removed = {r["scan"]: r["outliers_removed"] for r in rows}
+            print(f"\nstray points added: {a.outliers:g} x each scan's count; removed: {removed}")
         if a.million:
             print(f"\n1M points, seconds to orient (and error rates): {res['million_seconds']}")
 

@@ -63,6 +63,23 @@ def _extend_origins(origin, extra: int, rng: np.random.Generator):
     return np.vstack([origin, origin[rng.integers(0, len(origin), extra)]])
 
 
+def add_outliers(cloud: PointCloud, fraction: float, rng: np.random.Generator) -> PointCloud:
+    """``cloud`` with ``uniform_outliers`` appended (no annotated normal; each seen by one of the scan's
+    scanners when it has them); ``meta["outliers"]`` counts them."""
+    extra = uniform_outliers(cloud.points, fraction, rng)
+    gt = None
+    if cloud.gt_normals is not None:
+        gt = np.vstack([cloud.gt_normals, np.full((len(extra), 3), np.nan, np.float32)])
+    return PointCloud(
+        np.vstack([cloud.points, extra]),
+        gt_normals=gt,
+        indices=cloud.indices,
+        origin=_extend_origins(cloud.origin, len(extra), rng),
+        meta={**cloud.meta, "outliers": len(extra)},
+        offset=cloud.offset,
+    )
+
+
 @STAGES.register("corrupt")
 @dataclass(frozen=True)
 class Corrupt(Stage):
@@ -98,18 +115,7 @@ class Corrupt(Stage):
         if self.noise > 0:
             cloud = cloud.replace(points=gaussian_noise(cloud.points, self.noise * state.unit, rng))
         if self.outliers > 0:
-            extra = uniform_outliers(cloud.points, self.outliers, rng)
-            gt = None
-            if cloud.gt_normals is not None:
-                gt = np.vstack([cloud.gt_normals, np.full((len(extra), 3), np.nan, np.float32)])
-            cloud = PointCloud(
-                np.vstack([cloud.points, extra]),
-                gt_normals=gt,
-                indices=cloud.indices,
-                origin=_extend_origins(cloud.origin, len(extra), rng),
-                meta={**cloud.meta, "outliers": len(extra)},
-                offset=cloud.offset,
-            )
+            cloud = add_outliers(cloud, self.outliers, rng)
         meta = {**cloud.meta, "noise": self.noise, "density": self.density, "outlier_fraction": self.outliers}
         return state.replace(cloud=cloud.replace(normals=None, meta=meta))
 

@@ -201,3 +201,17 @@ def test_a_local_dask_cluster_gives_the_same_rows(tmp_path):
         parallel = cmp.run_grid(cells, tmp_path / "b", executor=ex, progress=False)
     for a, b in zip(serial, parallel):
         assert a["key"] == b["key"] and a["normal_cnd_deg"] == b["normal_cnd_deg"]
+
+
+def test_every_cell_runs_the_grid_s_outlier_filter():
+    from cmgpipe.core.errors import ConfigError
+
+    def step_names(**kw):
+        grid = cmp.Grid.from_options(shapes="sphere", noise="0", estimators="pca:k=16", outliers="0.05", **kw)
+        return [name for name, _ in grid.cells()[0].pipeline().steps]
+
+    assert step_names()[:3] == ["load", "corrupt", "outliers"]
+    assert "outliers" not in step_names(outlier_filter="none")
+    assert step_names(outlier_filter="statistical:std_ratio=3")[2] == "outliers"
+    with pytest.raises(ConfigError):
+        cmp.Grid.from_options(shapes="sphere", noise="0", estimators="pca", outlier_filter="robust:rounds=0")

@@ -16,7 +16,14 @@ import click
 
 from cmgpipe.app import recipes
 from cmgpipe.app.compare import Grid, run_grid, run_info, summary_json, write_tables
-from cmgpipe.app.options import RegistryChoice, SharedGroup, SpecType, command_line, group_callback
+from cmgpipe.app.options import (
+    RegistryChoice,
+    SharedGroup,
+    SpecType,
+    command_line,
+    group_callback,
+    spec_text,
+)
 from cmgpipe.app.plots import make_plots, write_html
 from cmgpipe.app.train import train
 from cmgpipe.core.composition import Pipeline
@@ -551,6 +558,13 @@ def validate(pipeline_file):
     help="Orientation methods, comma-separated (a grid axis), e.g. oracle,mst,propagate.",
 )
 @click.option("--scan", type=click.IntRange(min=1), help="Simulated laser scans from this many scanners.")
+@click.option(
+    "--outlier-filter",
+    type=SpecType(OUTLIER_FILTERS),
+    default="robust",
+    show_default=True,
+    help="Outlier filter of every cell, before the normals (none: every point kept).",
+)
 @click.option("--denoise", type=click.Choice(["off", "on", "both"]), default="off", show_default=True)
 @click.option("--reconstructor", type=RegistryChoice(RECONSTRUCTORS), default="open3d", show_default=True)
 @click.option("--depth", type=click.IntRange(1, 12), default=8, show_default=True)
@@ -569,6 +583,7 @@ def compare(
     outliers,
     orient,
     scan,
+    outlier_filter,
     denoise,
     reconstructor,
     depth,
@@ -594,6 +609,7 @@ def compare(
         seed=o.seed_or(0),
         downstream=downstream,
         scan=scan or 0,
+        outlier_filter=spec_text(outlier_filter),
     )
     with executor() as ex:
         _announce(ex, o)

@@ -29,7 +29,7 @@ from cmgpipe.core.errors import CmgpipeError, ConfigError
 from cmgpipe.core.executors import run_pending
 from cmgpipe.core.io import MESH_READERS, atomic_path, suffixes, write_mesh, write_text
 from cmgpipe.core.metric_table import METRICS, by_family
-from cmgpipe.core.registry import ESTIMATORS, ORIENTERS, RECONSTRUCTORS, parameter_names
+from cmgpipe.core.registry import ESTIMATORS, ORIENTERS, OUTLIER_FILTERS, RECONSTRUCTORS, parameter_names
 from cmgpipe.core.report import package_versions
 from cmgpipe.core.specs import number_list, parse_spec, split_specs
 from cmgpipe.geometry.closest import closest_on_mesh
@@ -182,6 +182,7 @@ class Grid:
             ESTIMATORS.build(*parse_spec(e))
         for o in self.orients:
             ORIENTERS.build(o)
+        OUTLIER_FILTERS.build(*parse_spec(self.outlier_filter))
         RECONSTRUCTORS.build(self.reconstructor, depth_params(self.reconstructor, self.depth))
         bad = [d for d in self.densities if d not in (None, "stripes", "gradient")]
         if bad:
@@ -227,6 +228,7 @@ class Grid:
                 int(self.seed),
                 self.downstream,
                 int(self.scan),
+                self.outlier_filter,
             )
             for s, n, d, o, e, orient, dn in itertools.product(
                 self.shapes,

@@ -188,11 +188,11 @@ def command_line(ctx: click.Context) -> list:
             for v in value:
                 words += [name, str(v)]
         else:
-            words += [name, _spec_text(value)]
+            words += [name, spec_text(value)]
     return words
 
 
-def _spec_text(value) -> str:
+def spec_text(value) -> str:
     """A parsed value back as text: an estimator spec (name, params) becomes ``name:k=v,…``."""
     if isinstance(value, tuple) and len(value) == 2 and isinstance(value[1], dict):
         name, params = value
