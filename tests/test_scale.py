@@ -266,6 +266,9 @@ def test_batch_writes_every_scan_and_one_table(tmp_path):
         assert (tmp_path / "o" / "scans" / row["name"] / "mesh.ply").exists()
     csv_head = (tmp_path / "o" / "results.csv").read_text().splitlines()[0]
     assert "seconds_normals" in csv_head and "peak_rss_mb" in csv_head
+    assert all(row["outliers_removed"] == 0 for row in rows)  # noisy samples, no stray points
+    summary = (tmp_path / "o" / "summary.md").read_text()
+    assert "outliers_removed" in summary and "orientation_uncertainty" in summary
     assert "scans/box/mesh.ply" in (tmp_path / "o" / "report.html").read_text()
 
 

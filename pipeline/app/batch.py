@@ -51,6 +51,8 @@ ROW_METRICS = (
     "normal_rmse_deg",
     "orientation_error_rate",
     "orientation_flip_rate",
+    "orientation_uncertainty",  # this and the next need no ground truth
+    "outliers_removed",
 )
 
 

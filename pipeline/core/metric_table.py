@@ -195,7 +195,7 @@ METRICS: Dict[str, Metric] = {
             "their neighbours' plane, with the default robust filter)",
             "points",
             "",
-            "{:d}",
+            "{:.0f}",
             "cloud",
             True,
         ),
