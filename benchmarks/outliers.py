@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
+
 CLOUDS = [  # (shape, options of reconstruct_pipeline)
     ("fandisk", dict(points=100_000, noise=0.006, outliers=0.1)),
     ("fandisk", dict(points=100_000, noise=0.006, outliers=0.05)),
@@ -26,6 +28,8 @@ CLOUDS = [  # (shape, options of reconstruct_pipeline)
     ("torus", dict(points=100_000, density="gradient", outliers=0.01)),
     ("fandisk", dict(points=30_000, noise=0.006, scan=6, outliers=0.05)),
     ("cylinder", dict(points=30_000, noise=0.006, scan=6)),
+    ("fandisk", dict(points=30_000, noise=0.006, scan=6, mixed_pixels=0.5)),
+    ("cylinder", dict(points=30_000, noise=0.006, scan=6, mixed_pixels=0.5)),
     ("box", dict(points=10_000, noise=0.012, outliers=0.05)),
 ]
 
@@ -33,15 +37,28 @@ CLOUDS = [  # (shape, options of reconstruct_pipeline)
 def describe(shape: str, kw: dict) -> str:
     bits = [f"{kw['points'] // 1000}k", "scan" if kw.get("scan") else ""]
     bits += [f"σ {kw['noise']:g}" if kw.get("noise") else "", kw.get("density") or ""]
-    bits += [f"{100 * kw['outliers']:g} % outliers" if kw.get("outliers") else "no outliers"]
+    bits += [f"{100 * kw['outliers']:g} % outliers" if kw.get("outliers") else ""]
+    bits += ["mixed pixels at half the silhouette rays" if kw.get("mixed_pixels") else ""]
+    bits += ["no outliers" if not (kw.get("outliers") or kw.get("mixed_pixels")) else ""]
     return f"{shape} " + ", ".join(b for b in bits if b)
 
 
-def loaded(shape: str, kw: dict):
+def load(shape: str, kw: dict) -> list:
+    """The load steps of a cloud: ``recipes.load_steps``, or a scan stage with mixed pixels."""
     from cmgpipe.app.recipes import load_steps
+    from cmgpipe.core.stage import stage_from_config as S
+
+    if not kw.get("mixed_pixels"):
+        return load_steps(shape, **kw)
+    scan = {"shape": shape, "points": kw["points"], "views": kw["scan"], "range_noise": kw["noise"]}
+    scan.update(misalignment=kw["noise"] / 3, mixed_pixels=kw["mixed_pixels"])
+    return [("load", S("scan", scan))]
+
+
+def loaded(shape: str, kw: dict):
     from cmgpipe.core.composition import Pipeline
 
-    state, _ = Pipeline(load_steps(shape, **kw), seed=0).run()
+    state, _ = Pipeline(load(shape, kw), seed=0).run()
     return state
 
 
@@ -50,21 +67,23 @@ def detection(state, flt) -> tuple:
     from cmgpipe.geometry.closest import closest_on_mesh
 
     p = state.cloud.points
-    n_surface = len(p) - state.cloud.meta.get("outliers", 0)
+    stray = np.arange(len(p)) >= len(p) - state.cloud.meta.get("outliers", 0)
+    stray |= ~np.isfinite(state.cloud.gt_normals).all(axis=1)  # mixed returns
     sigma = state.cloud.meta.get("noise") or state.cloud.meta.get("range_noise") or 0.0
-    far = closest_on_mesh(state.gt_mesh, p)[0] / state.unit > max(0.02, 4 * sigma)
-    far[:n_surface] = False
+    far = stray & (closest_on_mesh(state.gt_mesh, p)[0] / state.unit > max(0.02, 4 * sigma))
     t = time.perf_counter()
     flagged = flt.outliers(p)
     seconds = time.perf_counter() - t
     found = flagged[far].mean() if far.any() else float("nan")
-    return len(p) - n_surface, int(far.sum()), found, int(flagged[:n_surface].sum()), seconds
+    return int(stray.sum()), int(far.sum()), found, int(flagged[~stray].sum()), seconds
 
 
 def surface(shape: str, kw: dict, name: str) -> dict:
-    from cmgpipe.app.recipes import reconstruct_pipeline
+    from cmgpipe.app import recipes
+    from cmgpipe.core.composition import Pipeline
 
-    _, rep = reconstruct_pipeline(shape, outlier_filter=name, **kw).run()
+    steps = load(shape, kw) + recipes.outlier_steps(name) + recipes.normal_steps() + recipes.surface_steps()
+    _, rep = Pipeline(steps, seed=0).run()
     return rep.metrics
 
 

@@ -159,8 +159,10 @@ class LoadResult(Stage):
 class SimulateScan(Stage):
     """Simulate a merged multi-view laser scan of a built-in ``shape`` or a mesh file ``path``
     (``cmgpipe.geometry.scanner``): ``views`` scanners, range noise ``range_noise`` and misregistration
-    ``misalignment`` (fractions of the diagonal), about ``points`` points. The cloud keeps each point's
-    scanner position (``origin``) and the hit face's normal; the mesh is the ground truth."""
+    ``misalignment`` (fractions of the diagonal), about ``points`` points; ``mixed_pixels``: the chance
+    that a ray at a silhouette returns a mixed range behind the edge (``simulate_scan``). The cloud keeps
+    each point's scanner position (``origin``) and the hit face's normal (NaN for a mixed return); the mesh
+    is the ground truth."""
 
     shape: str = "fandisk"
     path: Optional[str] = None
@@ -169,6 +171,7 @@ class SimulateScan(Stage):
     range_noise: float = 0.0
     misalignment: float = 0.0
     distance: float = 1.5
+    mixed_pixels: float = 0.0
     type_name = "scan"
 
     def validate(self):
@@ -179,13 +182,22 @@ class SimulateScan(Stage):
             raise ConfigError(
                 "scan: views >= 1, range_noise >= 0, misalignment >= 0 and distance > 0.6 required"
             )
+        if not 0 <= self.mixed_pixels <= 1:
+            raise ConfigError("scan: mixed_pixels is a chance, in [0, 1]")
 
     def apply(self, state: State) -> State:
         self.validate()
         mesh = read_mesh(self.path) if self.path else make_shape(self.shape)
         seed = int(rng_for(state.seed, f"scan:{self.path or self.shape}").integers(2**31))
         s = simulate_scan(
-            mesh, self.points, self.views, self.range_noise, self.misalignment, self.distance, seed
+            mesh,
+            self.points,
+            self.views,
+            self.range_noise,
+            self.misalignment,
+            self.distance,
+            seed,
+            self.mixed_pixels,
         )
         cloud = PointCloud(
             s["points"],

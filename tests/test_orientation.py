@@ -44,6 +44,29 @@ def test_simulated_scan_lies_on_the_mesh_and_faces_its_scanners():
     assert 0.001 < np.median(dn) < 0.004  # noise of the asked size along the ray (its normal part)
 
 
+def test_mixed_pixels_trail_behind_silhouettes_and_the_default_filter_removes_the_far_ones():
+    from cmgpipe.models.outliers import robust_outliers
+
+    mesh = make_shape("cylinder")
+    clean = simulate_scan(mesh, points=20000, views=5, range_noise=0.0, misalignment=0.0, seed=3)
+    s = simulate_scan(
+        mesh, points=20000, views=5, range_noise=0.0, misalignment=0.0, seed=3, mixed_pixels=0.5
+    )
+    mixed = ~np.isfinite(s["normals"]).all(axis=1)
+    assert len(s["points"]) == len(clean["points"]) and 0.02 < mixed.mean() < 0.2
+    np.testing.assert_array_equal(s["points"][~mixed], clean["points"][~mixed])  # the rest is the same scan
+    ray = s["points"] - s["origins"]
+    behind = (
+        np.linalg.norm(ray, axis=1)[mixed] - np.linalg.norm(clean["points"] - clean["origins"], axis=1)[mixed]
+    )
+    assert (behind >= 0).all()  # along the ray, never in front of the surface it grazed
+    d = closest_on_mesh(mesh, s["points"])[0] / mesh.bbox_diagonal()
+    flagged = robust_outliers(s["points"])
+    assert (mixed & (d > 0.05)).sum() > 100 and flagged[mixed & (d > 0.05)].mean() > 0.95
+    assert flagged[mixed & (d > 0.02)].mean() > 0.8  # nearer ones hug the surface they grazed
+    assert flagged[~mixed].mean() < 0.001
+
+
 def test_per_point_origins_follow_subsets_and_are_checked():
     p = sphere_points(100)
     c = PointCloud(p, origin=p * 3)

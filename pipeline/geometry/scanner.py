@@ -34,6 +34,26 @@ def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
+JUMP = 0.02  # a range step, as a fraction of the diagonal, that makes a ray a silhouette ray
+JUMP_MISS = 0.25  # how far behind a silhouette that borders empty space a mixed return may lie
+
+
+def _mix_silhouettes(t: np.ndarray, normals: np.ndarray, diag: float, chance: float, rng) -> tuple:
+    """(side, side) ranges (inf: miss), (side², 3) normals → (side², ) ranges with mixed returns at
+    silhouettes, normals NaN there (see ``simulate_scan``)."""
+    pad = np.pad(t, 1, constant_values=np.inf)
+    behind = np.stack([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]]).max(0)
+    miss = ~np.isfinite(behind)
+    with np.errstate(invalid="ignore"):  # inf - inf where the ray itself misses
+        edge = np.isfinite(t) & (miss | (behind - t > JUMP * diag))
+        mixed = edge & (rng.random(t.shape) < chance)
+        far = np.where(miss, t + JUMP_MISS * diag, behind)
+        out = np.where(mixed, t + rng.random(t.shape) * (far - t), t).reshape(-1)
+    normals = normals.copy()
+    normals[mixed.reshape(-1)] = np.nan
+    return out, normals
+
+
 def simulate_scan(
     mesh: Mesh,
     points: int = 60_000,
@@ -42,8 +62,15 @@ def simulate_scan(
     misalignment: float = 0.001,
     distance: float = 1.5,
     seed: int = 0,
+    mixed_pixels: float = 0.0,
 ) -> Dict[str, np.ndarray]:
     """A merged multi-view scan of ``mesh``, about ``points`` points in all.
+
+    ``mixed_pixels``: the chance that a ray at a silhouette (a grid neighbour misses the part, or hits it
+    more than ``JUMP`` of the diagonal further away) returns a range between its own hit and what lies behind
+    (the farther neighbour's range, or up to ``JUMP_MISS`` of the diagonal behind when a neighbour misses), as
+    a beam that straddles an edge does: the "veil" of points trailing behind silhouettes in real scans. Such
+    a point has no surface; its normal is NaN.
 
     Returns ``points`` (N, 3) float32, ``normals`` (N, 3) float32 (the hit faces' normals, outward for a
     consistently oriented mesh), ``origins`` (N, 3) float32 (the scanner that saw each point, moved
@@ -74,8 +101,10 @@ def simulate_scan(
         ans = scene.cast_rays(o3d.core.Tensor(rays))
         t = ans["t_hit"].numpy().astype(np.float64)
         hit = np.isfinite(t)
-        t, d = t[hit], d[hit]
-        n = ans["primitive_normals"].numpy()[hit].astype(np.float64)
+        n = ans["primitive_normals"].numpy().astype(np.float64)
+        if mixed_pixels > 0:
+            t, n = _mix_silhouettes(t.reshape(side, side), n, diag, mixed_pixels, rng)
+        t, d, n = t[hit], d[hit], n[hit]
         t_noisy = t + rng.normal(0, range_noise * diag, len(t)) * (t / t.mean())
         p = s + t_noisy[:, None] * d
         rot = _rotation(rng.normal(size=3), misalignment)
