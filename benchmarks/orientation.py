@@ -88,22 +88,22 @@ def run(
     outliers: float = 0.0,
     outlier_filter: str = "none",
 ):
+    from cmgpipe.app.recipes import outlier_steps
     from cmgpipe.core.composition import Pipeline
     from cmgpipe.core.data import State
     from cmgpipe.core.metric_table import FSCORE_THRESHOLDS, fscore_key
-    from cmgpipe.core.registry import ESTIMATORS, OUTLIER_FILTERS
+    from cmgpipe.core.registry import ESTIMATORS
     from cmgpipe.core.specs import parse_spec
     from cmgpipe.core.stage import stage_from_config as S
     from cmgpipe.stages.corrupt import add_outliers
 
     rows = []
     for i, (name, cloud, mesh) in enumerate(scans(points, noise, cad, split)):
-        stray = 0
-        if outliers > 0:
-            cloud = add_outliers(cloud, outliers, np.random.default_rng(500 + i))
-            flagged = OUTLIER_FILTERS.build(*parse_spec(outlier_filter)).outliers(cloud.points)
-            stray, cloud = int(flagged.sum()), cloud.subset(~flagged)
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
+        if outliers > 0:  # the stray points, then the product's outliers stage
+            base = base.replace(cloud=add_outliers(cloud, outliers, np.random.default_rng(500 + i)))
+            base, _ = Pipeline(outlier_steps(*parse_spec(outlier_filter))).run(base)
+        cloud, stray = base.cloud, int(base.metrics.get("outliers_removed", 0))
         for est in estimators:
             method, params = parse_spec(est)
             t = time.perf_counter()

@@ -23,17 +23,12 @@ import numpy as np
 
 from cmgpipe.core.errors import ConfigError
 from cmgpipe.core.registry import OUTLIER_FILTERS
-from cmgpipe.geometry.neighbours import KnnIndex, knn
+from cmgpipe.geometry.neighbours import KnnIndex, eigen_noise_ratio, kth_distance
 
 SPACING_RANK = 8  # the neighbour whose distance is a point's spacing
 REFERENCE_K = 32  # neighbours whose median spacing a point is compared with
 PLANE_K = 16  # neighbours whose plane a point's offset is measured from
 BLOCK = 1 << 17  # queries per block (temporaries of BLOCK × REFERENCE_K)
-
-
-def _spacing(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """(N,) distance to the SPACING_RANK-th neighbour (``idx`` (N, K) nearest first, self first)."""
-    return np.linalg.norm(points[idx[:, SPACING_RANK]] - points, axis=1)
 
 
 def plane_offsets(points: np.ndarray, query: np.ndarray, idx: np.ndarray) -> tuple:
@@ -46,9 +41,7 @@ def plane_offsets(points: np.ndarray, query: np.ndarray, idx: np.ndarray) -> tup
     c = nb - centre[:, None]
     w, v = np.linalg.eigh(np.einsum("qki,qkj->qij", c, c) / nb.shape[1])
     offset = np.abs(np.einsum("qi,qi->q", query - centre, v[:, :, 0]))
-    spread = w[:, 1] + w[:, 2] - 2 * w[:, 0]
-    ratio = np.where(spread > 0, w[:, 0] / np.maximum(spread, 1e-300), np.inf)
-    return offset, np.sqrt(np.maximum(w[:, 0], 0.0)), ratio
+    return offset, np.sqrt(np.maximum(w[:, 0], 0.0)), eigen_noise_ratio(w)
 
 
 def _flags(p, spacing, far, rows, idx, ratios) -> np.ndarray:
@@ -94,23 +87,22 @@ def robust_outliers(
             break
         p, where = uniq[live], np.full(n, -1, np.int64)
         where[live] = np.arange(len(live))
-        if r > 0:
-            index = KnnIndex(p)
         q = where[test]
-        if r > 0:  # the spacings that a removal may have widened, before any reference reads them
+        if r > 0:  # a new index, and the spacings a removal may have widened before any reference reads them
+            index = KnnIndex(p)
             for s in range(0, len(q), BLOCK):
                 spacing[test[s : s + BLOCK]] = index.query(p[q[s : s + BLOCK]], SPACING_RANK + 1)[1][:, -1]
         local_spacing = spacing[live]
         found = []
         for s in range(0, len(q), BLOCK):
             rows = q[s : s + BLOCK]
-            idx, _ = index.query(p[rows], REFERENCE_K + 1)
+            idx = index.indices(p[rows], REFERENCE_K + 1)
             found.append(rows[_flags(p, local_spacing, far, rows, idx, ratios)])
         hit = live[np.concatenate(found)]
         if len(hit) == 0:
             break
         out[hit] = True
-        near = index.query(uniq[hit], 2 * REFERENCE_K + 1)[0]  # the points that may have lost a neighbour
+        near = index.indices(uniq[hit], 2 * REFERENCE_K + 1)  # the points that may have lost a neighbour
         test = np.unique(live[near.reshape(-1)])
         test = test[~out[test]]
     return out[inverse.reshape(-1)]
@@ -187,7 +179,7 @@ class RadiusOutliers:
         p = np.asarray(points, np.float64)
         if len(p) <= SPACING_RANK:
             return np.zeros(len(p), bool)
-        r = self.radius * float(np.median(_spacing(p, knn(p, p, SPACING_RANK + 1))))
+        r = self.radius * float(np.median(kth_distance(p, p, SPACING_RANK + 1)))
         _, kept = _o3d_cloud(p).remove_radius_outlier(self.min_points, r)
         return _mask_from_kept(len(p), kept)
 

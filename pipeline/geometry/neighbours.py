@@ -16,19 +16,9 @@ def f32_tensor(a: np.ndarray):
     return o3d.core.Tensor(a)
 
 
-def knn(points: np.ndarray, query_points: np.ndarray, k: int) -> np.ndarray:
-    """(Q, k) int64 indices of the k nearest ``points`` of each query (nearest first; a query
-    that is in ``points`` finds itself first). Open3D's multithreaded NearestNeighborSearch."""
-    import open3d as o3d
-
-    nns = o3d.core.nns.NearestNeighborSearch(f32_tensor(points))
-    nns.knn_index()
-    idx, _ = nns.knn_search(f32_tensor(query_points), int(k))
-    return idx.numpy().astype(np.int64).reshape(len(query_points), k)
-
-
 class KnnIndex:
-    """One Open3D search index over (N, 3) ``points``, queried as often as needed (no rebuild per query)."""
+    """One Open3D search index over (N, 3) ``points``, queried as often as needed (no rebuild per query).
+    Open3D's multithreaded NearestNeighborSearch, float32 arithmetic (distances to ~1e-7 relative)."""
 
     def __init__(self, points: np.ndarray):
         import open3d as o3d
@@ -36,9 +26,17 @@ class KnnIndex:
         self._nns = o3d.core.nns.NearestNeighborSearch(f32_tensor(points))
         self._nns.knn_index()
 
+    def _search(self, query_points: np.ndarray, k: int):
+        return self._nns.knn_search(f32_tensor(query_points), int(k))
+
+    def indices(self, query_points: np.ndarray, k: int) -> np.ndarray:
+        """(Q, 3) → (Q, k) int64 indices, nearest first (a query that is a point finds itself first)."""
+        idx, _ = self._search(query_points, k)
+        return idx.numpy().astype(np.int64).reshape(len(query_points), k)
+
     def query(self, query_points: np.ndarray, k: int) -> tuple:
         """(Q, 3) → ((Q, k) int64 indices, (Q, k) float64 distances), nearest first."""
-        idx, d2 = self._nns.knn_search(f32_tensor(query_points), int(k))
+        idx, d2 = self._search(query_points, k)
         q = len(query_points)
         return (
             idx.numpy().astype(np.int64).reshape(q, k),
@@ -46,15 +44,16 @@ class KnnIndex:
         )
 
 
+def knn(points: np.ndarray, query_points: np.ndarray, k: int) -> np.ndarray:
+    """(Q, k) int64 indices of the k nearest ``points`` of each query (nearest first; a query
+    that is in ``points`` finds itself first); one ``KnnIndex`` built for the call."""
+    return KnnIndex(points).indices(query_points, k)
+
+
 def kth_distance(points: np.ndarray, query_points: np.ndarray, k: int) -> np.ndarray:
     """(Q,) float64 distance from each query to its k-th nearest of ``points`` (itself counted when it is
-    one of them); Open3D's multithreaded search, float32 arithmetic (relative error ~1e-7)."""
-    import open3d as o3d
-
-    nns = o3d.core.nns.NearestNeighborSearch(f32_tensor(points))
-    nns.knn_index()
-    _, d2 = nns.knn_search(f32_tensor(query_points), int(k))
-    return np.sqrt(d2.numpy().astype(np.float64).reshape(len(query_points), k)[:, -1])
+    one of them); one ``KnnIndex`` built for the call."""
+    return KnnIndex(points).query(query_points, k)[1][:, -1]
 
 
 def smallest_eigvec(cov: np.ndarray) -> np.ndarray:
@@ -73,7 +72,12 @@ def noise_ratio(points: np.ndarray, nb: np.ndarray) -> np.ndarray:
     p = points[nb].astype(np.float64)
     c = p - p.mean(axis=1, keepdims=True)
     cov = np.einsum("qki,qkj->qij", c, c) / nb.shape[1]
-    ev = np.linalg.eigvalsh(cov)  # ascending
+    return eigen_noise_ratio(np.linalg.eigvalsh(cov))
+
+
+def eigen_noise_ratio(ev: np.ndarray) -> np.ndarray:
+    """(Q, 3) ascending covariance eigenvalues → (Q,) λ3 / (λ1 + λ2 − 2λ3) (``noise_ratio``; inf where the
+    neighbourhood has no spread)."""
     spread = ev[:, 1] + ev[:, 2] - 2 * ev[:, 0]
     return np.where(spread > 1e-12 * ev[:, 2], ev[:, 0] / np.maximum(spread, 1e-300), np.inf)
 
