@@ -414,3 +414,65 @@ def test_an_unknown_training_precision_is_a_config_error(tmp_path):
     train, val = clouds()
     with pytest.raises(ConfigError, match="precision"):
         Trainer(config(precision="fp16"), train, val, tmp_path / "r")
+
+
+def test_weight_average_export_is_the_mean_of_the_averaged_epochs_with_fresh_bn(tmp_path):
+    train, val = clouds()
+    t = Trainer(config(epochs=3, average_from=1), train, val, tmp_path / "run")
+    snaps = []
+    for stop in (1, 2, 3):  # one epoch at a time, each epoch's end state kept
+        t.cfg.epochs = stop
+        t.fit(progress=False)
+        snaps.append({k: v.detach().clone() for k, v in t.model.named_parameters()})
+    info = t.export(tmp_path / "avg.pt", average=True, bn_batches=2)
+    rec = info["training"]
+    assert rec["average"] == {"from_epoch": 1, "epochs_averaged": 2}
+    assert rec["selected"] == "average of epochs 1-2" and rec["precise_bn"]["batches"] == 2
+    assert rec["samples_seen"] == 3 * 3 * 8
+    model, _ = load_weights(tmp_path / "avg.pt")
+    params = dict(model.named_parameters())
+    for name, first in snaps[0].items():
+        want = (snaps[1][name] + snaps[2][name]) / 2  # epochs 1 and 2, not epoch 0
+        assert torch.allclose(params[name], want.cpu(), atol=1e-6), name
+    assert any(not torch.allclose(snaps[2][n], snaps[1][n]) for n in snaps[0])  # the epochs differ
+
+
+def test_a_resumed_run_keeps_its_weight_average(tmp_path):
+    train, val = clouds()
+    straight = Trainer(config(epochs=3, average_from=0), train, val, tmp_path / "a")
+    straight.fit(progress=False)
+    first = Trainer(config(epochs=3, average_from=0), train, val, tmp_path / "b")
+    first.cfg.epochs = 2  # "killed" after the second epoch
+    first.fit(progress=False)
+    resumed = Trainer(config(epochs=3, average_from=0), train, val, tmp_path / "b")
+    assert resumed.resume() and int(resumed.average.n_averaged) == 2
+    resumed.fit(progress=False)
+    for a, b in zip(straight.average.module.parameters(), resumed.average.module.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_exporting_an_average_the_run_did_not_keep_is_a_config_error(tmp_path):
+    from cmgpipe.core.errors import ConfigError
+
+    train, val = clouds()
+    t = Trainer(config(epochs=1), train, val, tmp_path / "run")
+    t.fit(progress=False)
+    with pytest.raises(ConfigError, match="average-from"):
+        t.export(tmp_path / "w.pt", average=True)
+    assert not (tmp_path / "w.pt").exists()
+
+
+def test_train_command_exports_a_weight_average_and_refuses_one_it_cannot_keep(tmp_path):
+    from tests.conftest import run_cli
+
+    args = ["train", "--data", "builtin:box", "--val", "builtin:sphere", "--epochs", "2"]
+    args += ["--iters-per-epoch", "2", "--batch-size", "4", "--points", "2000", "--noise", "0", "--quiet"]
+    args += ["--val-noise", "0", "--val-queries", "5", "--select", "average"]
+    r = run_cli(args + ["-o", str(tmp_path / "no"), "--export", str(tmp_path / "no.pt")])
+    assert r.exit_code == 2 and "--average-from" in r.output and r.output.count("\n") == 1, r.output
+    assert not (tmp_path / "no").exists() and not (tmp_path / "no.pt").exists()
+    r = run_cli(args + ["--average-from", "1", "-o", str(tmp_path / "r"), "--export", str(tmp_path / "w.pt")])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((tmp_path / "w.json").read_text())["training"]
+    assert meta["average"] == {"from_epoch": 1, "epochs_averaged": 1}
+    assert meta["recipe"]["average_from"] == 1 and "--average-from 1" in meta["command"]

@@ -31,6 +31,7 @@ from cmgpipe.models.cmgnet.weights import load_weights, save_weights, sha256
 log = logging.getLogger(__name__)
 INHERITED = ("inference", "inference_patch_support")  # init-entry metadata a fine-tune's export keeps
 BN_DRAW = 1_000_000  # the patch draw precise BatchNorm reads: beyond every epoch's draw
+AVERAGE_BN_BATCHES = 200  # BatchNorm batches a weight average's export reads unless told otherwise
 
 
 def lr_factor(epoch: int, epochs: int) -> float:
@@ -64,6 +65,7 @@ class TrainConfig:
     phase_jitter: bool = False  # each batch's strided patch ranks at a random phase (the test-time views)
     geodesic: int = 0  # patches on the query's own sheet along this neighbour graph (inference's --geodesic)
     precision: str = "fp32"  # bf16: the forward under CPU/CUDA bf16 autocast (weights, loss and Adam in fp32)
+    average_from: int = -1  # ≥ 0: keep the equal average of the weights after each epoch from this one (SWA)
 
 
 def precise_bn(model: torch.nn.Module, batches) -> int:
@@ -117,6 +119,7 @@ class Trainer:
         self.sampler = PatchSampler(train, cfg.batch_size, cfg.iters_per_epoch, cfg.seed)
         self.epoch, self.step_in_epoch, self.samples_seen = 0, 0, 0
         self.best_val, self.history = float("inf"), []
+        self.average = self._make_average()
         self._val_sets = self._make_val_sets()
 
     def _load_init(self, path: str) -> dict:
@@ -144,9 +147,19 @@ class Trainer:
             },
         }
 
+    def _make_average(self):
+        """The weight average (``torch.optim.swa_utils.AveragedModel``, parameters only: BatchNorm statistics
+        are recomputed for it at export) when ``average_from`` ≥ 0, else None."""
+        if self.cfg.average_from < 0:
+            return None
+        from torch.optim.swa_utils import AveragedModel
+
+        return AveragedModel(self.model, use_buffers=False)
+
     # --- state ---
     def state_dict(self) -> dict:
         return {
+            **({"average": self.average.state_dict()} if self.average is not None else {}),
             "model": self.model.state_dict(),
             "opt": self.opt.state_dict(),
             "epoch": self.epoch,
@@ -174,6 +187,8 @@ class Trainer:
             raise ConfigError(f"{self.ckpt}: cannot resume from this checkpoint ({msg[:120]})") from None
         self.model.load_state_dict(s["model"])
         self.opt.load_state_dict(s["opt"])
+        if self.average is not None and "average" in s:
+            self.average.load_state_dict(s["average"])
         self.epoch, self.step_in_epoch = int(s["epoch"]), int(s["step_in_epoch"])
         self.samples_seen, self.best_val = int(s["samples_seen"]), float(s["best_val"])
         self.history = json.loads(s["history"])
@@ -308,6 +323,8 @@ class Trainer:
                     self.torch_rng = torch.get_rng_state()
                     self.save()
                     last_ckpt = time.time()
+            if self.average is not None and self.epoch >= cfg.average_from:
+                self.average.update_parameters(self.model)
             val = self.validate()
             self.history.append({"epoch": self.epoch, "samples_seen": self.samples_seen, **val})
             writer.writerow({"epoch": self.epoch, "step": self.step_in_epoch, "val_cnd": val.get("val_cnd")})
@@ -333,14 +350,21 @@ class Trainer:
         half: bool = False,
         command: Optional[str] = None,
         bn_batches: int = 0,
+        average: bool = False,
     ) -> dict:
         """Write a weights entry (best validation state by default) with its training record
         (``command``: the command line that started the run, when known). ``bn_batches``: first
         recompute the exported state's BatchNorm statistics over that many training batches
-        (``precise_bn``), recorded with the validation before and after in ``training.precise_bn``."""
+        (``precise_bn``), recorded with the validation before and after in ``training.precise_bn``.
+        ``average``: the weight average instead (``average_from``), its BatchNorm statistics recomputed
+        over ``bn_batches`` (``AVERAGE_BN_BATCHES`` when 0), recorded in ``training.average``."""
+        averaged = self._load_average() if average else None
+        use_best = use_best and averaged is None
         best = self.run_dir / "best.pt"
         if use_best and best.exists():
             self.model.load_state_dict(torch.load(best, map_location=self.device, weights_only=True))
+        if averaged is not None:
+            bn_batches = bn_batches or AVERAGE_BN_BATCHES
         precise = self.recompute_bn(bn_batches) if bn_batches else None
         init = dict(self.init_meta or {})
         inherit = init.pop("inherit", None) or {}
@@ -364,7 +388,8 @@ class Trainer:
                 "history": self.history,
                 **({"init": init} if init else {}),
                 **({"command": command} if command else {}),
-                "selected": self._selected(use_best and best.exists()),
+                "selected": self._selected(use_best and best.exists(), averaged),
+                **({"average": averaged} if averaged else {}),
                 **({"precise_bn": precise} if precise else {}),
             },
             **kept,
@@ -398,7 +423,23 @@ class Trainer:
         scored = [h for h in self.history if "val_cnd" in h]
         return min(scored, key=lambda h: h["val_cnd"]) if scored else None
 
-    def _selected(self, best: bool) -> str:
+    def _load_average(self) -> dict:
+        """Put the weight average's parameters into the model (its BatchNorm statistics are the caller's
+        to recompute) → {"from_epoch", "epochs_averaged"}; a one-line error when the run kept none."""
+        n = int(self.average.n_averaged) if self.average is not None else 0
+        if n == 0:
+            raise ConfigError(
+                "train: no weight average to export (give --average-from EPOCH, and train past that epoch)"
+            )
+        with torch.no_grad():
+            for mine, avg in zip(self.model.parameters(), self.average.module.parameters()):
+                mine.copy_(avg)
+        return {"from_epoch": self.cfg.average_from, "epochs_averaged": n}
+
+    def _selected(self, best: bool, averaged: Optional[dict] = None) -> str:
+        if averaged:
+            last = averaged["from_epoch"] + averaged["epochs_averaged"] - 1
+            return f"average of epochs {averaged['from_epoch']}-{last}"
         if not best:
             return "last"
         chosen = self._best_entry()

@@ -117,10 +117,18 @@ FINITE_POSITIVE = _FinitePositive()
 @click.option(
     "--select",
     "select",
-    type=click.Choice(["best", "last"]),
+    type=click.Choice(["best", "last", "average"]),
     default="best",
     show_default=True,
-    help="Which state --export writes: best validation CND, or the last step.",
+    help="Which state --export writes: best validation CND, the last step, or the weight average "
+    "(--average-from; its BatchNorm statistics recomputed).",
+)
+@click.option(
+    "--average-from",
+    type=click.IntRange(min=-1),
+    default=-1,
+    show_default=True,
+    help="Average the weights after each epoch from this one on (stochastic weight averaging; -1: off).",
 )
 @click.option(
     "--geodesic",
@@ -168,6 +176,7 @@ def train(
     patch_support,
     phase_jitter,
     select,
+    average_from,
     geodesic,
     precision,
     half,
@@ -238,6 +247,7 @@ def train(
             phase_jitter=phase_jitter,
             geodesic=geodesic,
             precision=precision,
+            average_from=average_from,
         )
         command = _command_line(click.get_current_context())
         saved = {
@@ -248,6 +258,11 @@ def train(
             "val_points": val_counts,
             "command": command,
         }
+    if export_path and select == "average" and not 0 <= cfg.average_from < cfg.epochs:
+        raise CmgpipeError(
+            f"--select average: the run averages no epoch (--average-from {cfg.average_from}, "
+            f"--epochs {cfg.epochs}); give --average-from E with 0 <= E < epochs"
+        )
     cache = folder / "data_cache"
     train_clouds = load_sources(cfg.data, points, noise_levels, cache, cfg.seed)
     val_clouds = (
@@ -264,7 +279,12 @@ def train(
     click.echo(json.dumps(result))
     if export_path:
         info = trainer.export(
-            Path(export_path), half=half, command=command, use_best=select == "best", bn_batches=bn_batches
+            Path(export_path),
+            half=half,
+            command=command,
+            use_best=select == "best",
+            bn_batches=bn_batches,
+            average=select == "average",
         )
         click.echo(f"exported {export_path} ({info['num_params']} parameters, sha256 {info['sha256'][:12]})")
 
