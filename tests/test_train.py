@@ -476,3 +476,69 @@ def test_train_command_exports_a_weight_average_and_refuses_one_it_cannot_keep(t
     meta = json.loads((tmp_path / "w.json").read_text())["training"]
     assert meta["average"] == {"from_epoch": 1, "epochs_averaged": 1}
     assert meta["recipe"]["average_from"] == 1 and "--average-from 1" in meta["command"]
+
+
+def test_init_average_starts_from_the_mean_of_the_entries_with_fresh_bn(tmp_path):
+    train, val = clouds()
+    entries = []
+    for seed in (1, 2):  # two different states of one architecture
+        t = Trainer(config(epochs=1, seed=seed), train, val, tmp_path / f"e{seed}")
+        t.fit(progress=False)
+        t.export(tmp_path / f"e{seed}.pt", use_best=False)
+        entries.append(load_weights(tmp_path / f"e{seed}.pt")[0].state_dict())
+    soup = Trainer(
+        config(epochs=0, init=str(tmp_path / "e1.pt"), init_average=[str(tmp_path / "e2.pt")]),
+        train,
+        val,
+        tmp_path / "soup",
+    )
+    params = dict(soup.model.named_parameters())
+    for name, p in params.items():
+        assert torch.allclose(p, (entries[0][name] + entries[1][name]) / 2, atol=1e-6), name
+    assert any(not torch.equal(entries[0][n], entries[1][n]) for n in params)  # the entries differ
+    rec = soup.init_meta
+    assert [a["path"] for a in rec["averaged_with"]] == [str(tmp_path / "e2.pt")]
+    assert rec["averaged_bn"]["batches"] > 0 and rec["averaged_bn"]["val_after"] > 0
+    # BatchNorm statistics are the averaged weights' own, not the mean of the entries' statistics
+    name = "encoder.qstn.point_mlp.0.bn.running_mean"
+    mean_stats = (entries[0][name] + entries[1][name]) / 2
+    assert not torch.allclose(soup.model.state_dict()[name], mean_stats, atol=1e-4)
+    soup.fit(progress=False)
+    info = soup.export(tmp_path / "soup.pt")
+    assert info["training"]["init"]["averaged_with"][0]["sha256"] == rec["averaged_with"][0]["sha256"]
+    assert info["training"]["samples_seen_total"] == 3 * 8  # both entries saw 24 patches; the soup adds none
+    for name, p in load_weights(tmp_path / "soup.pt")[0].named_parameters():
+        assert torch.allclose(p, params[name].detach().cpu(), atol=1e-6)
+
+
+def test_init_average_refuses_another_architecture_and_needs_init(tmp_path):
+    from cmgpipe.core.errors import ConfigError
+    from tests.conftest import run_cli
+
+    train, val = clouds()
+    small = Trainer(config(epochs=1), train, val, tmp_path / "a")
+    small.fit(progress=False)
+    small.export(tmp_path / "a.pt")
+    other = Trainer(config(epochs=1, model_config={**TINY.to_dict(), "code": 12}), train, val, tmp_path / "b")
+    other.fit(progress=False)
+    other.export(tmp_path / "b.pt")
+    with pytest.raises(ConfigError, match="differs"):
+        Trainer(
+            config(init=str(tmp_path / "a.pt"), init_average=[str(tmp_path / "b.pt")]),
+            train,
+            val,
+            tmp_path / "c",
+        )
+    r = run_cli(
+        [
+            "train",
+            "--data",
+            "builtin:box",
+            "--init-average",
+            str(tmp_path / "a.pt"),
+            "-o",
+            str(tmp_path / "d"),
+        ]
+    )
+    assert r.exit_code == 2 and "--init" in r.output and r.output.count("\n") == 1, r.output
+    assert not (tmp_path / "d").exists()

@@ -66,6 +66,7 @@ class TrainConfig:
     geodesic: int = 0  # patches on the query's own sheet along this neighbour graph (inference's --geodesic)
     precision: str = "fp32"  # bf16: the forward under CPU/CUDA bf16 autocast (weights, loss and Adam in fp32)
     average_from: int = -1  # ≥ 0: keep the equal average of the weights after each epoch from this one (SWA)
+    init_average: List[str] = field(default_factory=list)  # entries averaged with ``init`` (a weight soup)
 
 
 def precise_bn(model: torch.nn.Module, batches) -> int:
@@ -114,6 +115,10 @@ class Trainer:
         self.ckpt = self.run_dir / "checkpoint.pt"
         # a resumed run takes its weights and its record of the init entry from the checkpoint
         self.init_meta = self._load_init(cfg.init) if cfg.init and not self.ckpt.exists() else None
+        if cfg.init_average and not cfg.init:
+            raise ConfigError("train: averaging entries into the start (--init-average) needs --init")
+        if self.init_meta and cfg.init_average:
+            self._average_init(cfg.init_average)
         self.ranks = self.model.cfg.patch_ranks()
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sampler = PatchSampler(train, cfg.batch_size, cfg.iters_per_epoch, cfg.seed)
@@ -121,13 +126,13 @@ class Trainer:
         self.best_val, self.history = float("inf"), []
         self.average = self._make_average()
         self._val_sets = self._make_val_sets()
+        if self.init_meta and cfg.init_average:
+            self.init_meta["averaged_bn"] = self.recompute_bn(AVERAGE_BN_BATCHES)
 
     def _load_init(self, path: str) -> dict:
         """Start from a weights entry (same architecture; ``patch_support`` may differ, it changes no
         weight). Returns what the export records: path, sha256, and the entry's own training summary."""
-        model, meta = load_weights(path)
-        if dataclasses.replace(model.cfg, patch_support=self.model.cfg.patch_support) != self.model.cfg:
-            raise ConfigError(f"{path}: its {meta.get('preset', '?')} config differs from this run's model")
+        model, meta = self._load_same_architecture(path)
         self.model.load_state_dict(model.state_dict())
         digest = sha256(Path(path))
         log.info("initialised from %s (sha256 %s)", path, digest[:12])
@@ -146,6 +151,38 @@ class Trainer:
                 **{k: meta[k] for k in INHERITED if k in meta},
             },
         }
+
+    def _load_same_architecture(self, path: str):
+        """``load_weights(path)``; a one-line error unless its config is this run's (patch_support aside)."""
+        model, meta = load_weights(path)
+        if dataclasses.replace(model.cfg, patch_support=self.model.cfg.patch_support) != self.model.cfg:
+            raise ConfigError(f"{path}: its {meta.get('preset', '?')} config differs from this run's model")
+        return model, meta
+
+    def _average_init(self, paths: List[str]):
+        """Replace the init weights by the equal average of the init entry's and ``paths``' parameters and
+        BatchNorm statistics (a uniform weight soup of fine-tunes of one lineage); ``__init__`` then
+        recomputes the BatchNorm statistics for the averaged weights. Recorded in ``init.averaged_with``."""
+        states, records = [self.model.state_dict()], []
+        for path in paths:
+            model, meta = self._load_same_architecture(path)
+            states.append(model.state_dict())
+            t = meta.get("training", {})
+            total = t.get("samples_seen_total", t.get("samples_seen"))
+            records.append({"path": str(path), "sha256": sha256(Path(path)), "samples_seen_total": total})
+        mean = {
+            k: torch.stack([s[k].detach().float().cpu() for s in states]).mean(0).to(v.dtype)
+            if v.is_floating_point()
+            else v
+            for k, v in states[0].items()
+        }
+        self.model.load_state_dict(mean)
+        totals = [self.init_meta.get("samples_seen_total") or 0] + [
+            r["samples_seen_total"] or 0 for r in records
+        ]
+        self.init_meta["averaged_with"] = records
+        self.init_meta["samples_seen_total"] = max(totals)  # one lineage: the longest holds the others
+        log.info("initialised from the average of %s and %d more entries", self.cfg.init, len(paths))
 
     def _make_average(self):
         """The weight average (``torch.optim.swa_utils.AveragedModel``, parameters only: BatchNorm statistics

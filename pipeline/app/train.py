@@ -104,6 +104,14 @@ FINITE_POSITIVE = _FinitePositive()
     help="Start from this weights entry (fine-tuning; same preset).",
 )
 @click.option(
+    "--init-average",
+    "init_average",
+    multiple=True,
+    type=click.Path(dir_okay=False),
+    help="Start from the equal average of --init and this entry (repeatable; same architecture): a weight "
+    "soup, its BatchNorm statistics recomputed. With --epochs 0, exports the soup.",
+)
+@click.option(
     "--patch-support",
     type=int,
     default=None,
@@ -173,6 +181,7 @@ def train(
     resume_dir,
     export_path,
     init,
+    init_average,
     patch_support,
     phase_jitter,
     select,
@@ -220,6 +229,8 @@ def train(
             raise CmgpipeError("give at least one --data source")
         if epochs == 0 and not init:
             raise CmgpipeError("--epochs 0 trains nothing: give --init ENTRY to validate or re-export")
+        if init_average and not init:
+            raise CmgpipeError("--init-average averages entries with the --init entry: give --init ENTRY")
         noise_levels, val_levels = _levels("--noise", noise), _levels("--val-noise", val_noise)
         points = _counts("--points", points)
         val_counts = _counts("--val-points", val_points) if val_points else points
@@ -243,6 +254,7 @@ def train(
             data=list(data),
             val_data=list(val),
             init=init,
+            init_average=list(init_average),
             model_config=model_config,
             phase_jitter=phase_jitter,
             geodesic=geodesic,
