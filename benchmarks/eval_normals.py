@@ -1,6 +1,6 @@
 """Paper-style table of the shipped CMG-Net weights against PCA (validated k) and jet on held-out
 shapes (prints markdown; ``--json`` for the raw result; ``--update-metadata`` writes it into the
-weights' JSON metadata).
+weights' JSON metadata: ``evaluation`` for seed 0, ``evaluation_seedN`` for another draw).
 
     python benchmarks/eval_normals.py [--weights PATH] [--queries 2000] [--points 100000] [--views 1,4]
     [--seed 0] [--noise 0,0.00125,0.006,0.012] [--density stripes,gradient] [--no-filter-row]
@@ -102,7 +102,8 @@ def main():
     if a.update_metadata:
         meta_path = Path(weights).with_suffix(".json")
         meta = json.loads(meta_path.read_text())
-        meta["evaluation"] = {
+        key = "evaluation" if a.seed == 0 else f"evaluation_seed{a.seed}"  # each noise draw its own table
+        meta[key] = {
             **res,
             "markdown": markdown_table(res),
             "command": "python benchmarks/eval_normals.py " + " ".join(sys.argv[1:]),

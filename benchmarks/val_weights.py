@@ -8,6 +8,8 @@ columns ``scan_N@σ``).
     [--scans] [--sources procedural:cad:2:99]
     python benchmarks/val_weights.py --weights models/cmgnet/weights/cmgnet_fast.pt,runs/r/w.pt --json
 
+Besides the columns: ``mean@σ``, the mean over one noise level's columns, and ``mean``, over every column.
+
 ``--sources`` scores other held-out sources instead of the validation shapes (``procedural:cad:2:99``:
 the two procedural CAD parts of seed 99 that the ``select_*`` scripts validate on; no weights were
 trained on them).
@@ -55,7 +57,11 @@ def main():
                 scores = score_estimator(est, clouds, a.queries, seed=QUERY_SEED)
                 table[w].update({f"{kind}{n}@{s:g}": v["cnd"] for s, v in scores.items()})
     for row in table.values():
-        row["mean"] = float(np.mean(list(row.values())))
+        by_noise = {}
+        for key, v in row.items():  # "scan_20000@0.006" → σ 0.006
+            by_noise.setdefault(key.split("@")[1], []).append(v)
+        row.update({f"mean@{s}": float(np.mean(v)) for s, v in by_noise.items()})
+        row["mean"] = float(np.mean([v for k, v in row.items() if "mean" not in k]))
     if a.json:
         print(json.dumps(table))
         return
