@@ -57,11 +57,11 @@ def main():
                 scores = score_estimator(est, clouds, a.queries, seed=QUERY_SEED)
                 table[w].update({f"{kind}{n}@{s:g}": v["cnd"] for s, v in scores.items()})
     for row in table.values():
-        by_noise = {}
+        columns, by_noise = list(row.values()), {}
         for key, v in row.items():  # "scan_20000@0.006" → σ 0.006
             by_noise.setdefault(key.split("@")[1], []).append(v)
         row.update({f"mean@{s}": float(np.mean(v)) for s, v in by_noise.items()})
-        row["mean"] = float(np.mean([v for k, v in row.items() if "mean" not in k]))
+        row["mean"] = float(np.mean(columns))
     if a.json:
         print(json.dumps(table))
         return

@@ -117,8 +117,6 @@ class Trainer:
         self.init_meta = self._load_init(cfg.init) if cfg.init and not self.ckpt.exists() else None
         if cfg.init_average and not cfg.init:
             raise ConfigError("train: averaging entries into the start (--init-average) needs --init")
-        if self.init_meta and cfg.init_average:
-            self._average_init(cfg.init_average)
         self.ranks = self.model.cfg.patch_ranks()
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.sampler = PatchSampler(train, cfg.batch_size, cfg.iters_per_epoch, cfg.seed)
@@ -127,7 +125,7 @@ class Trainer:
         self.average = self._make_average()
         self._val_sets = self._make_val_sets()
         if self.init_meta and cfg.init_average:
-            self.init_meta["averaged_bn"] = self.recompute_bn(AVERAGE_BN_BATCHES)
+            self._average_init(cfg.init_average)
 
     def _load_init(self, path: str) -> dict:
         """Start from a weights entry (same architecture; ``patch_support`` may differ, it changes no
@@ -161,8 +159,8 @@ class Trainer:
 
     def _average_init(self, paths: List[str]):
         """Replace the init weights by the equal average of the init entry's and ``paths``' parameters and
-        BatchNorm statistics (a uniform weight soup of fine-tunes of one lineage); ``__init__`` then
-        recomputes the BatchNorm statistics for the averaged weights. Recorded in ``init.averaged_with``."""
+        BatchNorm statistics (a uniform weight soup of fine-tunes of one lineage), then recompute the
+        BatchNorm statistics for the averaged weights. Recorded in ``init.averaged_with``, ``averaged_bn``."""
         states, records = [self.model.state_dict()], []
         for path in paths:
             model, meta = self._load_same_architecture(path)
@@ -183,6 +181,7 @@ class Trainer:
         self.init_meta["averaged_with"] = records
         self.init_meta["samples_seen_total"] = max(totals)  # one lineage: the longest holds the others
         log.info("initialised from the average of %s and %d more entries", self.cfg.init, len(paths))
+        self.init_meta["averaged_bn"] = self.recompute_bn(AVERAGE_BN_BATCHES)
 
     def _make_average(self):
         """The weight average (``torch.optim.swa_utils.AveragedModel``, parameters only: BatchNorm statistics
