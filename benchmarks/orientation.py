@@ -15,10 +15,12 @@ stray points uniform in each scan's bounding box grown by 10 % (each seen by one
 the ``corrupt`` stage adds them), removed by ``--outlier-filter`` (default ``robust`` with ``--outliers``,
 else no filter step) before the normals. ``--million``: seconds to
 orient a 1M-point cloud with ``propagate`` and with Open3D's ``orient_normals_consistent_tangent_plane``
-(same k), each in its own process with a time limit.
+(same k), each in its own process with a time limit. ``--seed S`` draws other scans of the same meshes
+(scanner positions, range noise, misregistration, the bunny's subsample and the stray points; 0, the default,
+is the draw of the docs' tables).
 
     python benchmarks/orientation.py [--points 40000] [--noise 0.006] [--estimators pca,cmgnet] [--million]
-        [--cad 4] [--split test|val]
+        [--cad 4] [--split test|val] [--seed 1]
     python benchmarks/orientation.py --estimators "pca:k=64,cmgnet:views=1,cmgnet:weights=my.pt"
     python benchmarks/orientation.py --million --no-table
     python benchmarks/orientation.py --orient propagate,oracle --denoise gated,always,none
@@ -44,7 +46,10 @@ SPLITS = {  # split → (built-in shapes, ../shared meshes, seed of its procedur
 }  # no training stage draws any of them; the test parts' seed (2027) no selection script draws either
 
 
-def scans(points: int, noise: float, cad: int = 0, split: str = "test"):
+DRAW_STRIDE = 10_000  # seeds of one draw's scans lie apart from every other draw's
+
+
+def scans(points: int, noise: float, cad: int = 0, split: str = "test", draw: int = 0):
     from cmgpipe.core.data import PointCloud
     from cmgpipe.core.io import read_cloud, read_mesh
     from cmgpipe.geometry.procedural import random_cad_parts
@@ -56,14 +61,15 @@ def scans(points: int, noise: float, cad: int = 0, split: str = "test"):
     meshes += [(Path(m).stem, read_mesh(SHARED / m)) for m in shared if (SHARED / m).exists()]
     meshes += [(m.meta["shape"], m) for m in random_cad_parts(cad, cad_seed)]
     for i, (name, mesh) in enumerate(meshes):
-        s = simulate_scan(mesh, points, 6, noise, noise / 3, seed=(10 if split == "test" else 1010) + i)
+        seed = (10 if split == "test" else 1010) + i + DRAW_STRIDE * draw
+        s = simulate_scan(mesh, points, 6, noise, noise / 3, seed=seed)
         yield name, PointCloud(s["points"], gt_normals=s["normals"], origin=s["origins"]), mesh
     if split != "test":
         return
     conf = SHARED / "scans" / "stanford_bunny_range" / "bun.conf"
     if conf.exists():
         c = read_cloud(conf)
-        keep = np.random.default_rng(0).choice(len(c), size=min(points, len(c)), replace=False)
+        keep = np.random.default_rng(draw).choice(len(c), size=min(points, len(c)), replace=False)
         yield (
             "stanford bunny (real scans)",
             c.subset(np.sort(keep)),
@@ -87,6 +93,7 @@ def run(
     split="test",
     outliers: float = 0.0,
     outlier_filter: str = "none",
+    draw: int = 0,
 ):
     from cmgpipe.app.recipes import outlier_steps
     from cmgpipe.core.composition import Pipeline
@@ -98,10 +105,12 @@ def run(
     from cmgpipe.stages.corrupt import add_outliers
 
     rows = []
-    for i, (name, cloud, mesh) in enumerate(scans(points, noise, cad, split)):
+    for i, (name, cloud, mesh) in enumerate(scans(points, noise, cad, split, draw)):
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
         if outliers > 0:  # the stray points, then the product's outliers stage
-            base = base.replace(cloud=add_outliers(cloud, outliers, np.random.default_rng(500 + i)))
+            base = base.replace(
+                cloud=add_outliers(cloud, outliers, np.random.default_rng(500 + i + DRAW_STRIDE * draw))
+            )
             base, _ = Pipeline(outlier_steps(*parse_spec(outlier_filter))).run(base)
         cloud, stray = base.cloud, int(base.metrics.get("outliers_removed", 0))
         for est in estimators:
@@ -234,6 +243,7 @@ def main():
     ap.add_argument("--split", choices=sorted(SPLITS), default="test", help="val: the shapes to select on")
     ap.add_argument("--outliers", type=float, default=0.0, help="stray points, fraction of each scan's count")
     ap.add_argument("--outlier-filter", help="spec (default: robust with --outliers, else no filter step)")
+    ap.add_argument("--seed", type=int, default=0, help="draw of the simulated scans (0: the docs' tables)")
     ap.add_argument("--million", action="store_true")
     ap.add_argument("--no-table", action="store_true", help="only the 1M-point timing (with --million)")
     ap.add_argument("--limit", type=float, default=600.0, help="seconds allowed per 1M-point orientation")
@@ -259,6 +269,7 @@ def main():
             a.split,
             a.outliers,
             a.outlier_filter or ("robust" if a.outliers > 0 else "none"),
+            a.seed,
         )
     )
     res = {"rows": rows}
