@@ -34,8 +34,9 @@ def cached_normals(
     name: str, params: dict, points: np.ndarray, cache: Optional[Path], key: str
 ) -> np.ndarray:
     """(N, 3) normals of ``points`` from the registered estimator ``name`` with ``params``, kept as a
-    ``.npy`` under ``cache`` (None: not kept) named by ``key``, the estimator and, for CMG-Net, its
-    weights' sha256, so a re-shipped entry is never read from an older entry's file."""
+    ``.npy`` under ``cache`` (None: not kept) named by ``key``, the estimator, the parameters that change
+    its output and, for CMG-Net, its weights' sha256, so a re-shipped entry is never read from an older
+    entry's file."""
     from cmgpipe.core.registry import ESTIMATORS
 
     est = ESTIMATORS.build(name, params)
@@ -46,6 +47,7 @@ def cached_normals(
             from cmgpipe.models.cmgnet.weights import MODELS, shipped_weights
 
             tag += "_" + MODELS.digest(Path(est.weights or shipped_weights(est.preset)))[:16]
+        tag += "".join(f"_{k}{v}" for k, v in sorted(params.items()) if k not in ("device", "weights"))
         f = Path(cache) / f"{key.replace(' ', '_').replace('=', '')}_{tag}.npy"
         if f.exists():
             return np.load(f)

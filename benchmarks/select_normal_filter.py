@@ -4,7 +4,8 @@ validation shapes (prints a table; ``--json``).
 Clouds: the validation shapes (``heldout.val_specs``) and the seed-99 procedural CAD parts (``--cad-parts``;
 none trained on), as ``--points`` area samples with Gaussian noise σ and as simulated multi-view laser
 scans (``scan:`` sources), for each σ of ``--noise``. Normals at every point from each estimator of
-``--estimators`` (CMG-Net: the weights' default inference; cached under ``--cache``), then every
+``--estimators`` (CMG-Net: the weights' default inference without the filter their metadata may already
+name; cached under ``--cache``), then every
 candidate filter (k neighbours, range angle θ₀, passes) with every noise gate (filter only a cloud whose
 ``cloud_noise_ratio`` is at least the gate), scored by CND (RMS angle to the CND target over all points).
 Rule, per estimator: the lowest mean CND over every cloud; within 0.01° of it, the candidate that changes
@@ -86,7 +87,7 @@ def main():
     cands = candidates()
     result = {"clouds": [c.name for c in clouds], "noise_ratio": ratios, "estimators": {}}
     for name in a.estimators.split(","):
-        params = {"device": "cpu"} if name == "cmgnet" else {}
+        params = {"device": "cpu", "normal_filter": False} if name == "cmgnet" else {}
         if name == "cmgnet" and a.weights:
             params["weights"] = a.weights
         scores = {c[0]: [] for c in cands}
