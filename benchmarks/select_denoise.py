@@ -3,18 +3,20 @@ best reconstructed surface from PCA and from CMG-Net normals (prints a table; ``
 
 Clouds: the validation shapes (``heldout.val_specs``) and ``--cad-parts`` procedural CAD parts (seed 99,
 none trained on), each as a simulated 6-scanner laser scan (range noise σ, misregistration σ/3) and as
-``--points`` area samples with Gaussian noise σ, for each σ of ``--noise``. Normals: PCA (k = 32) and
-CMG-Net (the shipped weights' default), oriented with ``propagate`` (the default). Then each candidate
-denoiser, Open3D Poisson depth 8, and SMD and F-score against the exact mesh; also the CND of the normals
-handed to Poisson. A candidate with ``skip_below`` T is the denoise stage's noise gate: the cloud is
-denoised (the default filter) only when its noise ratio (``cloud_noise_ratio``, printed per cloud) is T or
-more; every other candidate runs on every cloud (``skip_below`` 0). Rule: the highest mean F-score over
-every cloud and both estimators; ties (within 0.0001) go to the lower mean SMD (F-score at τ = 1 % is 1
-on every clean cloud, whatever a filter does to it; SMD is not), then to the candidate that changes
-fewest of the current defaults.
+``--points`` area samples with Gaussian noise σ, for each σ of ``--noise`` (``--scans-only``: the scans).
+Normals: PCA (k = 32) and CMG-Net (the shipped weights' default), oriented with ``propagate`` (the
+default). Then each candidate denoiser (the filter's defaults under the candidate's parameters), Open3D
+Poisson depth 8, and SMD and F-score against the exact mesh; also the CND of the normals handed to
+Poisson. A candidate with ``skip_below`` T is the denoise stage's noise gate: the cloud is denoised (the
+default filter) only when its noise ratio (``cloud_noise_ratio``, printed per cloud) is T or more; every
+other candidate runs on every cloud (``skip_below`` 0), or with ``--gate T`` behind the gate T too. Rule:
+the highest mean F-score over every cloud and both estimators; ties (within 0.0001) go to the lower mean
+SMD (F-score at τ = 1 % is 1 on every clean cloud, whatever a filter does to it; SMD is not), then to the
+candidate that changes fewest of the current defaults. ``--per-estimator`` also applies the rule to each
+estimator's rows alone (would its normals be better served by settings of their own?).
 
     python benchmarks/select_denoise.py [--points 30000] [--noise 0,0.00125,0.006,0.012] [--cad-parts 2]
-        [--cache DIR] [--estimators pca,cmgnet]
+        [--cache DIR] [--estimators pca,cmgnet] [--gate 0.1] [--per-estimator] [--scans-only]
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 from heldout import cached_normals, cad_specs, val_specs
 
 from cmgpipe.geometry.neighbours import cloud_noise_ratio
-from cmgpipe.stages.denoise import NOISE_K
+from cmgpipe.stages.denoise import NOISE_K, SKIP_BELOW
 
 GATES = (0.01, 0.02, 0.03, 0.05, 0.1, 0.2)
 CANDIDATES = {  # bilateral parameters (skip_below: the stage's noise gate); None: no denoising
@@ -39,6 +41,14 @@ CANDIDATES = {  # bilateral parameters (skip_below: the stage's noise gate); Non
     "bilateral, PCA re-estimated": {"reestimate_normals": True},
     "bilateral, re-estimated, keep normals": {"reestimate_normals": True, "keep_normals": True},
     "bilateral x1": {"iterations": 1, "reestimate_normals": False},
+    "bilateral x2": {"iterations": 2},
+    "bilateral x5": {"iterations": 5},
+    "bilateral, k 16": {"k": 16},
+    "bilateral, k 16 x2": {"k": 16, "iterations": 2},
+    "bilateral, k 64": {"k": 64},
+    "bilateral, σ_n 35°": {"sigma_normal_deg": 35.0},
+    "bilateral, σ_n 45°": {"sigma_normal_deg": 45.0},
+    "bilateral x5, σ_n 35°": {"iterations": 5, "sigma_normal_deg": 35.0},
     "bilateral, shift ≤ 1": {"reestimate_normals": False, "max_shift": 1.0},
     "bilateral, shift ≤ 2": {"reestimate_normals": False, "max_shift": 2.0},
     "bilateral, re-estimated, shift ≤ 1": {"reestimate_normals": True, "max_shift": 1.0},
@@ -50,8 +60,9 @@ CANDIDATES = {  # bilateral parameters (skip_below: the stage's noise gate); Non
 }
 
 
-def clouds(points_list, noises, cad_parts: int):
-    """(name, PointCloud, mesh) for every validation mesh × points × {scan, samples} × σ."""
+def clouds(points_list, noises, cad_parts: int, scans_only: bool = False):
+    """(name, PointCloud, mesh) for every validation mesh × points × {scan, samples} × σ (scans alone
+    with ``scans_only``)."""
     from cmgpipe.core.data import PointCloud
     from cmgpipe.geometry.sampling import sample_mesh
     from cmgpipe.geometry.scanner import simulate_scan
@@ -65,20 +76,22 @@ def clouds(points_list, noises, cad_parts: int):
             tag = f"{name} {points // 1000}k σ={s:g}"
             scan = simulate_scan(mesh, points, 6, s, s / 3, seed=100 + i)
             yield f"scan {tag}", PointCloud(scan["points"], origin=scan["origins"]), mesh
+            if scans_only:
+                continue
             rng = np.random.default_rng([i, int(s * 1e6)])
             p, _, _ = sample_mesh(mesh, points, rng)
             p = (p + rng.normal(0, s * diag, p.shape)).astype(np.float32)
             yield tag, PointCloud(p), mesh
 
 
-def run(points, noises, cad_parts, cache, estimators, candidates):
+def run(points, noises, cad_parts, cache, estimators, candidates, gate=0.0, scans_only=False):
     from cmgpipe.core.data import State
     from cmgpipe.core.stage import stage_from_config as S
     from cmgpipe.geometry.closest import closest_on_mesh, raycasting_scene
     from cmgpipe.geometry.metrics import unoriented_angles_deg
 
     rows = []
-    for name, cloud, mesh in clouds(points, noises, cad_parts):
+    for name, cloud, mesh in clouds(points, noises, cad_parts, scans_only):
         scene = raycasting_scene(mesh)
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
         ratio = cloud_noise_ratio(cloud.points, NOISE_K)
@@ -89,8 +102,8 @@ def run(points, noises, cad_parts, cache, estimators, candidates):
             )
             done = {}  # the filter each candidate amounts to on this cloud → its figures
             for cand in candidates:
-                gate, params = _gate_and_params(cand)
-                if params is not None and ratio < gate:
+                cand_gate, params = _gate_and_params(cand, gate)
+                if params is not None and ratio < cand_gate:
                     params = None  # the gate leaves this cloud as it is
                 key = json.dumps(params, sort_keys=True)
                 if key not in done:
@@ -103,7 +116,12 @@ def run(points, noises, cad_parts, cache, estimators, candidates):
                     cnd = float(np.mean(unoriented_angles_deg(st.cloud.normals, target)))
                     st = S("reconstruct").apply(st)
                     m = S("score", {"samples": 50_000}).apply(st).metrics
-                    done[key] = {"normals_cnd_deg": cnd, "smd": m["smd"], "fscore": m["fscore"]}
+                    done[key] = {
+                        "normals_cnd_deg": cnd,
+                        "smd": m["smd"],
+                        "fscore": m["fscore"],
+                        "fscore_t005": m["fscore_t005"],
+                    }
                 rows.append(
                     {"cloud": name, "points": len(cloud), "noise_ratio": ratio, "estimator": est}
                     | {"denoise": cand, **done[key]}
@@ -112,27 +130,35 @@ def run(points, noises, cad_parts, cache, estimators, candidates):
     return rows
 
 
-def _gate_and_params(cand: str):
-    """A candidate → (its noise gate, 0 for none; its bilateral parameters, None: no denoising)."""
+def _gate_and_params(cand: str, gate: float = 0.0):
+    """A candidate → (its noise gate, ``gate`` unless it names one, 0 for none; its bilateral parameters,
+    None: no denoising)."""
     params = CANDIDATES[cand]
     if params is None:
         return 0.0, None
     params = dict(params)
-    return params.pop("skip_below", 0.0), params
+    return params.pop("skip_below", gate), params
 
 
-def _changed(cand: str) -> int:
-    """How many of the denoiser's current defaults a candidate changes (no denoising counts as one)."""
+def _changed(cand: str, gate: float = 0.0) -> int:
+    """How many of the denoise stage's current defaults (the bilateral filter's, the gate) a candidate
+    changes, run with ``gate`` unless it names one (no denoising counts as one)."""
     from cmgpipe.models.denoise import BilateralDenoiser
 
-    gate, params = _gate_and_params(cand)
+    cand_gate, params = _gate_and_params(cand, gate)
     if params is None:
         return 1
     default = BilateralDenoiser()
-    return int(gate > 0) + sum(getattr(default, k) != v for k, v in params.items())
+    return int(cand_gate != SKIP_BELOW) + sum(getattr(default, k) != v for k, v in params.items())
 
 
-def choose(rows) -> dict:
+def choose(rows, gate: float = 0.0, per_estimator: bool = False) -> dict:
+    """The rule (module docstring) over ``rows``; ``per_estimator``: also applied to each estimator's rows
+    alone (``chosen_by_estimator``)."""
+    if per_estimator:
+        ests = dict.fromkeys(r["estimator"] for r in rows)
+        by = {e: choose([r for r in rows if r["estimator"] == e], gate) for e in ests}
+        return {**choose(rows, gate), "chosen_by_estimator": {e: b["chosen"] for e, b in by.items()}}
     means = {}
     for cand in dict.fromkeys(r["denoise"] for r in rows):
         sel = [r for r in rows if r["denoise"] == cand]
@@ -142,7 +168,7 @@ def choose(rows) -> dict:
         }
     top = max(m["fscore"] for m in means.values())
     tied = [c for c, m in means.items() if m["fscore"] >= top - 1e-4]
-    return {"means": means, "chosen": min(tied, key=lambda c: (means[c]["smd"], _changed(c)))}
+    return {"means": means, "chosen": min(tied, key=lambda c: (means[c]["smd"], _changed(c, gate)))}
 
 
 def markdown(rows, result) -> str:
@@ -166,6 +192,8 @@ def markdown(rows, result) -> str:
                     and r["denoise"] == cand
                     and r["cloud"].startswith("scan ") in scan
                 ]
+                if not sel:
+                    continue
                 cnd, smd, f = (np.mean([r[key] for r in sel]) for key in ("normals_cnd_deg", "smd", "fscore"))
                 lines.append(f"| **mean{kind}** | | | {est} | {cand} | {cnd:.2f}° | {smd:.5f} | {f:.4f} |")
     lines.append("")
@@ -173,6 +201,8 @@ def markdown(rows, result) -> str:
         f"chosen: {result['chosen']} (highest mean F-score over every cloud and estimator; within 0.0001: "
         "lower mean SMD, then fewest changed defaults)"
     )
+    for est, cand in result.get("chosen_by_estimator", {}).items():
+        lines.append(f"chosen for {est}: {cand} (the same rule over its rows alone)")
     return "\n".join(lines)
 
 
@@ -186,6 +216,9 @@ def main():
         "--candidates", default=";".join(CANDIDATES), help="names from CANDIDATES, separated by ;"
     )
     ap.add_argument("--cache", type=Path, default=None, help="folder for the estimated normals (reruns)")
+    ap.add_argument("--gate", type=float, default=0.0, help="noise gate of the candidates that name none")
+    ap.add_argument("--per-estimator", action="store_true", help="also choose for each estimator alone")
+    ap.add_argument("--scans-only", action="store_true", help="the simulated scans, not the area samples")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     points = [int(x) for x in a.points.split(",")]
@@ -193,10 +226,9 @@ def main():
     unknown = [c for c in cands if c not in CANDIDATES]
     if unknown:
         sys.exit(f"unknown candidates {unknown}; known: {list(CANDIDATES)}")
-    rows = run(
-        points, [float(x) for x in a.noise.split(",")], a.cad_parts, a.cache, a.estimators.split(","), cands
-    )
-    result = choose(rows)
+    noises = [float(x) for x in a.noise.split(",")]
+    rows = run(points, noises, a.cad_parts, a.cache, a.estimators.split(","), cands, a.gate, a.scans_only)
+    result = choose(rows, a.gate, a.per_estimator)
     print(json.dumps({"rows": rows, **result}, ensure_ascii=False) if a.json else markdown(rows, result))
 
 
