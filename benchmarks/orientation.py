@@ -120,7 +120,8 @@ def run(
                 method, {"device": "cpu", **params} if method == "cmgnet" else params
             ).estimate(cloud.points)
             est_s = time.perf_counter() - t
-            with_normals = base.replace(cloud=cloud.replace(normals=normals))
+            meta = {**cloud.meta, "normals": method}  # as the normals stage records it (denoise reads it)
+            with_normals = base.replace(cloud=cloud.replace(normals=normals, meta=meta))
             for orient, denoise in itertools.product(orienters, denoisers):
                 steps = [
                     ("orient", S("orient", dict(zip(("method", "params"), parse_spec(orient))))),

@@ -5,10 +5,12 @@ Clouds: the validation shapes (``heldout.val_specs``) and ``--cad-parts`` proced
 none trained on), each as a simulated 6-scanner laser scan (range noise σ, misregistration σ/3) and as
 ``--points`` area samples with Gaussian noise σ, for each σ of ``--noise`` (``--scans-only``: the scans).
 Normals: PCA (k = 32) and CMG-Net (the shipped weights' default), oriented with ``propagate`` (the
-default). Then each candidate denoiser (the filter's defaults under the candidate's parameters), Open3D
-Poisson depth 8, and SMD and F-score against the exact mesh; also the CND of the normals handed to
+default). Then each candidate denoiser (``CANDIDATES``: the filter's defaults under the candidate's
+parameters; all but ``default`` name their height rule and k, so a name means the same filter whatever
+the defaults are; the stage's own settings for CMG-Net's normals are ``bilateral, symmetric, k 64 x2``),
+Open3D Poisson depth 8, and SMD and F-score against the exact mesh; also the CND of the normals handed to
 Poisson. A candidate with ``skip_below`` T is the denoise stage's noise gate: the cloud is denoised (the
-default filter) only when its noise ratio (``cloud_noise_ratio``, printed per cloud) is T or more; every
+candidate's filter) only when its noise ratio (``cloud_noise_ratio``, printed per cloud) is T or more; every
 other candidate runs on every cloud (``skip_below`` 0), or with ``--gate T`` behind the gate T too. Rule:
 the highest mean F-score over every cloud and both estimators; ties (within 0.0001) go to the lower mean
 SMD (F-score at τ = 1 % is 1 on every clean cloud, whatever a filter does to it; SMD is not), then to the
@@ -34,29 +36,46 @@ from cmgpipe.geometry.neighbours import cloud_noise_ratio
 from cmgpipe.stages.denoise import NOISE_K, SKIP_BELOW
 
 GATES = (0.01, 0.02, 0.03, 0.05, 0.1, 0.2)
+MEAN32 = {"fit": "mean", "k": 32}  # the filter's first settings: the mean height over 32 neighbours
 CANDIDATES = {  # bilateral parameters (skip_below: the stage's noise gate); None: no denoising
     "none": None,
-    "bilateral": {"reestimate_normals": False},
-    **{f"bilateral, skipped below noise ratio {t:g}": {"skip_below": t} for t in GATES},
-    "bilateral, PCA re-estimated": {"reestimate_normals": True},
-    "bilateral, re-estimated, keep normals": {"reestimate_normals": True, "keep_normals": True},
-    "bilateral x1": {"iterations": 1, "reestimate_normals": False},
-    "bilateral x2": {"iterations": 2},
-    "bilateral x5": {"iterations": 5},
-    "bilateral, k 16": {"k": 16},
-    "bilateral, k 16 x2": {"k": 16, "iterations": 2},
-    "bilateral, k 64": {"k": 64},
-    "bilateral, σ_n 35°": {"sigma_normal_deg": 35.0},
-    "bilateral, σ_n 45°": {"sigma_normal_deg": 45.0},
-    "bilateral x5, σ_n 35°": {"iterations": 5, "sigma_normal_deg": 35.0},
-    "bilateral, shift ≤ 1": {"reestimate_normals": False, "max_shift": 1.0},
-    "bilateral, shift ≤ 2": {"reestimate_normals": False, "max_shift": 2.0},
-    "bilateral, re-estimated, shift ≤ 1": {"reestimate_normals": True, "max_shift": 1.0},
+    "default": {},  # the filter's current defaults (BilateralDenoiser: symmetric, k 128, 3 passes)
+    **{f"default, skipped below noise ratio {t:g}": {"skip_below": t} for t in GATES},
+    # the first filter (mean height, k 32, 3 passes) and variants of it
+    "bilateral": {**MEAN32, "reestimate_normals": False},
+    **{f"bilateral, skipped below noise ratio {t:g}": {**MEAN32, "skip_below": t} for t in GATES},
+    "bilateral, PCA re-estimated": {**MEAN32, "reestimate_normals": True},
+    "bilateral, re-estimated, keep normals": {**MEAN32, "reestimate_normals": True, "keep_normals": True},
+    "bilateral x1": {**MEAN32, "iterations": 1, "reestimate_normals": False},
+    "bilateral x2": {**MEAN32, "iterations": 2},
+    "bilateral x5": {**MEAN32, "iterations": 5},
+    "bilateral, k 16": {**MEAN32, "k": 16},
+    "bilateral, k 16 x2": {**MEAN32, "k": 16, "iterations": 2},
+    "bilateral, k 64": {**MEAN32, "k": 64},
+    "bilateral, σ_n 35°": {**MEAN32, "sigma_normal_deg": 35.0},
+    "bilateral, σ_n 45°": {**MEAN32, "sigma_normal_deg": 45.0},
+    "bilateral x5, σ_n 35°": {**MEAN32, "iterations": 5, "sigma_normal_deg": 35.0},
+    "bilateral, shift ≤ 1": {**MEAN32, "reestimate_normals": False, "max_shift": 1.0},
+    "bilateral, shift ≤ 2": {**MEAN32, "reestimate_normals": False, "max_shift": 2.0},
+    "bilateral, re-estimated, shift ≤ 1": {**MEAN32, "reestimate_normals": True, "max_shift": 1.0},
     "bilateral, re-estimated, keep normals, shift ≤ 1": {
+        **MEAN32,
         "reestimate_normals": True,
         "keep_normals": True,
         "max_shift": 1.0,
     },
+    # other heights (models/denoise.py) and neighbourhoods
+    "bilateral, plane fit": {"fit": "plane", "k": 32},
+    "bilateral, quadric fit": {"fit": "quadric", "k": 32},
+    "bilateral, quadric fit x5": {"fit": "quadric", "k": 32, "iterations": 5},
+    "bilateral, quadric fit, k 64": {"fit": "quadric", "k": 64},
+    "bilateral, symmetric": {"fit": "symmetric", "k": 32},
+    "bilateral, symmetric x5": {"fit": "symmetric", "k": 32, "iterations": 5},
+    "bilateral, symmetric, k 64": {"fit": "symmetric", "k": 64},
+    "bilateral, symmetric, k 64 x2": {"fit": "symmetric", "k": 64, "iterations": 2},
+    "bilateral, symmetric, k 64 x5": {"fit": "symmetric", "k": 64, "iterations": 5},
+    "bilateral, symmetric, k 128": {"fit": "symmetric", "k": 128},
+    "bilateral, symmetric, k 256": {"fit": "symmetric", "k": 256},
 }
 
 

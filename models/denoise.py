@@ -7,6 +7,15 @@ Bilateral step for point p_i with unit normal n_i and its k nearest neighbours p
     p_i ← p_i + (Σ_j w_ij h_ij / Σ_j w_ij) · n_i
 The normal kernel stops neighbours across a sharp edge from pulling the point, so edges survive;
 Laplacian smoothing moves each point to its neighbours' mean and rounds them off.
+``fit="symmetric"`` takes h_ij = ½<n_i + n_j, p_j − p_i> (n_j signed to agree with n_i): the mean
+of p_j's height over p_i's tangent plane and p_i's depth under p_j's. The two carry opposite curvature
+terms (on a sphere they cancel exactly: the chord is orthogonal to n_i + n_j), so repeated passes no
+longer shrink curved parts, at the cost of the mean's one pass over neighbours.
+``fit="plane"`` / ``"quadric"`` replaces the weighted mean of h_ij by the height at p_i of a weighted
+least-squares fit h ≈ a + b·u + c·v (+ d·u² + e·uv + f·v²) over the neighbours' tangent coordinates
+(u, v) (a local height field, as in jet fitting / MLS projection): p_i moves by a. The linear terms
+absorb a tilted n_i and one-sided neighbourhoods (scan borders, holes), the quadratic ones curvature,
+which the mean pulls flat by about κr²/4 every pass.
 """
 
 from __future__ import annotations
@@ -21,7 +30,9 @@ from cmgpipe.core.registry import DENOISERS
 from cmgpipe.geometry.neighbours import knn, pca_normals_from_neighbors
 from cmgpipe.geometry.points import normalize, spatial_order
 
-CHUNK = 65_536  # points per block of a pass
+PAIRS = 2_097_152  # (point, neighbour) pairs per block of a pass: blocks of PAIRS // k points
+FITS = {"mean": 1, "symmetric": 1, "plane": 3, "quadric": 6}  # height model → its number of coefficients
+RIDGE = 1e-2  # pull of the non-constant coefficients towards 0 (a thin neighbourhood falls back to the mean)
 
 
 def auto_sigma_spatial(points: np.ndarray, idx: np.ndarray) -> float:
@@ -34,13 +45,14 @@ def bilateral_filter(
     points: np.ndarray,
     normals: np.ndarray,
     iterations: int = 3,
-    k: int = 32,
+    k: int = 128,
     sigma_spatial: Optional[float] = None,
     sigma_normal_deg: float = 25.0,
     reestimate_normals: bool = False,
     normal_k: int = 32,
     keep_normals: bool = False,
     max_shift: Optional[float] = None,
+    fit: str = "symmetric",
 ) -> tuple:
     """Bilateral point filtering. points, normals (N, 3) → (points (N, 3), normals (N, 3)).
 
@@ -50,31 +62,36 @@ def bilateral_filter(
     re-estimated ones only guide the filter). ``max_shift``: no point ends farther from where it started
     than this many times its spread, the weighted RMS offset of its neighbours from its tangent plane in
     the first pass (what noise can explain; on a clean curved surface that is about one pass of the
-    curvature's pull, so repeated passes stop flattening it). Time and memory grow linearly with N: the
+    curvature's pull, so repeated passes stop flattening it). ``fit``: the height model (module
+    docstring; a key of ``FITS``). Time and memory grow linearly with N: the
     points are visited in Morton order (neighbourhood gathers stay in cache) and each pass runs over
-    blocks of ``CHUNK`` points (temporaries of CHUNK × k, not N × k).
+    blocks of ``PAIRS // k`` points (temporaries of about ``PAIRS`` pairs, not N × k).
     """
     order = spatial_order(points)
     p = np.asarray(points, np.float32)[order]
     n = normalize(np.asarray(normals, np.float32)[order])
     start = p
     spread = None if max_shift is None else np.empty(len(p), np.float32)  # measured in the first pass
+    k = min(int(k), len(p))
+    rows = max(1, PAIRS // k)
     for it in range(int(iterations)):
         idx = knn(p, p, k)
         s = sigma_spatial if sigma_spatial else auto_sigma_spatial(p, idx)
         moved = np.empty_like(p)
-        for b in range(0, len(p), CHUNK):
-            blk = slice(b, b + CHUNK)
+        for b in range(0, len(p), rows):
+            blk = slice(b, b + rows)
             if spread is not None and it == 0:
-                moved[blk], spread[blk] = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg, True)
+                moved[blk], spread[blk] = bilateral_step_rows(
+                    p, n, idx[blk], blk, s, sigma_normal_deg, True, fit
+                )
             else:
-                moved[blk] = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg)
+                moved[blk] = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg, fit=fit)
         p = moved if spread is None else _capped(start, moved, max_shift * spread)
         del idx
         if reestimate_normals:
-            nb = knn(p, p, normal_k)
-            for b in range(0, len(p), CHUNK):
-                blk = slice(b, b + CHUNK)
+            nb = knn(p, p, min(normal_k, len(p)))
+            for b in range(0, len(p), rows):
+                blk = slice(b, b + rows)
                 new = pca_normals_from_neighbors(p[nb[blk]])
                 n[blk] = np.where((np.sum(new * n[blk], axis=1) < 0)[:, None], -new, new)
     out_n = normalize(np.asarray(normals, np.float32)) if keep_normals else _unsorted(n, order)
@@ -104,6 +121,7 @@ def bilateral_step_rows(
     sigma_s: float,
     sigma_n_deg: float,
     spread: bool = False,
+    fit: str = "mean",
 ):
     """One bilateral iteration (module docstring) for the points ``rows`` only. points, normals (N, 3);
     idx (R, k) the rows' neighbours → their new (R, 3) points, and with ``spread`` also (R,) the weighted
@@ -116,21 +134,51 @@ def bilateral_step_rows(
     wn = np.exp(-(((1.0 - cos) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2))
     w = ws * wn
     wsum = np.maximum(w.sum(1), 1e-12)
-    delta = (w * h).sum(1) / wsum
+    if fit == "symmetric":  # ½<n_i + n_j, d>: the neighbours' planes cancel the own plane's curvature pull
+        nj = normals[idx] * np.sign(np.einsum("nkd,nd->nk", normals[idx], nr))[:, :, None]
+        delta = (w * 0.5 * (h + np.einsum("nkd,nkd->nk", d, nj))).sum(1) / wsum
+    elif fit == "mean":
+        delta = (w * h).sum(1) / wsum
+    else:
+        delta = fitted_height(d, nr, h, w, sigma_s, FITS[fit])
     new = (points[rows] + delta[:, None] * nr).astype(np.float32)
     return (new, np.sqrt((w * h * h).sum(1) / wsum).astype(np.float32)) if spread else new
 
 
+def fitted_height(
+    d: np.ndarray, n: np.ndarray, h: np.ndarray, w: np.ndarray, scale: float, terms: int
+) -> np.ndarray:
+    """Height at the origin of a weighted least-squares height field. d (R, k, 3) neighbour offsets,
+    n (R, 3) unit normals, h (R, k) heights <n, d>, w (R, k) weights; ``terms`` 3 (plane) or 6
+    (quadric) in tangent coordinates divided by ``scale`` → (R,) fitted heights. A ridge of ``RIDGE`` ×
+    Σw on the non-constant coefficients keeps degenerate neighbourhoods (collinear, few weighted
+    neighbours) solvable; it leaves them the weighted mean."""
+    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]).astype(np.float32)
+    t1 = normalize(np.cross(n, helper))
+    t2 = np.cross(n, t1)
+    u = np.einsum("nkd,nd->nk", d, t1) / scale
+    v = np.einsum("nkd,nd->nk", d, t2) / scale
+    cols = [np.ones_like(u), u, v, u * u, u * v, v * v][:terms]
+    x = np.stack(cols, axis=2).astype(np.float64)  # (R, k, terms)
+    xw = x * w[:, :, None]
+    a = np.einsum("nki,nkj->nij", xw, x)
+    a[:, np.arange(1, terms), np.arange(1, terms)] += RIDGE * w.sum(1)[:, None]
+    rhs = np.einsum("nki,nk->ni", xw, h)
+    return np.linalg.solve(a, rhs[:, :, None])[:, 0, 0].astype(np.float32)
+
+
 def laplacian_smooth(points: np.ndarray, iterations: int = 3, k: int = 16, lam: float = 0.5) -> np.ndarray:
     """Move each of (N, 3) points a fraction ``lam`` towards the mean of its k neighbours (Morton order,
-    blocks of ``CHUNK`` points, as ``bilateral_filter``)."""
+    blocks of ``PAIRS // k`` points, as ``bilateral_filter``)."""
     order = spatial_order(points)
     p = np.asarray(points, np.float32)[order]
+    k = min(int(k), len(p))
+    rows = max(1, PAIRS // k)
     for _ in range(int(iterations)):
         idx = knn(p, p, k)
         moved = np.empty_like(p)
-        for b in range(0, len(p), CHUNK):
-            blk = slice(b, b + CHUNK)
+        for b in range(0, len(p), rows):
+            blk = slice(b, b + rows)
             moved[blk] = (1 - lam) * p[blk] + lam * p[idx[blk]].mean(axis=1)
         p = moved
     return _unsorted(p, order)
@@ -142,7 +190,8 @@ class BilateralDenoiser:
     """Bilateral point filtering guided by the normals (edges survive).
 
     Args:
-        iterations: filter passes. k: neighbours per point.
+        iterations: filter passes. k: neighbours per point (k and fit: benchmarks/select_denoise.py,
+            docs/results.md; the denoise stage sets its own for CMG-Net's normals).
         sigma_spatial: spatial kernel width as a fraction of the bbox diagonal; None = density-adaptive.
         sigma_normal_deg: normal kernel width in degrees.
         reestimate_normals: re-estimate PCA normals between iterations (signs kept) and return them. Off by
@@ -153,15 +202,19 @@ class BilateralDenoiser:
             re-estimated PCA normals.
         max_shift: cap on each point's total move, in units of its neighbours' RMS offset from its
             tangent plane (``bilateral_filter``); None: no cap.
+        fit: the height each point moves to: ``mean`` (the neighbours' weighted mean offset from its
+            tangent plane), ``symmetric`` (the mean of the offsets from its plane and theirs), ``plane``
+            or ``quadric`` (a weighted local height-field fit); module docstring.
     """
 
     iterations: int = 3
-    k: int = 32
+    k: int = 128
     sigma_spatial: Optional[float] = None
     sigma_normal_deg: float = 25.0
     reestimate_normals: bool = False
     keep_normals: bool = False
     max_shift: Optional[float] = None
+    fit: str = "symmetric"
     needs_normals = True
 
     def __post_init__(self):
@@ -173,6 +226,8 @@ class BilateralDenoiser:
             raise ConfigError("denoise bilateral: max_shift must be positive (or null: no cap)")
         if not 0 < self.sigma_normal_deg < 180:
             raise ConfigError("denoise bilateral: sigma_normal_deg must be in (0, 180)")
+        if self.fit not in FITS:
+            raise ConfigError(f"denoise bilateral: fit must be one of {', '.join(FITS)}, not {self.fit!r}")
 
     def denoise(self, points, normals, unit: float):
         sigma = self.sigma_spatial * unit if self.sigma_spatial else None
@@ -186,6 +241,7 @@ class BilateralDenoiser:
             self.reestimate_normals,
             keep_normals=self.keep_normals,
             max_shift=self.max_shift,
+            fit=self.fit,
         )
 
 

@@ -14,6 +14,9 @@ from cmgpipe.stages.tiled import tiled_denoise
 
 NOISE_K = 32  # neighbourhood of the noise ratio that decides whether to denoise
 SKIP_BELOW = 0.1  # benchmarks/select_denoise.py, docs/results.md
+FOR_NORMALS = {  # bilateral settings per normals estimator, under the user's params (docs/results.md)
+    "cmgnet": {"k": 64, "iterations": 2},
+}
 
 
 @STAGES.register("denoise")
@@ -25,7 +28,8 @@ class Denoise(Stage):
     ``skip_below``: a cloud whose noise ratio (``geometry.neighbours.cloud_noise_ratio``, the median
     over 32-nearest neighbourhoods; recorded as the metric ``noise_ratio``) is below this is left as
     it is: on clean and nearly clean clouds every filter only pulls the points off curved surfaces.
-    0 denoises every cloud."""
+    0 denoises every cloud. The bilateral filter takes the settings ``FOR_NORMALS`` names for the
+    estimator that gave the cloud its normals (the normals stage records it), then ``params``."""
 
     method: str = "bilateral"
     params: dict = field(default_factory=dict)
@@ -38,12 +42,23 @@ class Denoise(Stage):
         if not self.skip_below >= 0:
             raise ConfigError("denoise: skip_below must be >= 0 (0: denoise every cloud)")
 
+    def effective_params(self, state: State) -> dict:
+        """``params`` over the settings for the cloud's normals estimator (``FOR_NORMALS``); a cloud
+        smaller than the denoiser's k gets k = its size (every point a neighbour)."""
+        cloud = state.cloud
+        own = FOR_NORMALS.get(cloud.meta.get("normals"), {}) if cloud is not None else {}
+        params = {**(own if self.method == "bilateral" else {}), **self.params}
+        k = getattr(DENOISERS.build(self.method, params), "k", 0)
+        if cloud is not None and 3 <= len(cloud) < k:
+            params["k"] = len(cloud)
+        return params
+
     def apply(self, state: State) -> State:
-        denoiser = DENOISERS.build(self.method, self.params)
         cloud = state.require_cloud()
-        k = getattr(denoiser, "k", 2)
-        if len(cloud) < k:
-            raise InputError(f"denoise: {len(cloud)} points is fewer than k={k}")
+        if len(cloud) < 3:
+            raise InputError(f"denoise: {len(cloud)} points is too few to denoise")
+        params = self.effective_params(state)
+        denoiser = DENOISERS.build(self.method, params)
         if denoiser.needs_normals and cloud.normals is None:
             raise InputError(f"denoise {self.method}: the cloud has no normals (add a normals stage first)")
         ratio = cloud_noise_ratio(cloud.points, NOISE_K)
@@ -52,7 +67,7 @@ class Denoise(Stage):
             return state
         if self.tile_points and len(cloud) > self.tile_points:
             points, normals = tiled_denoise(
-                cloud.points, cloud.normals, self.method, self.params, state.unit, self.tile_points
+                cloud.points, cloud.normals, self.method, params, state.unit, self.tile_points
             )
         else:
             points, normals = denoiser.denoise(cloud.points, cloud.normals, state.unit)
@@ -62,6 +77,6 @@ class Denoise(Stage):
         ratio = state.metrics.get("noise_ratio")
         if ratio is not None and ratio < self.skip_below:
             return f"skipped: noise ratio {ratio:.3g} below {self.skip_below:g}"
-        return describe(self.method, self.params) + (
+        return describe(self.method, self.effective_params(state)) + (
             f" (noise ratio {ratio:.3g})" if ratio is not None else ""
         )

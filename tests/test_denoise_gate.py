@@ -36,7 +36,8 @@ def test_a_clean_sphere_is_left_as_it_is_and_a_noisy_one_is_denoised():
     assert out.metrics["noise_ratio"] < 0.01 < SKIP_BELOW and "skipped" in summary
     assert np.array_equal(out.cloud.points, clean)
 
-    forced, _ = _denoise(clean, skip_below=0)  # what the gate saves it from: filtering pulls points off
+    # what the gate saves it from: the mean height pulls points off a curved surface
+    forced, _ = _denoise(clean, skip_below=0, params={"fit": "mean"})
     assert np.abs(forced.cloud.points - clean).max() > 1e-4
 
     rng = np.random.default_rng(2)
@@ -70,3 +71,29 @@ def test_reconstruct_leaves_a_clean_shape_undenoised_unless_told(tmp_path):
     }
     assert "skipped" in summaries["gated"] and "skipped" not in summaries["always"]
     assert reports["gated"]["metrics"]["smd"] < reports["always"]["metrics"]["smd"]
+
+
+def test_cmgnet_normals_get_their_own_filter_settings_under_the_users():
+    from cmgpipe.stages.denoise import FOR_NORMALS, Denoise
+
+    rng = np.random.default_rng(3)
+    p = sphere_points(5000)
+    noisy = (p * (1 + rng.normal(0, 0.03, (len(p), 1)))).astype(np.float32)
+    cloud = PointCloud(noisy, normals=p, meta={"normals": "cmgnet"})
+    state = State(cloud=cloud, scale=2 * np.sqrt(3))
+    assert Denoise().effective_params(state) == FOR_NORMALS["cmgnet"]
+    assert Denoise(params={"k": 8}).effective_params(state) == {**FOR_NORMALS["cmgnet"], "k": 8}
+    pca = state.replace(cloud=cloud.replace(meta={"normals": "pca"}))
+    assert Denoise().effective_params(pca) == FOR_NORMALS.get("pca", {})
+    assert Denoise(method="laplacian").effective_params(state) == {}
+    ran = Denoise(skip_below=0).apply(state)
+    assert not np.array_equal(ran.cloud.points, Denoise(skip_below=0).apply(pca).cloud.points)
+
+
+def test_a_cloud_smaller_than_k_is_denoised_with_every_point_as_neighbour():
+    rng = np.random.default_rng(4)
+    p = sphere_points(60)
+    noisy = (p * (1 + rng.normal(0, 0.05, (len(p), 1)))).astype(np.float32)
+    out, summary = _denoise(noisy, skip_below=0, params={"k": 500})
+    assert out.cloud.points.shape == noisy.shape and np.isfinite(out.cloud.points).all()
+    assert "k=60" in summary

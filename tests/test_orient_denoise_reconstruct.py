@@ -67,7 +67,7 @@ def test_bilateral_keep_normals_returns_the_input_normals():
 
 def _radius_shrink(passes, max_shift=None):
     p = sphere_points(6000)
-    out, _ = bilateral_filter(p, p.copy(), iterations=passes, max_shift=max_shift)
+    out, _ = bilateral_filter(p, p.copy(), iterations=passes, k=32, max_shift=max_shift, fit="mean")
     return float(1.0 - np.linalg.norm(out, axis=1).mean())
 
 
@@ -84,6 +84,52 @@ def test_max_shift_keeps_the_denoising_of_a_noisy_plane():
     capped, _ = bilateral_filter(p, n, iterations=3, max_shift=1.0)
     before, after_free, after_capped = (float(np.sqrt(np.mean(q[:, 2] ** 2))) for q in (p, free, capped))
     assert after_capped < 0.5 * before and after_capped < 1.25 * after_free
+
+
+def _sphere_radius_error(fit, n_points, noise):
+    """(mean, RMS) of radius − 1 after 3 passes on a unit sphere with radial noise, exact normals."""
+    rng = np.random.default_rng(3)
+    n = sphere_points(n_points)
+    p = (n * (1.0 + noise * rng.normal(size=(len(n), 1)))).astype(np.float32)
+    out, _ = bilateral_filter(p, n, iterations=3, k=32, fit=fit)
+    r = np.linalg.norm(out, axis=1) - 1.0
+    return float(r.mean()), float(np.sqrt(np.mean(r**2)))
+
+
+@pytest.mark.parametrize("fit", ["quadric", "symmetric"])
+def test_curvature_aware_fits_keep_a_clean_sphere_that_the_mean_flattens(fit):
+    mean_bias, _ = _sphere_radius_error("mean", 6000, 0.0)
+    bias, rms = _sphere_radius_error(fit, 6000, 0.0)
+    assert mean_bias < -1e-3  # the weighted mean pulls a convex surface in, pass after pass
+    assert abs(bias) < 0.05 * abs(mean_bias) and rms < 0.1 * abs(mean_bias)
+
+
+@pytest.mark.parametrize("fit, ratio", [("quadric", 0.6), ("symmetric", 0.3)])
+def test_curvature_aware_fits_denoise_a_sparse_sphere_better_than_the_mean(fit, ratio):
+    before = 0.02
+    _, mean_rms = _sphere_radius_error("mean", 3000, before)
+    _, rms = _sphere_radius_error(fit, 3000, before)
+    assert rms < 0.5 * before and rms < ratio * mean_rms
+
+
+def test_plane_fit_absorbs_tilted_normals_at_a_border():
+    rng = np.random.default_rng(4)
+    p = np.c_[rng.uniform(0, 1, (20000, 2)), 0.005 * rng.normal(size=20000)].astype(np.float32)
+    tilted = np.tile(np.float32([np.sin(0.2), 0.0, np.cos(0.2)]), (len(p), 1))  # 11.5° off the true normal
+    border = p[:, 0] < 0.02  # one-sided neighbourhoods: the mean's height picks up the tilt
+    rms = {}
+    for fit in ("mean", "plane"):
+        out, _ = bilateral_filter(p, tilted, iterations=3, k=32, fit=fit)
+        rms[fit] = float(np.sqrt(np.mean(out[border, 2] ** 2)))
+    assert rms["plane"] < 0.8 * rms["mean"]
+
+
+def test_unknown_fit_is_a_config_error():
+    from cmgpipe.core.errors import ConfigError
+    from cmgpipe.models.denoise import BilateralDenoiser
+
+    with pytest.raises(ConfigError, match="fit"):
+        BilateralDenoiser(fit="cubic")
 
 
 @pytest.mark.parametrize("fn", [poisson_open3d, poisson_meshlab])
