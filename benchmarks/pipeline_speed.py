@@ -69,7 +69,7 @@ def main():
     r["poisson_open3d_d8_s"], mesh = best_of(lambda: poisson_open3d(pts, oriented, depth=8), 1)
     r["score_s"], _ = best_of(lambda: surface_metrics(mesh, s.gt_mesh, 100_000), 1)
     t = time.perf_counter()
-    _, rep = reconstruct_pipeline(shape=a.shape, points=a.points, noise=0.006).run()
+    _, rep = reconstruct_pipeline(a.shape, points=a.points, noise=0.006).run()
     r["reconstruct_pca_total_s"] = time.perf_counter() - t
     r["reconstruct_stage_s"] = {st.name: round(st.seconds, 3) for st in rep.stages}
     if a.json:
