@@ -243,6 +243,30 @@ def test_train_command_reports_its_epochs(tmp_path):
     assert "epoch 0: {'val_cnd@0'" in r.stderr
 
 
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_training_warns_only_where_the_cpu_emulates_bf16(tmp_path, monkeypatch, native):
+    from cmgpipe.models.cmgnet import layers
+    from tests.conftest import run_cli
+
+    monkeypatch.setattr(layers, "onednn_bf16", lambda: native)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    args = [
+        "train",
+        "--data",
+        "builtin:box",
+        "--val",
+        "builtin:sphere",
+        "--epochs",
+        "1",
+        "--precision",
+        "bf16",
+    ]
+    args += ["--iters-per-epoch", "1", "--batch-size", "2", "--points", "2000", "--noise", "0"]
+    r = run_cli(args + ["--val-noise", "0", "--val-queries", "5", "-o", str(tmp_path / "r")])
+    assert r.exit_code == 0, r.output
+    assert ("no native bf16" in r.stderr) is not native
+
+
 def test_fine_tune_keeps_the_init_entry_unless_an_epoch_validates_better(tmp_path):
     train, val = clouds()
     base = Trainer(config(epochs=1), train, val, tmp_path / "base")
