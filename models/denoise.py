@@ -121,7 +121,7 @@ def bilateral_step_rows(
     sigma_s: float,
     sigma_n_deg: float,
     spread: bool = False,
-    fit: str = "mean",
+    fit: str = "symmetric",
 ):
     """One bilateral iteration (module docstring) for the points ``rows`` only. points, normals (N, 3);
     idx (R, k) the rows' neighbours → their new (R, 3) points, and with ``spread`` also (R,) the weighted
@@ -130,13 +130,14 @@ def bilateral_step_rows(
     nr = normals[rows]
     h = np.einsum("nkd,nd->nk", d, nr)
     ws = np.exp(-np.einsum("nkd,nkd->nk", d, d) / (2.0 * sigma_s**2))
-    cos = np.abs(np.einsum("nkd,nd->nk", normals[idx], nr))
-    wn = np.exp(-(((1.0 - cos) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2))
+    nb = normals[idx]
+    dots = np.einsum("nkd,nd->nk", nb, nr)
+    wn = np.exp(-(((1.0 - np.abs(dots)) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2))
     w = ws * wn
     wsum = np.maximum(w.sum(1), 1e-12)
-    if fit == "symmetric":  # ½<n_i + n_j, d>: the neighbours' planes cancel the own plane's curvature pull
-        nj = normals[idx] * np.sign(np.einsum("nkd,nd->nk", normals[idx], nr))[:, :, None]
-        delta = (w * 0.5 * (h + np.einsum("nkd,nkd->nk", d, nj))).sum(1) / wsum
+    if fit == "symmetric":  # ½<n_i + n_j, d>, n_j signed like n_i: the two planes' curvature terms cancel
+        hj = np.sign(dots) * np.einsum("nkd,nkd->nk", d, nb)
+        delta = (w * 0.5 * (h + hj)).sum(1) / wsum
     elif fit == "mean":
         delta = (w * h).sum(1) / wsum
     else:

@@ -233,12 +233,17 @@ def test_init_starts_from_an_entry_and_resume_keeps_its_record(tmp_path):
     assert abs(again.validate()["val_cnd"] - rms(unoriented_angles_deg(n, c.cnd[q]))) < 1e-4
 
 
-def test_train_command_reports_its_epochs(tmp_path):
+def _tiny_train(out, *extra):
+    """``cmgpipe train`` for one 2-iteration epoch on a box, validated on a sphere, into ``out``."""
     from tests.conftest import run_cli
 
-    args = ["train", "--data", "builtin:box", "--val", "builtin:sphere", "--epochs", "1"]
+    args = ["train", "--data", "builtin:box", "--val", "builtin:sphere", "--epochs", "1", *extra]
     args += ["--iters-per-epoch", "2", "--batch-size", "4", "--points", "2000", "--noise", "0"]
-    r = run_cli(args + ["--val-noise", "0", "--val-queries", "5", "-o", str(tmp_path / "r")])
+    return run_cli(args + ["--val-noise", "0", "--val-queries", "5", "-o", str(out)])
+
+
+def test_train_command_reports_its_epochs(tmp_path):
+    r = _tiny_train(tmp_path / "r")
     assert r.exit_code == 0, r.output
     assert "epoch 0: {'val_cnd@0'" in r.stderr
 
@@ -246,23 +251,10 @@ def test_train_command_reports_its_epochs(tmp_path):
 @pytest.mark.parametrize("native", [True, False])
 def test_bf16_training_warns_only_where_the_cpu_emulates_bf16(tmp_path, monkeypatch, native):
     from cmgpipe.models.cmgnet import layers
-    from tests.conftest import run_cli
 
     monkeypatch.setattr(layers, "onednn_bf16", lambda: native)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    args = [
-        "train",
-        "--data",
-        "builtin:box",
-        "--val",
-        "builtin:sphere",
-        "--epochs",
-        "1",
-        "--precision",
-        "bf16",
-    ]
-    args += ["--iters-per-epoch", "1", "--batch-size", "2", "--points", "2000", "--noise", "0"]
-    r = run_cli(args + ["--val-noise", "0", "--val-queries", "5", "-o", str(tmp_path / "r")])
+    r = _tiny_train(tmp_path / "r", "--precision", "bf16")
     assert r.exit_code == 0, r.output
     assert ("no native bf16" in r.stderr) is not native
 

@@ -196,6 +196,7 @@ def train(
 
     from cmgpipe.models.cmgnet.config import get_preset
     from cmgpipe.models.cmgnet.data import load_sources
+    from cmgpipe.models.cmgnet.inference import resolve_device
     from cmgpipe.models.cmgnet.layers import onednn_bf16
     from cmgpipe.models.cmgnet.train import TrainConfig, Trainer
 
@@ -283,12 +284,7 @@ def train(
     )
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    if (
-        cfg.precision == "bf16"
-        and cfg.device != "cuda"
-        and not torch.cuda.is_available()
-        and not onednn_bf16()
-    ):
+    if cfg.precision == "bf16" and resolve_device(cfg.device).type == "cpu" and not onednn_bf16():
         logging.getLogger(__name__).warning(
             "--precision bf16: this CPU has no native bf16 (AVX-512 BF16 or AMX), so PyTorch emulates it "
             "and training runs several times slower than with --precision fp32"
