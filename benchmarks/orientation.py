@@ -1,6 +1,7 @@
 """Orientation on noisy multi-view scans: shapes × estimators × orientation methods → orientation errors,
 uncertainty (no ground truth needed), and the reconstructed surface (each ``--denoise`` setting: ``gated``,
-the default bilateral denoising skipped on clouds below the stage's noise gate, ``always`` or ``none``;
+the default bilateral denoising skipped on clouds below the stage's noise gate, ``always`` or ``none``, with
+denoise stage settings after a colon, e.g. ``gated:skip_below=0.01``;
 Open3D Poisson depth 8; SMD and F-score against the exact mesh, F at 1 % of the diagonal and at the tighter
 0.5 % and 0.2%, where the headline one saturates).
 Prints a markdown table; ``--json`` one object.
@@ -17,7 +18,9 @@ else no filter step) before the normals. ``--million``: seconds to
 orient a 1M-point cloud with ``propagate`` and with Open3D's ``orient_normals_consistent_tangent_plane``
 (same k), each in its own process with a time limit. ``--seed S`` draws other scans of the same meshes
 (scanner positions, range noise, misregistration, the bunny's subsample and the stray points; 0, the default,
-is the draw of the docs' tables).
+is the draw of the docs' tables). ``--cache DIR`` keeps each scan's estimated normals
+(``heldout.cached_normals``, keyed by the scan, the draw and the estimator's settings) for reruns; a row
+read from it has no normals seconds.
 
     python benchmarks/orientation.py [--points 40000] [--noise 0.006] [--estimators pca,cmgnet] [--million]
         [--cad 4] [--split test|val] [--seed 1]
@@ -37,7 +40,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from heldout import CAD_SEED
+from heldout import CAD_SEED, cached_normals
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SPLITS = {  # split → (built-in shapes, ../shared meshes, seed of its procedural CAD parts)
@@ -83,6 +86,14 @@ DENOISE = {  # --denoise names → denoise stage settings ("none": no stage)
 }
 
 
+def denoise_settings(spec: str) -> dict:
+    """A ``--denoise`` spec (``gated``, ``gated:skip_below=0.01``) → the denoise stage's settings."""
+    from cmgpipe.core.specs import parse_spec
+
+    name, params = parse_spec(spec)
+    return {**DENOISE[name], **params}
+
+
 def run(
     points: int,
     noise: float,
@@ -94,6 +105,7 @@ def run(
     outliers: float = 0.0,
     outlier_filter: str = "none",
     draw: int = 0,
+    cache=None,
 ):
     from cmgpipe.app.recipes import outlier_steps
     from cmgpipe.core.composition import Pipeline
@@ -113,20 +125,25 @@ def run(
             )
             base, _ = Pipeline(outlier_steps(*parse_spec(outlier_filter))).run(base)
         cloud, stray = base.cloud, int(base.metrics.get("outliers_removed", 0))
+        key = f"{split}_{name}_{points}_σ{noise:g}_draw{draw}" + (
+            f"_out{outliers:g}_{outlier_filter}" if outliers else ""
+        )
         for est in estimators:
             method, params = parse_spec(est)
+            params = {"device": "cpu", **params} if method == "cmgnet" else params
             t = time.perf_counter()
-            normals = ESTIMATORS.build(
-                method, {"device": "cpu", **params} if method == "cmgnet" else params
-            ).estimate(cloud.points)
-            est_s = time.perf_counter() - t
+            if cache is None:
+                normals = ESTIMATORS.build(method, params).estimate(cloud.points)
+                est_s = time.perf_counter() - t
+            else:
+                normals, est_s = cached_normals(method, params, cloud.points, cache, key), None
             meta = {**cloud.meta, "normals": method}  # as the normals stage records it (denoise reads it)
             with_normals = base.replace(cloud=cloud.replace(normals=normals, meta=meta))
             for orient, denoise in itertools.product(orienters, denoisers):
                 steps = [
                     ("orient", S("orient", dict(zip(("method", "params"), parse_spec(orient))))),
                     ("score_normals", S("score_normals")),
-                    *([] if denoise == "none" else [("denoise", S("denoise", DENOISE[denoise]))]),
+                    *([] if denoise == "none" else [("denoise", S("denoise", denoise_settings(denoise)))]),
                     ("reconstruct", S("reconstruct")),
                     ("score", S("score", {"samples": 50_000})),
                 ]
@@ -170,7 +187,8 @@ def markdown(rows) -> str:
     for r in rows:
         lines.append(
             f"| {r['scan']} | {r['points']} | {r['estimator']} | {r['normal_cnd_deg']:.1f}° | "
-            f"{r['normals_seconds']:.1f} | {r['orient']} | {r['denoise']} | "
+            f"{'–' if r['normals_seconds'] is None else format(r['normals_seconds'], '.1f')} | "
+            f"{r['orient']} | {r['denoise']} | "
             f"{100 * r['orientation_error_rate']:.2f} % | {100 * r['orientation_flip_rate']:.2f} % | "
             f"{100 * r['orientation_uncertainty']:.2f} % | {r['orient_seconds']:.2f} | {r['smd']:.5f} | "
             f"{r['fscore']:.4f} | " + " | ".join(f"{r[k]:.4f}" for k in tight) + " |"
@@ -248,12 +266,14 @@ def main():
     ap.add_argument("--million", action="store_true")
     ap.add_argument("--no-table", action="store_true", help="only the 1M-point timing (with --million)")
     ap.add_argument("--limit", type=float, default=600.0, help="seconds allowed per 1M-point orientation")
+    ap.add_argument("--cache", type=Path, help="folder for the estimated normals (reruns)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
-    from cmgpipe.core.specs import split_specs
+    from cmgpipe.core.specs import parse_spec, split_specs
     from cmgpipe.models.cmgnet.runtime import tune_allocator
 
-    unknown = set(a.denoise.split(",")) - {*DENOISE, "none"}
+    denoisers = split_specs(a.denoise)
+    unknown = {parse_spec(d)[0] for d in denoisers} - {*DENOISE, "none"}
     if unknown:
         sys.exit(f"unknown --denoise {sorted(unknown)}; known: {[*DENOISE, 'none']}")
     tune_allocator()
@@ -265,12 +285,13 @@ def main():
             a.noise,
             split_specs(a.estimators),
             split_specs(a.orient),
-            a.denoise.split(","),
+            denoisers,
             a.cad,
             a.split,
             a.outliers,
             a.outlier_filter or ("robust" if a.outliers > 0 else "none"),
             a.seed,
+            a.cache,
         )
     )
     res = {"rows": rows}

@@ -6,8 +6,9 @@ none trained on), each as a simulated 6-scanner laser scan (range noise σ, misr
 ``--points`` area samples with Gaussian noise σ, for each σ of ``--noise`` (``--scans-only``: the scans).
 Normals: PCA (k = 32) and CMG-Net (the shipped weights' default), oriented with ``propagate`` (the
 default). Then each candidate denoiser (``CANDIDATES``: the filter's defaults under the candidate's
-parameters; all but ``default`` name their height rule and k, so a name means the same filter whatever
-the defaults are; the stage's own settings for CMG-Net's normals are ``bilateral, symmetric, k 64 x2``),
+parameters; ``default`` and its gated variants are the denoise stage's defaults for the estimator's normals
+(``FOR_NORMALS``: ``bilateral, symmetric, k 64 x2`` for CMG-Net's), all others name their height rule and k,
+so a name means the same filter whatever the defaults are),
 Open3D Poisson depth 8, and SMD and F-score against the exact mesh; also the CND of the normals handed to
 Poisson. A candidate with ``skip_below`` T is the denoise stage's noise gate: the cloud is denoised (the
 candidate's filter) only when its noise ratio (``cloud_noise_ratio``, printed per cloud) is T or more; every
@@ -33,13 +34,13 @@ import numpy as np
 from heldout import cached_normals, cad_specs, val_specs
 
 from cmgpipe.geometry.neighbours import cloud_noise_ratio
-from cmgpipe.stages.denoise import NOISE_K, SKIP_BELOW
+from cmgpipe.stages.denoise import FOR_NORMALS, NOISE_K, SKIP_BELOW
 
 GATES = (0.01, 0.02, 0.03, 0.05, 0.1, 0.2)
 MEAN32 = {"fit": "mean", "k": 32}  # the filter's first settings: the mean height over 32 neighbours
 CANDIDATES = {  # bilateral parameters (skip_below: the stage's noise gate); None: no denoising
     "none": None,
-    "default": {},  # the filter's current defaults (BilateralDenoiser: symmetric, k 128, 3 passes)
+    "default": {},  # the stage's current defaults for the estimator's normals (FOR_NORMALS over the filter's)
     **{f"default, skipped below noise ratio {t:g}": {"skip_below": t} for t in GATES},
     # the first filter (mean height, k 32, 3 passes) and variants of it
     "bilateral": {**MEAN32, "reestimate_normals": False},
@@ -122,6 +123,8 @@ def run(points, noises, cad_parts, cache, estimators, candidates, gate=0.0, scan
             done = {}  # the filter each candidate amounts to on this cloud → its figures
             for cand in candidates:
                 cand_gate, params = _gate_and_params(cand, gate)
+                if params is not None and cand.startswith("default"):
+                    params = {**FOR_NORMALS.get(est, {}), **params}
                 if params is not None and ratio < cand_gate:
                     params = None  # the gate leaves this cloud as it is
                 key = json.dumps(params, sort_keys=True)

@@ -14,6 +14,7 @@ from cmgpipe.stages.tiled import tiled_denoise
 
 NOISE_K = 32  # neighbourhood of the noise ratio that decides whether to denoise
 SKIP_BELOW = 0.1  # benchmarks/select_denoise.py, docs/results.md
+SHOWN = ("fit", "k", "iterations")  # the denoiser's settings every summary names, set or not
 FOR_NORMALS = {  # bilateral settings per normals estimator, under the user's params (docs/results.md)
     "cmgnet": {"k": 64, "iterations": 2},
 }
@@ -77,6 +78,9 @@ class Denoise(Stage):
         ratio = state.metrics.get("noise_ratio")
         if ratio is not None and ratio < self.skip_below:
             return f"skipped: noise ratio {ratio:.3g} below {self.skip_below:g}"
-        return describe(self.method, self.effective_params(state)) + (
+        params = self.effective_params(state)
+        denoiser = DENOISERS.build(self.method, params)
+        shown = {f: getattr(denoiser, f) for f in SHOWN if hasattr(denoiser, f)}
+        return describe(self.method, {**shown, **params}) + (
             f" (noise ratio {ratio:.3g})" if ratio is not None else ""
         )

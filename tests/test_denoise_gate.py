@@ -88,6 +88,9 @@ def test_cmgnet_normals_get_their_own_filter_settings_under_the_users():
     assert Denoise(method="laplacian").effective_params(state) == {}
     ran = Denoise(skip_below=0).apply(state)
     assert not np.array_equal(ran.cloud.points, Denoise(skip_below=0).apply(pca).cloud.points)
+    # the run's summary names the settings that ran, defaults included
+    assert "fit=symmetric, k=64, iterations=2" in Denoise(skip_below=0).summary(ran)
+    assert "fit=symmetric, k=128, iterations=3" in Denoise(skip_below=0).summary(pca)
 
 
 def test_a_cloud_smaller_than_k_is_denoised_with_every_point_as_neighbour():

@@ -85,6 +85,35 @@ def test_resume_after_kill_is_exact(tmp_path, jitter):
     assert json.dumps(straight.history) == json.dumps(resumed.history)
 
 
+def test_a_run_in_chunks_of_one_step_is_the_straight_run(tmp_path):
+    """stop_after 0 stops each call after one step (mid-epoch included); resuming until the end gives
+    the straight run's weights and history exactly."""
+    train, val = clouds()
+    straight = Trainer(config(), train, val, tmp_path / "a")
+    straight.fit(progress=False)
+    calls, result = 0, {"stopped": True}
+    while "stopped" in result:
+        chunk = Trainer(config(), train, val, tmp_path / "b")
+        chunk.resume()
+        result = chunk.fit(progress=False, stop_after=0)
+        calls += 1
+    assert calls == 2 * 3 + 1  # one step per call, then the call that finds the run done
+    for (k, a), b in zip(straight.model.state_dict().items(), chunk.model.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert json.dumps(straight.history) == json.dumps(chunk.history)
+
+
+def test_train_command_stops_after_its_minutes_and_exports_at_the_end(tmp_path):
+    from tests.conftest import run_cli
+
+    r = _tiny_train(tmp_path / "r", "--stop-after", "1e-9", "--export", str(tmp_path / "w.pt"))
+    assert r.exit_code == 0, r.output
+    assert "stopped after" in r.stdout and "--resume" in r.stdout and not (tmp_path / "w.pt").exists()
+    again = ["train", "--quiet", "--resume", str(tmp_path / "r"), "--export", str(tmp_path / "w.pt")]
+    r = run_cli(again)
+    assert r.exit_code == 0 and (tmp_path / "w.pt").exists(), r.output
+
+
 def test_train_command_resume_and_use_exported_weights(tmp_path):
     from tests.conftest import run_cli, sphere_points
 

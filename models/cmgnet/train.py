@@ -285,11 +285,14 @@ class Trainer:
         return self.model.cfg.patch_ranks(float(rng.random()))
 
     # --- loop ---
-    def fit(self, progress: bool = True) -> dict:
-        """Train to ``cfg.epochs`` from where the run stands (checkpointing as it goes) → last validation."""
+    def fit(self, progress: bool = True, stop_after: Optional[float] = None) -> dict:
+        """Train to ``cfg.epochs`` from where the run stands (checkpointing as it goes) → last validation.
+        ``stop_after``: seconds; the first step that ends later checkpoints and stops the call (a chunk of
+        a run on a lent machine; ``resume`` then ``fit`` continues bit for bit) → ``{"stopped": {"epoch":
+        E, "step": S}}``."""
         with torch.random.fork_rng(devices=[]):
             torch.set_rng_state(self.torch_rng)
-            return self._fit(progress)
+            return self._fit(progress, stop_after)
 
     def _autocast(self):
         """bf16 autocast for the forward when ``precision`` is bf16 (the network keeps distances, kNN and
@@ -298,10 +301,11 @@ class Trainer:
             return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _fit(self, progress: bool) -> dict:
+    def _fit(self, progress: bool, stop_after: Optional[float] = None) -> dict:
         from tqdm.auto import tqdm
 
         cfg = self.cfg
+        started = time.perf_counter()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         csv_path = self.run_dir / "log.csv"
         fields = ["epoch", "step", "lr", "loss", "normal", "weight", "ortho", "zdir", "samples_per_s"]
@@ -359,6 +363,12 @@ class Trainer:
                     self.torch_rng = torch.get_rng_state()
                     self.save()
                     last_ckpt = time.time()
+                if stop_after is not None and time.perf_counter() - started > stop_after:
+                    self.torch_rng = torch.get_rng_state()
+                    self.save()
+                    bar.close()
+                    fh.close()
+                    return {"stopped": {"epoch": self.epoch, "step": self.step_in_epoch}}
             if self.average is not None and self.epoch >= cfg.average_from:
                 self.average.update_parameters(self.model)
             val = self.validate()

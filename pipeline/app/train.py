@@ -89,6 +89,14 @@ FINITE_POSITIVE = _FinitePositive()
 )
 @click.option("--val-queries", type=click.IntRange(min=1), default=400, show_default=True)
 @click.option("--checkpoint-minutes", type=FINITE_POSITIVE, default=5.0, show_default=True)
+@click.option(
+    "--stop-after",
+    "stop_minutes",
+    type=FINITE_POSITIVE,
+    default=None,
+    help="Minutes: checkpoint and stop after the first step past them (a chunk; --resume continues "
+    "bit for bit). --export waits for the run's end.",
+)
 @click.option("--threads", type=click.IntRange(min=0), default=0, help="torch threads (0: torch's default).")
 @click.option("-o", "--out", "run_dir", type=click.Path(file_okay=False), help="Run folder (new run).")
 @click.option(
@@ -176,6 +184,7 @@ def train(
     val_noise,
     val_queries,
     checkpoint_minutes,
+    stop_minutes,
     threads,
     run_dir,
     resume_dir,
@@ -294,8 +303,16 @@ def train(
         folder.mkdir(parents=True, exist_ok=True)
         write_text(cfg_file, json.dumps(saved, indent=2))
     trainer.resume()
-    result = trainer.fit(progress=not o.quiet)
+    result = trainer.fit(progress=not o.quiet, stop_after=None if stop_minutes is None else stop_minutes * 60)
     click.echo(json.dumps(result))
+    if "stopped" in result:
+        at = result["stopped"]
+        click.echo(
+            f"stopped after {stop_minutes:g} min at epoch {at['epoch']}, step {at['step']} of "
+            f"{cfg.epochs} epochs; continue with: cmgpipe train --resume {folder}"
+            + (f" --export {export_path}" if export_path else "")
+        )
+        return
     if export_path:
         info = trainer.export(
             Path(export_path),
