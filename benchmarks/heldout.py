@@ -30,6 +30,17 @@ def cad_specs(parts: int) -> List[str]:
     return [f"procedural:cad:{parts}:{CAD_SEED}"] if parts else []
 
 
+def thin_plate(thickness: float = 0.03):
+    """A closed 1 × 1 × ``thickness`` box mesh (``plate``): two faces closer together than a denoising
+    neighbourhood, the thin wall no built-in or validation shape has."""
+    import open3d as o3d
+
+    from cmgpipe.core.data import Mesh
+
+    box = o3d.geometry.TriangleMesh.create_box(1.0, 1.0, thickness)
+    return Mesh.from_open3d(box, shape=f"plate{thickness:g}")
+
+
 def cached_normals(
     name: str, params: dict, points: np.ndarray, cache: Optional[Path], key: str
 ) -> np.ndarray:

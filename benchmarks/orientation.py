@@ -1,7 +1,8 @@
 """Orientation on noisy multi-view scans: shapes × estimators × orientation methods → orientation errors,
 uncertainty (no ground truth needed), and the reconstructed surface (each ``--denoise`` setting: ``gated``,
-the default bilateral denoising skipped on clouds below the stage's noise gate, ``always`` or ``none``, with
-denoise stage settings after a colon, e.g. ``gated:skip_below=0.01``;
+the default bilateral denoising skipped on clouds below the stage's noise gate, ``always``, ``unsigned`` (as
+``gated``, its normal kernel comparing normals unsigned) or ``none``, with denoise stage settings after a
+colon, e.g. ``gated:skip_below=0.01``;
 Open3D Poisson depth 8; SMD and F-score against the exact mesh, F at 1 % of the diagonal and at the tighter
 0.5 % and 0.2%, where the headline one saturates).
 Prints a markdown table; ``--json`` one object.
@@ -83,6 +84,7 @@ def scans(points: int, noise: float, cad: int = 0, split: str = "test", draw: in
 DENOISE = {  # --denoise names → denoise stage settings ("none": no stage)
     "gated": {},  # the default: bilateral unless the cloud's noise ratio is below the stage's gate
     "always": {"skip_below": 0},
+    "unsigned": {"params": {"oriented": False}},  # as gated, opposite normals alike (the filter before)
 }
 
 

@@ -6,9 +6,10 @@ none trained on), each as a simulated 6-scanner laser scan (range noise σ, misr
 ``--points`` area samples with Gaussian noise σ, for each σ of ``--noise`` (``--scans-only``: the scans).
 Normals: PCA (k = 32) and CMG-Net (the shipped weights' default), oriented with ``propagate`` (the
 default). Then each candidate denoiser (``CANDIDATES``: the filter's defaults under the candidate's
-parameters; ``default`` and its gated variants are the denoise stage's defaults for the estimator's normals
-(``FOR_NORMALS``: ``bilateral, symmetric, k 64 x2`` for CMG-Net's), all others name their height rule and k,
-so a name means the same filter whatever the defaults are),
+parameters; ``default`` and its gated variants are the denoise stage's defaults for the estimator's oriented
+normals (``FOR_NORMALS``: ``bilateral, symmetric, k 64 x2`` for CMG-Net's; ``oriented``), all others name
+their height rule and k and compare normals unsigned, so a name means the same filter whatever the defaults
+are),
 Open3D Poisson depth 8, and SMD and F-score against the exact mesh; also the CND of the normals handed to
 Poisson. A candidate with ``skip_below`` T is the denoise stage's noise gate: the cloud is denoised (the
 candidate's filter) only when its noise ratio (``cloud_noise_ratio``, printed per cloud) is T or more; every
@@ -19,7 +20,10 @@ candidate that changes fewest of the current defaults. ``--per-estimator`` also 
 estimator's rows alone (would its normals be better served by settings of their own?).
 
     python benchmarks/select_denoise.py [--points 30000] [--noise 0,0.00125,0.006,0.012] [--cad-parts 2]
-        [--cache DIR] [--estimators pca,cmgnet] [--gate 0.1] [--per-estimator] [--scans-only]
+        [--cache DIR] [--estimators pca,cmgnet] [--gate 0.1] [--per-estimator] [--scans-only] [--plates 0.03]
+
+``--plates T[,T]`` adds thin plates (``heldout.thin_plate``, 1 × 1 × T) to the validation meshes: walls
+thinner than a filter's neighbourhood, which none of the others has.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from heldout import cached_normals, cad_specs, val_specs
+from heldout import cached_normals, cad_specs, thin_plate, val_specs
 
 from cmgpipe.geometry.neighbours import cloud_noise_ratio
 from cmgpipe.stages.denoise import FOR_NORMALS, NOISE_K, SKIP_BELOW
@@ -42,6 +46,11 @@ CANDIDATES = {  # bilateral parameters (skip_below: the stage's noise gate); Non
     "none": None,
     "default": {},  # the stage's current defaults for the estimator's normals (FOR_NORMALS over the filter's)
     **{f"default, skipped below noise ratio {t:g}": {"skip_below": t} for t in GATES},
+    "default, unoriented": {"oriented": False},  # opposite normals alike (the filter before ``oriented``)
+    **{
+        f"default, unoriented, skipped below noise ratio {t:g}": {"oriented": False, "skip_below": t}
+        for t in GATES
+    },
     # the first filter (mean height, k 32, 3 passes) and variants of it
     "bilateral": {**MEAN32, "reestimate_normals": False},
     **{f"bilateral, skipped below noise ratio {t:g}": {**MEAN32, "skip_below": t} for t in GATES},
@@ -80,9 +89,9 @@ CANDIDATES = {  # bilateral parameters (skip_below: the stage's noise gate); Non
 }
 
 
-def clouds(points_list, noises, cad_parts: int, scans_only: bool = False):
+def clouds(points_list, noises, cad_parts: int, scans_only: bool = False, plates=()):
     """(name, PointCloud, mesh) for every validation mesh × points × {scan, samples} × σ (scans alone
-    with ``scans_only``)."""
+    with ``scans_only``); ``plates``: thicknesses of thin plates (``heldout.thin_plate``) added."""
     from cmgpipe.core.data import PointCloud
     from cmgpipe.geometry.sampling import sample_mesh
     from cmgpipe.geometry.scanner import simulate_scan
@@ -90,6 +99,7 @@ def clouds(points_list, noises, cad_parts: int, scans_only: bool = False):
 
     specs = val_specs() + cad_specs(cad_parts)
     meshes = [m for spec in specs for m in meshes_from_spec(spec)]
+    meshes += [(m, m.meta["shape"]) for m in map(thin_plate, plates)]
     for i, (mesh, name) in enumerate(meshes):
         diag = mesh.bbox_diagonal()
         for points, s in itertools.product(points_list, noises):
@@ -104,14 +114,14 @@ def clouds(points_list, noises, cad_parts: int, scans_only: bool = False):
             yield tag, PointCloud(p), mesh
 
 
-def run(points, noises, cad_parts, cache, estimators, candidates, gate=0.0, scans_only=False):
+def run(points, noises, cad_parts, cache, estimators, candidates, gate=0.0, scans_only=False, plates=()):
     from cmgpipe.core.data import State
     from cmgpipe.core.stage import stage_from_config as S
     from cmgpipe.geometry.closest import closest_on_mesh, raycasting_scene
     from cmgpipe.geometry.metrics import unoriented_angles_deg
 
     rows = []
-    for name, cloud, mesh in clouds(points, noises, cad_parts, scans_only):
+    for name, cloud, mesh in clouds(points, noises, cad_parts, scans_only, plates):
         scene = raycasting_scene(mesh)
         base = State(cloud=cloud, gt_mesh=mesh, scale=mesh.bbox_diagonal())
         ratio = cloud_noise_ratio(cloud.points, NOISE_K)
@@ -122,9 +132,7 @@ def run(points, noises, cad_parts, cache, estimators, candidates, gate=0.0, scan
             )
             done = {}  # the filter each candidate amounts to on this cloud → its figures
             for cand in candidates:
-                cand_gate, params = _gate_and_params(cand, gate)
-                if params is not None and cand.startswith("default"):
-                    params = {**FOR_NORMALS.get(est, {}), **params}
+                cand_gate, params = _gate_and_params(cand, gate, est)
                 if params is not None and ratio < cand_gate:
                     params = None  # the gate leaves this cloud as it is
                 key = json.dumps(params, sort_keys=True)
@@ -152,13 +160,16 @@ def run(points, noises, cad_parts, cache, estimators, candidates, gate=0.0, scan
     return rows
 
 
-def _gate_and_params(cand: str, gate: float = 0.0):
-    """A candidate → (its noise gate, ``gate`` unless it names one, 0 for none; its bilateral parameters,
-    None: no denoising)."""
+def _gate_and_params(cand: str, gate: float = 0.0, est=None):
+    """A candidate → (its noise gate, ``gate`` unless it names one, 0 for none; its bilateral parameters
+    on the oriented normals of ``est``, None: no denoising)."""
     params = CANDIDATES[cand]
     if params is None:
         return 0.0, None
-    params = dict(params)
+    if cand.startswith("default"):  # the stage's settings for these normals, then the candidate's
+        params = {**FOR_NORMALS.get(est, {}), "oriented": True, **params}
+    else:  # the named filters compare normals unsigned, as they did when they were named
+        params = {"oriented": False, **params}
     return params.pop("skip_below", gate), params
 
 
@@ -170,7 +181,7 @@ def _changed(cand: str, gate: float = 0.0) -> int:
     cand_gate, params = _gate_and_params(cand, gate)
     if params is None:
         return 1
-    default = BilateralDenoiser()
+    default = BilateralDenoiser(oriented=True)  # the stage's filter on oriented normals
     return int(cand_gate != SKIP_BELOW) + sum(getattr(default, k) != v for k, v in params.items())
 
 
@@ -241,6 +252,7 @@ def main():
     ap.add_argument("--gate", type=float, default=0.0, help="noise gate of the candidates that name none")
     ap.add_argument("--per-estimator", action="store_true", help="also choose for each estimator alone")
     ap.add_argument("--scans-only", action="store_true", help="the simulated scans, not the area samples")
+    ap.add_argument("--plates", default="", help="thicknesses of thin 1 x 1 plates to add, e.g. 0.03")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     points = [int(x) for x in a.points.split(",")]
@@ -249,7 +261,9 @@ def main():
     if unknown:
         sys.exit(f"unknown candidates {unknown}; known: {list(CANDIDATES)}")
     noises = [float(x) for x in a.noise.split(",")]
-    rows = run(points, noises, a.cad_parts, a.cache, a.estimators.split(","), cands, a.gate, a.scans_only)
+    plates = [float(t) for t in a.plates.split(",") if t.strip()]
+    est = a.estimators.split(",")
+    rows = run(points, noises, a.cad_parts, a.cache, est, cands, a.gate, a.scans_only, plates)
     result = choose(rows, a.gate, a.per_estimator)
     print(json.dumps({"rows": rows, **result}, ensure_ascii=False) if a.json else markdown(rows, result))
 

@@ -16,6 +16,9 @@ least-squares fit h ≈ a + b·u + c·v (+ d·u² + e·uv + f·v²) over the nei
 (u, v) (a local height field, as in jet fitting / MLS projection): p_i moves by a. The linear terms
 absorb a tilted n_i and one-sided neighbourhoods (scan borders, holes), the quadratic ones curvature,
 which the mean pulls flat by about κr²/4 every pass.
+``oriented``: the normals' signs are meaningful (an orient stage ran), so the normal kernel compares
+<n_i, n_j> itself, not its magnitude: the far side of a thin wall (n_j ≈ −n_i) no longer pulls p_i
+through the wall, which otherwise collapses walls thinner than the neighbourhood.
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ def bilateral_filter(
     keep_normals: bool = False,
     max_shift: Optional[float] = None,
     fit: str = "symmetric",
+    oriented: bool = False,
 ) -> tuple:
     """Bilateral point filtering. points, normals (N, 3) → (points (N, 3), normals (N, 3)).
 
@@ -63,7 +67,8 @@ def bilateral_filter(
     than this many times its spread, the weighted RMS offset of its neighbours from its tangent plane in
     the first pass (what noise can explain; on a clean curved surface that is about one pass of the
     curvature's pull, so repeated passes stop flattening it). ``fit``: the height model (module
-    docstring; a key of ``FITS``). Time and memory grow linearly with N: the
+    docstring; a key of ``FITS``). ``oriented``: opposite normals do not count as similar (module
+    docstring). Time and memory grow linearly with N: the
     points are visited in Morton order (neighbourhood gathers stay in cache) and each pass runs over
     blocks of ``PAIRS // k`` points (temporaries of about ``PAIRS`` pairs, not N × k).
     """
@@ -82,10 +87,12 @@ def bilateral_filter(
             blk = slice(b, b + rows)
             if spread is not None and it == 0:
                 moved[blk], spread[blk] = bilateral_step_rows(
-                    p, n, idx[blk], blk, s, sigma_normal_deg, True, fit
+                    p, n, idx[blk], blk, s, sigma_normal_deg, True, fit, oriented
                 )
             else:
-                moved[blk] = bilateral_step_rows(p, n, idx[blk], blk, s, sigma_normal_deg, fit=fit)
+                moved[blk] = bilateral_step_rows(
+                    p, n, idx[blk], blk, s, sigma_normal_deg, fit=fit, oriented=oriented
+                )
         p = moved if spread is None else _capped(start, moved, max_shift * spread)
         del idx
         if reestimate_normals:
@@ -122,6 +129,7 @@ def bilateral_step_rows(
     sigma_n_deg: float,
     spread: bool = False,
     fit: str = "symmetric",
+    oriented: bool = False,
 ):
     """One bilateral iteration (module docstring) for the points ``rows`` only. points, normals (N, 3);
     idx (R, k) the rows' neighbours → their new (R, 3) points, and with ``spread`` also (R,) the weighted
@@ -132,7 +140,8 @@ def bilateral_step_rows(
     ws = np.exp(-np.einsum("nkd,nkd->nk", d, d) / (2.0 * sigma_s**2))
     nb = normals[idx]
     dots = np.einsum("nkd,nd->nk", nb, nr)
-    wn = np.exp(-(((1.0 - np.abs(dots)) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2))
+    agree = dots if oriented else np.abs(dots)
+    wn = np.exp(-(((1.0 - agree) / (1.0 - np.cos(np.radians(sigma_n_deg)))) ** 2))
     w = ws * wn
     wsum = np.maximum(w.sum(1), 1e-12)
     if fit == "symmetric":  # ½<n_i + n_j, d>, n_j signed like n_i: the two planes' curvature terms cancel
@@ -206,6 +215,8 @@ class BilateralDenoiser:
         fit: the height each point moves to: ``mean`` (the neighbours' weighted mean offset from its
             tangent plane), ``symmetric`` (the mean of the offsets from its plane and theirs), ``plane``
             or ``quadric`` (a weighted local height-field fit); module docstring.
+        oriented: the normals are oriented, so opposite normals (the two sides of a thin wall) do not
+            count as similar; the denoise stage sets it after an orient stage.
     """
 
     iterations: int = 3
@@ -216,6 +227,7 @@ class BilateralDenoiser:
     keep_normals: bool = False
     max_shift: Optional[float] = None
     fit: str = "symmetric"
+    oriented: bool = False
     needs_normals = True
 
     def __post_init__(self):
@@ -243,6 +255,7 @@ class BilateralDenoiser:
             keep_normals=self.keep_normals,
             max_shift=self.max_shift,
             fit=self.fit,
+            oriented=self.oriented,
         )
 
 

@@ -13,7 +13,7 @@ from cmgpipe.geometry.neighbours import cloud_noise_ratio
 from cmgpipe.stages.tiled import tiled_denoise
 
 NOISE_K = 32  # neighbourhood of the noise ratio that decides whether to denoise
-SKIP_BELOW = 0.1  # benchmarks/select_denoise.py, docs/results.md
+SKIP_BELOW = 0.01  # benchmarks/select_denoise.py, docs/results.md
 SHOWN = ("fit", "k", "iterations")  # the denoiser's settings every summary names, set or not
 FOR_NORMALS = {  # bilateral settings per normals estimator, under the user's params (docs/results.md)
     "cmgnet": {"k": 64, "iterations": 2},
@@ -30,7 +30,8 @@ class Denoise(Stage):
     over 32-nearest neighbourhoods; recorded as the metric ``noise_ratio``) is below this is left as
     it is: on clean and nearly clean clouds every filter only pulls the points off curved surfaces.
     0 denoises every cloud. The bilateral filter takes the settings ``FOR_NORMALS`` names for the
-    estimator that gave the cloud its normals (the normals stage records it), then ``params``."""
+    estimator that gave the cloud its normals (the normals stage records it), ``oriented`` when an orient
+    stage has oriented them (so the two sides of a thin wall stay apart), then ``params``."""
 
     method: str = "bilateral"
     params: dict = field(default_factory=dict)
@@ -44,11 +45,16 @@ class Denoise(Stage):
             raise ConfigError("denoise: skip_below must be >= 0 (0: denoise every cloud)")
 
     def effective_params(self, state: State) -> dict:
-        """``params`` over the settings for the cloud's normals estimator (``FOR_NORMALS``); a cloud
-        smaller than the denoiser's k gets k = its size (every point a neighbour)."""
+        """``params`` over the settings for the cloud's normals estimator (``FOR_NORMALS``) and, after an
+        orient stage, ``oriented``; a cloud smaller than the denoiser's k gets k = its size (every point a
+        neighbour)."""
         cloud = state.cloud
-        own = FOR_NORMALS.get(cloud.meta.get("normals"), {}) if cloud is not None else {}
-        params = {**(own if self.method == "bilateral" else {}), **self.params}
+        own = {}
+        if cloud is not None and self.method == "bilateral":
+            own = {**FOR_NORMALS.get(cloud.meta.get("normals"), {})}
+            if cloud.meta.get("oriented"):  # an orient stage ran: opposite normals are not alike
+                own["oriented"] = True
+        params = {**own, **self.params}
         k = getattr(DENOISERS.build(self.method, params), "k", 0)
         if cloud is not None and 3 <= len(cloud) < k:
             params["k"] = len(cloud)

@@ -60,7 +60,8 @@ class EstimateNormals(Stage):
             full = np.zeros_like(cloud.points)
             full[query] = normals
             normals = full
-        meta = {**cloud.meta, "normals": self.method, "normals_stats": stats}
+        meta = {k: v for k, v in cloud.meta.items() if k != "oriented"}  # new normals: not oriented yet
+        meta.update(normals=self.method, normals_stats=stats)
         return state.replace(cloud=cloud.replace(normals=normals, meta=meta))
 
     def details(self, state):

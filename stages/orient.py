@@ -43,7 +43,8 @@ class Orient(Stage):
         if "stats" in inspect.signature(orienter.orient).parameters:
             kw["stats"] = stats
         n = orienter.orient(cloud.points, cloud.normals, viewpoint=cloud.origin, **kw)
-        state = state.replace(cloud=cloud.replace(normals=n, meta={**cloud.meta, "orient_stats": stats}))
+        meta = {**cloud.meta, "orient_stats": stats, "oriented": self.method != "none"}  # denoise reads it
+        state = state.replace(cloud=cloud.replace(normals=n, meta=meta))
         if len(n) > 1:
             state = state.with_metrics(orientation_uncertainty=orientation_uncertainty(cloud.points, n))
         if self.method != "none":

@@ -33,7 +33,7 @@ def _denoise(points, **params):
 def test_a_clean_sphere_is_left_as_it_is_and_a_noisy_one_is_denoised():
     clean = sphere_points(20_000)
     out, summary = _denoise(clean)
-    assert out.metrics["noise_ratio"] < 0.01 < SKIP_BELOW and "skipped" in summary
+    assert out.metrics["noise_ratio"] < SKIP_BELOW and "skipped" in summary
     assert np.array_equal(out.cloud.points, clean)
 
     # what the gate saves it from: the mean height pulls points off a curved surface

@@ -124,6 +124,45 @@ def test_plane_fit_absorbs_tilted_normals_at_a_border():
     assert rms["plane"] < 0.8 * rms["mean"]
 
 
+def _slab(n, thickness, noise, seed=0):
+    """Points on both faces of a 1 × 1 plate ``thickness`` thick (z = 0 facing down, z = t up), noise
+    along z; their exact oriented normals."""
+    rng = np.random.default_rng(seed)
+    up = rng.random(n) < 0.5
+    z = np.where(up, thickness, 0.0) + noise * rng.normal(size=n)
+    p = np.c_[rng.uniform(0, 1, (n, 2)), z].astype(np.float32)
+    return p, np.c_[np.zeros((n, 2)), np.where(up, 1.0, -1.0)].astype(np.float32), up
+
+
+def test_oriented_normals_keep_a_plate_thinner_than_the_neighbourhood_from_collapsing():
+    t, noise = 0.02, 0.003
+    p, n, up = _slab(20000, t, noise)  # 128 neighbours reach 0.045: across the plate
+    gap = {}
+    for oriented in (False, True):
+        out, _ = bilateral_filter(p, n, oriented=oriented)
+        gap[oriented] = float(np.median(out[up, 2]) - np.median(out[~up, 2]))
+        face = np.where(up, t, 0.0)
+        rms = float(np.sqrt(np.mean((out[:, 2] - face) ** 2)))
+    assert gap[False] < 0.5 * t  # unsigned: the far face pulls each point through the plate
+    assert abs(gap[True] - t) < 0.05 * t and rms < 0.3 * noise  # signed: both faces kept, denoised
+
+
+def test_the_orient_stage_makes_the_denoise_stage_compare_signed_normals():
+    from cmgpipe.core.data import PointCloud
+    from cmgpipe.stages.denoise import Denoise
+    from cmgpipe.stages.normals import EstimateNormals
+    from cmgpipe.stages.orient import Orient
+
+    p, n, _ = _slab(3000, 0.05, 0.001)
+    state = State(cloud=PointCloud(p, normals=n), scale=1.5)
+    assert "oriented" not in Denoise().effective_params(state)
+    oriented = Orient("mst").apply(state)
+    assert Denoise().effective_params(oriented)["oriented"] is True
+    assert Denoise(params={"oriented": False}).effective_params(oriented)["oriented"] is False
+    assert "oriented" not in Denoise().effective_params(Orient("none").apply(state))
+    assert "oriented" not in Denoise().effective_params(EstimateNormals("pca").apply(oriented))  # new normals
+
+
 def test_unknown_fit_is_a_config_error():
     from cmgpipe.core.errors import ConfigError
     from cmgpipe.models.denoise import BilateralDenoiser

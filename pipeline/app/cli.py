@@ -221,7 +221,8 @@ SURFACE_OPTIONS = [
     click.option(
         "--denoise-skip-below",
         type=click.FloatRange(min=0),
-        help="Leave a cloud whose noise ratio is below this as it is (default 0.1; 0: denoise every cloud).",
+        help="Leave a cloud whose noise ratio is below this as it is (default 0.01, the denoise stage's "
+        "SKIP_BELOW; 0: denoise every cloud).",
     ),
     click.option("--reconstructor", type=RegistryChoice(RECONSTRUCTORS), default="open3d", show_default=True),
     click.option("--depth", type=click.IntRange(1, 12), help="Poisson octree depth (default 8)."),
