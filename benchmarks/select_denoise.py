@@ -38,7 +38,7 @@ import numpy as np
 from heldout import cached_normals, cad_specs, thin_plate, val_specs
 
 from cmgpipe.geometry.neighbours import cloud_noise_ratio
-from cmgpipe.stages.denoise import FOR_NORMALS, NOISE_K, SKIP_BELOW
+from cmgpipe.stages.denoise import NOISE_K, SKIP_BELOW
 
 GATES = (0.01, 0.02, 0.03, 0.05, 0.1, 0.2)
 MEAN32 = {"fit": "mean", "k": 32}  # the filter's first settings: the mean height over 32 neighbours
@@ -130,14 +130,20 @@ def run(points, noises, cad_parts, cache, estimators, candidates, gate=0.0, scan
             oriented = S("orient", {"method": "propagate"}).apply(
                 base.replace(cloud=cloud.replace(normals=n))
             )
+            # "default…" candidates see the normals stage's record, so the denoise stage applies its own
+            # settings for them (FOR_NORMALS, oriented); the named ones run on a cloud without it
+            recorded = oriented.replace(
+                cloud=oriented.cloud.replace(meta={**oriented.cloud.meta, "normals": est})
+            )
             done = {}  # the filter each candidate amounts to on this cloud → its figures
             for cand in candidates:
-                cand_gate, params = _gate_and_params(cand, gate, est)
+                cand_gate, params = _gate_and_params(cand, gate)
                 if params is not None and ratio < cand_gate:
                     params = None  # the gate leaves this cloud as it is
-                key = json.dumps(params, sort_keys=True)
+                own = params is not None and cand.startswith("default")
+                key = json.dumps([own, params], sort_keys=True)
                 if key not in done:
-                    st = oriented
+                    st = recorded if own else oriented
                     if params is not None:
                         st = S("denoise", {"method": "bilateral", "params": params, "skip_below": 0}).apply(
                             st
@@ -160,16 +166,15 @@ def run(points, noises, cad_parts, cache, estimators, candidates, gate=0.0, scan
     return rows
 
 
-def _gate_and_params(cand: str, gate: float = 0.0, est=None):
+def _gate_and_params(cand: str, gate: float = 0.0):
     """A candidate → (its noise gate, ``gate`` unless it names one, 0 for none; its bilateral parameters
-    on the oriented normals of ``est``, None: no denoising)."""
+    over the stage's own for ``default…`` candidates, None: no denoising)."""
     params = CANDIDATES[cand]
     if params is None:
         return 0.0, None
-    if cand.startswith("default"):  # the stage's settings for these normals, then the candidate's
-        params = {**FOR_NORMALS.get(est, {}), "oriented": True, **params}
-    else:  # the named filters compare normals unsigned, as they did when they were named
+    if not cand.startswith("default"):  # the named filters compare normals unsigned, as when they were named
         params = {"oriented": False, **params}
+    params = dict(params)
     return params.pop("skip_below", gate), params
 
 

@@ -60,12 +60,16 @@ class Denoise(Stage):
             params["k"] = len(cloud)
         return params
 
+    def _denoiser(self, state: State):
+        """(``effective_params``, the denoiser built from them)."""
+        params = self.effective_params(state)
+        return params, DENOISERS.build(self.method, params)
+
     def apply(self, state: State) -> State:
         cloud = state.require_cloud()
         if len(cloud) < 3:
             raise InputError(f"denoise: {len(cloud)} points is too few to denoise")
-        params = self.effective_params(state)
-        denoiser = DENOISERS.build(self.method, params)
+        params, denoiser = self._denoiser(state)
         if denoiser.needs_normals and cloud.normals is None:
             raise InputError(f"denoise {self.method}: the cloud has no normals (add a normals stage first)")
         ratio = cloud_noise_ratio(cloud.points, NOISE_K)
@@ -84,8 +88,7 @@ class Denoise(Stage):
         ratio = state.metrics.get("noise_ratio")
         if ratio is not None and ratio < self.skip_below:
             return f"skipped: noise ratio {ratio:.3g} below {self.skip_below:g}"
-        params = self.effective_params(state)
-        denoiser = DENOISERS.build(self.method, params)
+        params, denoiser = self._denoiser(state)
         shown = {f: getattr(denoiser, f) for f in SHOWN if hasattr(denoiser, f)}
         return describe(self.method, {**shown, **params}) + (
             f" (noise ratio {ratio:.3g})" if ratio is not None else ""

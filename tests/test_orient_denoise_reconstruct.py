@@ -137,12 +137,9 @@ def _slab(n, thickness, noise, seed=0):
 def test_oriented_normals_keep_a_plate_thinner_than_the_neighbourhood_from_collapsing():
     t, noise = 0.02, 0.003
     p, n, up = _slab(20000, t, noise)  # 128 neighbours reach 0.045: across the plate
-    gap = {}
-    for oriented in (False, True):
-        out, _ = bilateral_filter(p, n, oriented=oriented)
-        gap[oriented] = float(np.median(out[up, 2]) - np.median(out[~up, 2]))
-        face = np.where(up, t, 0.0)
-        rms = float(np.sqrt(np.mean((out[:, 2] - face) ** 2)))
+    out = {oriented: bilateral_filter(p, n, oriented=oriented)[0] for oriented in (False, True)}
+    gap = {o: float(np.median(z[up, 2]) - np.median(z[~up, 2])) for o, z in out.items()}
+    rms = float(np.sqrt(np.mean((out[True][:, 2] - np.where(up, t, 0.0)) ** 2)))
     assert gap[False] < 0.5 * t  # unsigned: the far face pulls each point through the plate
     assert abs(gap[True] - t) < 0.05 * t and rms < 0.3 * noise  # signed: both faces kept, denoised
 

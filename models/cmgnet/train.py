@@ -208,6 +208,11 @@ class Trainer:
             "init_meta": json.dumps(self.init_meta),
         }
 
+    def _checkpoint(self):
+        """Save the run with the loop's torch random state (inside ``fit``'s forked RNG)."""
+        self.torch_rng = torch.get_rng_state()
+        self.save()
+
     def save(self):
         with atomic_path(self.ckpt) as tmp:
             torch.save(self.state_dict(), tmp)
@@ -360,12 +365,10 @@ class Trainer:
                 bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{sps:.1f}")
                 bar.update(1)
                 if time.time() - last_ckpt > cfg.checkpoint_minutes * 60:
-                    self.torch_rng = torch.get_rng_state()
-                    self.save()
+                    self._checkpoint()
                     last_ckpt = time.time()
                 if stop_after is not None and time.perf_counter() - started > stop_after:
-                    self.torch_rng = torch.get_rng_state()
-                    self.save()
+                    self._checkpoint()
                     bar.close()
                     fh.close()
                     return {"stopped": {"epoch": self.epoch, "step": self.step_in_epoch}}
@@ -381,8 +384,7 @@ class Trainer:
                 torch.save(self.model.state_dict(), self.run_dir / "best.pt")
             self.epoch += 1
             self.step_in_epoch = 0
-            self.torch_rng = torch.get_rng_state()
-            self.save()
+            self._checkpoint()
             last_ckpt = time.time()
         bar.close()
         fh.close()
