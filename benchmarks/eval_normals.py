@@ -69,6 +69,8 @@ def main():
     smooth = default_normal_filter(meta)
     if smooth:
         label += f", normal filter k={smooth['k']} where noise ratio ≥ {smooth.get('skip_below', 0):g}"
+        for t in smooth.get("tiers", []):
+            label += f", k={t['k']}×{t['iterations']} where ≥ {t.get('skip_below', 0):g}"
     est = {
         "jet (k=64)": JetEstimator(k=64),
         f"cmgnet fast, default ({label})": CMGNetEstimator(weights=weights, device="cpu"),

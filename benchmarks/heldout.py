@@ -46,8 +46,8 @@ def cached_normals(
 ) -> np.ndarray:
     """(N, 3) normals of ``points`` from the registered estimator ``name`` with ``params``, kept as a
     ``.npy`` under ``cache`` (None: not kept) named by ``key``, the estimator, the parameters that change
-    its output and, for CMG-Net, its weights' sha256, so a re-shipped entry is never read from an older
-    entry's file."""
+    its output and, for CMG-Net, its weights' sha256 and a hash of their ``inference`` settings, so neither a
+    re-shipped entry nor newly chosen inference settings are read from an older file."""
     from cmgpipe.core.registry import ESTIMATORS
 
     est = ESTIMATORS.build(name, params)
@@ -55,9 +55,17 @@ def cached_normals(
     if cache is not None:
         tag = name
         if name == "cmgnet":
+            import hashlib
+            import json
+
             from cmgpipe.models.cmgnet.weights import MODELS, shipped_weights
 
-            tag += "_" + MODELS.digest(Path(est.weights or shipped_weights(est.preset)))[:16]
+            path = Path(est.weights or shipped_weights(est.preset))
+            settings = dict(est.load()[1].get("inference", {}))
+            if est.normal_filter is False:  # the filter's settings do not change unfiltered normals
+                settings.pop("normal_filter", None)
+            inference = json.dumps(settings, sort_keys=True)
+            tag += "_" + MODELS.digest(path)[:16] + "_" + hashlib.sha256(inference.encode()).hexdigest()[:8]
         tag += "".join(f"_{k}{v}" for k, v in sorted(params.items()) if k not in ("device", "weights"))
         f = Path(cache) / f"{key.replace(' ', '_').replace('=', '')}_{tag}.npy"
         if f.exists():

@@ -11,8 +11,16 @@ candidate filter (k neighbours, range angle θ₀, passes) with every noise gate
 Rule, per estimator: the lowest mean CND over every cloud; within 0.01° of it, the candidate that changes
 least (no filter, then the smaller k, fewer passes, the smaller θ₀, the higher gate).
 
+``--tiers``: CMG-Net only, a stronger tier for the noisiest clouds on top of the filter the weights
+already name (``TIER_*``: k up to 128, 1 or 2 passes, applied instead of it where the noise ratio reaches
+the tier's gate), chosen by the same rule (no tier first among ties). A cloud below every tier gate scores
+the same under every candidate, so ``--noise 0.006,0.012`` chooses as all four levels would (the script
+checks that the clouds left out lie below the gates) at half the network time; ``--update-metadata``
+then writes only ``inference.normal_filter.tiers``.
+
     python benchmarks/select_normal_filter.py [--points 20000] [--noise 0,0.00125,0.006,0.012]
-        [--cad-parts 2] [--estimators cmgnet,pca] [--cache runs/nf] [--weights W.pt] [--update-metadata]
+        [--cad-parts 2] [--estimators cmgnet,pca] [--cache runs/nf] [--weights W.pt] [--tiers]
+        [--update-metadata]
 
 ``--update-metadata`` writes CMG-Net's choice into the weights' ``inference.normal_filter`` (which the
 ``cmgnet`` estimator applies by default); no filter chosen removes it.
@@ -34,6 +42,11 @@ ANGLES = (15, 30, 45)
 PASSES = (1, 2)
 GATES = (0.0, 0.02, 0.05, 0.1)
 TIE_DEG = 0.01
+LEVELS = (0.0, 0.00125, 0.006, 0.012)  # the default --noise: PCPNet's levels
+TIER_KS = (32, 64, 128)
+TIER_ANGLES = (30, 45)
+TIER_PASSES = (1, 2)
+TIER_GATES = (0.05, 0.1, 0.2, 0.4, 0.8)
 
 
 def candidates():
@@ -43,6 +56,40 @@ def candidates():
         p = {"k": k, "angle_deg": a, "iterations": it}
         out.append((f"k={k} θ₀={a} passes={it} gate={g:g}", p, g, (1, k, it, a, -g)))
     return out
+
+
+def tier_candidates():
+    """[(name, params or None, gate, changes)] of the stronger tier (None: no tier)."""
+    out = [("no tier", None, float("inf"), (0,))]
+    for k, a, it, g in itertools.product(TIER_KS, TIER_ANGLES, TIER_PASSES, TIER_GATES):
+        p = {"k": k, "angle_deg": a, "iterations": it}
+        out.append((f"from {g:g}: k={k} θ₀={a} passes={it}", p, g, (1, k, it, a, -g)))
+    return out
+
+
+def score_cloud(scores: dict, cands, cloud, ratio: float, base, nb, unfiltered: float) -> None:
+    """Append one cloud's CND under every candidate to ``scores``: ``unfiltered`` where the candidate is
+    None or its gate is above the cloud's noise ratio, else the candidate's filter of ``base`` (the
+    cloud's (N, 3) normals; ``nb`` its nearest-first neighbour lists)."""
+    from cmgpipe.geometry.normal_filter import bilateral_normal_filter
+
+    filtered = {}
+    for cname, p, gate, _ in cands:
+        if p is None or ratio < gate:
+            scores[cname].append(unfiltered)
+            continue
+        key = tuple(sorted(p.items()))
+        if key not in filtered:
+            filtered[key] = rms_cnd(bilateral_normal_filter(cloud.points, base, neighbours=nb, **p), cloud)
+        scores[cname].append(filtered[key])
+
+
+def choose(scores: dict, cands) -> tuple:
+    """({candidate: mean}, the rule's choice) for {candidate: [CND per cloud]}."""
+    means = {c: float(np.mean(v)) for c, v in scores.items()}
+    best = min(means.values())
+    order = {c[0]: c[3] for c in cands}
+    return means, min((c for c in means if means[c] <= best + TIE_DEG), key=lambda c: order[c])
 
 
 def validation_clouds(points, noise, cad_parts):
@@ -72,15 +119,19 @@ def main():
     ap.add_argument("--estimators", default="cmgnet,pca")
     ap.add_argument("--weights", help="CMG-Net weights (default: the shipped entry)")
     ap.add_argument("--cache", help="folder for the estimators' normals (reused across runs)")
+    ap.add_argument(
+        "--tiers", action="store_true", help="also choose a stronger tier for the noisiest clouds"
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true", help="write CMG-Net's choice into the weights")
     a = ap.parse_args()
 
     from cmgpipe.geometry.neighbours import cloud_noise_ratio, knn
-    from cmgpipe.geometry.normal_filter import bilateral_normal_filter
     from cmgpipe.stages.denoise import NOISE_K
 
     noise = [float(x) for x in a.noise.split(",") if x]
+    if a.tiers:
+        return tiers_main(a, noise)
     clouds = validation_clouds(a.points, noise, a.cad_parts)
     ratios = [cloud_noise_ratio(c.points, NOISE_K) for c in clouds]
     neighbours = [knn(c.points, c.points, max(KS)) for c in clouds]
@@ -93,27 +144,10 @@ def main():
         scores = {c[0]: [] for c in cands}
         for cloud, ratio, nb in zip(clouds, ratios, neighbours):
             base = cached_normals(name, params, cloud.points, a.cache, f"{cloud.name}_{len(cloud.points)}")
-            filtered = {}
-            for cname, p, gate, _ in cands:
-                if p is None or ratio < gate:
-                    scores[cname].append(rms_cnd(base, cloud))
-                    continue
-                key = tuple(sorted(p.items()))
-                if key not in filtered:
-                    filtered[key] = rms_cnd(
-                        bilateral_normal_filter(cloud.points, base, neighbours=nb, **p), cloud
-                    )
-                scores[cname].append(filtered[key])
-        means = {c: float(np.mean(v)) for c, v in scores.items()}
-        best = min(means.values())
-        order = {c[0]: c[3] for c in cands}
-        chosen = min((c for c in means if means[c] <= best + TIE_DEG), key=lambda c: order[c])
-        result["estimators"][name] = {
-            "per_cloud": scores,
-            "mean": means,
-            "chosen": chosen,
-            "params": next({**c[1], "skip_below": c[2]} if c[1] else None for c in cands if c[0] == chosen),
-        }
+            score_cloud(scores, cands, cloud, ratio, base, nb, rms_cnd(base, cloud))
+        means, chosen = choose(scores, cands)
+        params = next({**c[1], "skip_below": c[2]} if c[1] else None for c in cands if c[0] == chosen)
+        result["estimators"][name] = {"per_cloud": scores, "mean": means, "chosen": chosen, "params": params}
     if a.update_metadata and "cmgnet" in result["estimators"]:
         update_metadata(a.weights or default_weights(), result, " ".join(sys.argv[1:]))
     if a.json:
@@ -133,6 +167,103 @@ def main():
             per = res["per_cloud"][c]
             by = [np.mean([v for v, cl in zip(per, clouds) if cl.noise == s]) for s in levels]
             print(f"| {c} | " + " | ".join(f"{v:.2f}" for v in by) + f" | {res['mean'][c]:.3f} |")
+
+
+def tiers_main(a, noise) -> None:
+    """``--tiers``: the stronger tier over the weights' filter, on the clouds of ``noise``."""
+    from cmgpipe.geometry.neighbours import cloud_noise_ratio, knn
+    from cmgpipe.stages.denoise import NOISE_K
+
+    weights = a.weights or default_weights()
+    shipped = weights_filter(weights)
+    clouds = validation_clouds(a.points, noise, a.cad_parts)
+    ratios = [cloud_noise_ratio(c.points, NOISE_K) for c in clouds]
+    left_out = [s for s in LEVELS if s not in noise]
+    others = validation_clouds(a.points, left_out, a.cad_parts) if left_out else []
+    params = {"device": "cpu", "normal_filter": False, **({"weights": a.weights} if a.weights else {})}
+    bases = [cached_normals("cmgnet", params, c.points, a.cache, f"{c.name}_{len(c.points)}") for c in clouds]
+    neighbours = [knn(c.points, c.points, max(TIER_KS)) for c in clouds]
+    res = choose_tier(shipped, clouds, ratios, bases, neighbours)
+    res["base"] = shipped
+    res["left_out_max_ratio"] = max((cloud_noise_ratio(c.points, NOISE_K) for c in others), default=0.0)
+    res["clouds"], res["noise_ratio"] = [c.name for c in clouds], ratios
+    gate = res["params"]["skip_below"] if res["params"] else float("inf")
+    if res["left_out_max_ratio"] >= gate:
+        print(
+            f"warning: a left-out cloud's noise ratio {res['left_out_max_ratio']:.3g} reaches the chosen "
+            f"tier's gate {gate:g}: rerun with every noise level",
+            file=sys.stderr,
+        )
+    elif a.update_metadata:
+        update_tiers(weights, res, " ".join(sys.argv[1:]))
+    if a.json:
+        print(json.dumps(res))
+        return
+    print(
+        f"base filter (the weights'): {shipped}; chosen tier: {res['chosen']!r}; noise ratio of the "
+        f"left-out levels at most {res['left_out_max_ratio']:.4f}\n"
+    )
+    print("| cloud | noise ratio | base | chosen |\n|---|---|---|---|")
+    for i, (c, r) in enumerate(zip(clouds, ratios)):
+        base, chosen = res["per_cloud"]["no tier"][i], res["per_cloud"][res["chosen"]][i]
+        print(f"| {c.name} | {r:.4f} | {base:.2f} | {chosen:.2f} |")
+    levels = sorted({c.noise for c in clouds})
+    print("\n| tier | " + " | ".join(f"σ={s:g}" for s in levels) + " | mean CND |")
+    print("|---|" + "---|" * (len(levels) + 1))
+    top = sorted(res["mean"], key=res["mean"].get)[:12]
+    for c in ["no tier"] + [c for c in top if c != "no tier"]:
+        per = res["per_cloud"][c]
+        by = [np.mean([v for v, cl in zip(per, clouds) if cl.noise == s]) for s in levels]
+        print(f"| {c} | " + " | ".join(f"{v:.2f}" for v in by) + f" | {res['mean'][c]:.3f} |")
+
+
+def update_tiers(weights, res: dict, args: str) -> None:
+    """Write the chosen tier into the weights' ``inference.normal_filter.tiers`` (none: removed)."""
+    path = Path(weights).with_suffix(".json")
+    m = json.loads(path.read_text())
+    nf = m["inference"]["normal_filter"]
+    nf.pop("tiers", None)
+    if res["params"] is not None:
+        nf["tiers"] = [
+            {
+                **res["params"],
+                "selected_by": f"python benchmarks/select_normal_filter.py {args}".strip(),
+                "rule": f"lowest mean validation CND over the clouds; within {TIE_DEG:g} deg, fewest changes",
+                "validation_mean_cnd": {"base": res["mean"]["no tier"], "chosen": res["mean"][res["chosen"]]},
+            }
+        ]
+    path.write_text(json.dumps(m, indent=2))
+
+
+def weights_filter(weights) -> dict:
+    """The normal filter the weights' metadata names, without its tiers ({}: none)."""
+    from cmgpipe.models.cmgnet.weights import default_normal_filter, load_weights
+
+    d = default_normal_filter(load_weights(str(weights))[1])
+    d.pop("tiers", None)
+    return d
+
+
+def choose_tier(shipped: dict, clouds, ratios, bases, neighbours) -> dict:
+    """The stronger tier over the weights' filter ``shipped``: each tier candidate replaces it on the
+    clouds whose noise ratio reaches the tier's gate."""
+    from cmgpipe.geometry.normal_filter import bilateral_normal_filter
+
+    cands = tier_candidates()
+    scores = {c[0]: [] for c in cands}
+    gate0 = shipped.get("skip_below", 0.0)
+    plain = {key: v for key, v in shipped.items() if key != "skip_below"}
+    for cloud, ratio, base, nb in zip(clouds, ratios, bases, neighbours):
+        own = (
+            base
+            if not plain or ratio < gate0
+            else bilateral_normal_filter(cloud.points, base, neighbours=nb, **plain)
+        )
+        score_cloud(scores, cands, cloud, ratio, base, nb, rms_cnd(own, cloud))
+        print(f"tiers: {cloud.name} done", file=sys.stderr, flush=True)
+    means, chosen = choose(scores, cands)
+    tier = next({**c[1], "skip_below": c[2]} if c[1] else None for c in cands if c[0] == chosen)
+    return {"per_cloud": scores, "mean": means, "chosen": chosen, "params": tier}
 
 
 def update_metadata(weights, result: dict, args: str) -> None:

@@ -74,11 +74,18 @@ class EstimateNormals(Stage):
 
 
 def _facts(stats: dict) -> str:
-    """The estimator's decisions in words, e.g. ``"normal filter on (noise ratio R), network on F %"``."""
+    """The estimator's decisions in words, e.g. ``"normal filter on (k 16 ×1, noise ratio R), network on F
+    %"``."""
     out = []
     if "normal_filter" in stats:
         ratio = stats.get("filter_noise_ratio")
-        measured = f" (noise ratio {ratio:.3g})" if ratio is not None else ""
+        said = (
+            [f"k {stats['normal_filter_k']} ×{stats['normal_filter_passes']}"]
+            if "normal_filter_k" in stats
+            else []
+        )
+        said += [f"noise ratio {ratio:.3g}"] if ratio is not None else []
+        measured = f" ({', '.join(said)})" if said else ""
         out.append(f"normal filter {'on' if stats['normal_filter'] else 'off'}{measured}")
     if stats.get("support_scale", 1) != 1:
         out.append(f"support ×{stats['support_scale']:.3g}")

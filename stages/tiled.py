@@ -162,18 +162,19 @@ def tiled_normals(
 
     ``out``: an (N, 3) float32 array (e.g. a memmap) to write into. ``stats`` receives ``tiles``,
     ``reruns`` (tasks rerun with a wider halo) and ``halo`` (the widest halo used), and for CMG-Net
-    ``normal_filter``: whether its normal filter runs, decided once on the whole cloud. An estimator's
-    ``time_budget`` is shared among the tiles by their owned points, as many at a time as the executor
-    has workers."""
+    ``normal_filter``: whether its normal filter runs, decided (with its settings) once on the whole cloud.
+    An estimator's ``time_budget`` is shared among the tiles by their owned points, as many at a time as the
+    executor has workers."""
     params = dict(params or {})
     est = build_estimator(method, params, device)
     if not hasattr(est, "support"):
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
     if hasattr(est, "filter_settings"):  # one decision for the whole cloud, not one per tile
-        params["normal_filter"] = decided = bool(est.filter_settings(points, stats))
+        settings = est.filter_settings(points, stats)
+        params["normal_filter"] = settings or False
         if stats is not None:
-            stats["normal_filter"] = decided
+            stats["normal_filter"] = bool(settings)
     per_point = None
     if params.get("time_budget"):
         executor = executor or InProcess()

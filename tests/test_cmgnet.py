@@ -791,6 +791,42 @@ def test_estimator_normal_filter_follows_the_metadata_and_its_noise_gate(tmp_pat
         CMGNetEstimator(normal_filter="yes")
 
 
+def test_a_stronger_filter_tier_runs_where_the_noise_reaches_its_gate_tiled_or_not(tmp_path):
+    from cmgpipe.geometry.neighbours import cloud_noise_ratio
+    from cmgpipe.geometry.normal_filter import bilateral_normal_filter
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.stages.tiled import tiled_normals
+
+    torch.manual_seed(5)
+    m = CMGNet(STRIDED).eval()
+    base, strong = {"k": 8, "angle_deg": 30, "iterations": 1}, {"k": 24, "angle_deg": 45, "iterations": 2}
+    rng = np.random.default_rng(6)
+    clean = sphere_points(2000)
+    mild, heavy = ((clean * (1 + s * rng.normal(size=(2000, 1)))).astype(np.float32) for s in (0.03, 0.1))
+    r_mild, r_heavy = cloud_noise_ratio(mild, 32), cloud_noise_ratio(heavy, 32)
+    assert 0.01 <= r_mild < r_heavy
+    gate = (r_mild + r_heavy) / 2
+    rule = {**base, "skip_below": 0.01, "tiers": [{**strong, "skip_below": gate}]}
+    save_weights(tmp_path / "t.pt", m, "tiny", {"inference": {"normal_filter": rule}})
+    params = {"weights": str(tmp_path / "t.pt"), "device": "cpu"}
+    est, plain = CMGNetEstimator(**params), CMGNetEstimator(**params, normal_filter=False)
+    for cloud, settings in ((mild, base), (heavy, strong)):
+        stats = {}
+        out = est.estimate(cloud, stats=stats)
+        assert (stats["normal_filter_k"], stats["normal_filter_passes"]) == (
+            settings["k"],
+            settings["iterations"],
+        )
+        assert np.allclose(out, bilateral_normal_filter(cloud, plain.estimate(cloud), **settings), atol=1e-5)
+        q = np.arange(0, 2000, 97)
+        assert np.allclose(est.estimate(cloud, q), out[q], atol=1e-5)
+    tiled = tiled_normals(heavy, "cmgnet", params, tile_points=700)
+    s = np.sign((tiled * out).sum(1, keepdims=True))
+    assert float(np.abs(tiled * s - out).max()) <= 1e-5  # the tier decided on the whole cloud
+    with pytest.raises(ConfigError, match="normal_filter"):
+        CMGNetEstimator(normal_filter={"k": 8, "radius": 1.0})
+
+
 def test_run_record_gives_the_estimators_decisions(tmp_path):
     from cmgpipe.core.composition import Pipeline
     from cmgpipe.core.data import PointCloud, State
@@ -818,7 +854,7 @@ def test_run_record_gives_the_estimators_decisions(tmp_path):
             else rec.details["filter_noise_ratio"] < 0.01
         )
         assert rec.details["network_fraction"] == 1.0
-        assert f"normal filter {'on' if filtered else 'off'} (noise ratio" in rec.summary
+        assert f"normal filter {'on (k 8 ×1, ' if filtered else 'off ('}noise ratio" in rec.summary
         assert json.loads(report.to_json())["stages"][0]["details"]["normal_filter"] is filtered
     _, report = Pipeline([("n", EstimateNormals("pca"))]).run(State(cloud=PointCloud(noisy)))
     assert report.stages[0].details == {} and "(" not in report.stages[0].summary

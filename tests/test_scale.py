@@ -167,7 +167,7 @@ def test_tiles_hold_a_normal_filters_reads(monkeypatch):
     stats = {}
     out = tiled_normals(p, "cmgnet", {}, tile_points=1000, stats=stats)
     assert stats["tiles"] >= 8 and stats["normal_filter"] is True
-    assert decided[0] is None and set(decided[1:]) == {True}  # measured on the cloud, then forced per tile
+    assert decided[0] is None and all(d == rule for d in decided[1:])  # measured on the cloud, then per tile
     assert unoriented_gap(out, bilateral_normal_filter(p, pca.estimate(p), **rule)) <= 1e-5
     monkeypatch.setattr(tiled, "filter_reads", lambda est, points, owned, box, bounds: (owned, 0.0))
     short = tiled_normals(p, "cmgnet", {}, tile_points=1000)  # a halo for the owned points' reads alone

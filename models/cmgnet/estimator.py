@@ -20,7 +20,8 @@ log = logging.getLogger(__name__)
 FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
 FILTER_NOISE_K = 32  # neighbours of the normal filter's noise gate (the denoise gate's)
 FILTER_DEFAULTS = {"k": 16, "angle_deg": 30.0, "iterations": 1}  # normal_filter=True, weights naming none
-FILTER_SECONDS_PER_POINT = 2e-5  # time a budget keeps for the normal filter (500k points: 8.0 s here, shared)
+FILTER_SET = {"k", "angle_deg", "iterations"}  # a normal_filter given as settings (tiles: decided per cloud)
+FILTER_SECONDS_PER_POINT = 2e-5  # a budget's time for a 16-neighbour pass (500k points: 8.0 s here, shared)
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
@@ -79,9 +80,12 @@ class CMGNetEstimator:
         normal_filter: the bilateral normal filter after the network (``geometry.normal_filter``, with
             the weights' metadata ``inference.normal_filter``: k, angle, passes, chosen on validation
             shapes) on clouds whose noise ratio (``cloud_noise_ratio``, 32 neighbours) is at least its
-            ``skip_below``. None: as the metadata says (no filter when it names none); True: on whatever
-            the cloud's noise (the metadata's k, angle and passes, else 16, 30° and 1); False: off. With
-            query points, the network also runs on the neighbours the filter reads.
+            ``skip_below``, and a stronger tier of it (``tiers``) on clouds whose ratio reaches the tier's
+            own gate. None: as the metadata says (no filter when it names none); True: on whatever the
+            cloud's noise (the metadata's k, angle and passes, else 16, 30° and 1; a tier where the noise
+            reaches it); False: off; a dict of ``k``, ``angle_deg``, ``iterations``: those settings on
+            every cloud (tiled runs pass the whole cloud's choice this way). With query points, the
+            network also runs on the neighbours the filter reads.
     """
 
     weights: Optional[str] = None
@@ -97,7 +101,7 @@ class CMGNetEstimator:
     batch_size: int = 0
     views: Optional[int] = None
     refine_deg: Optional[float] = None
-    normal_filter: Optional[bool] = None
+    normal_filter: Optional[object] = None  # None, True, False or a dict of settings (FILTER_SET)
     name = "cmgnet"
 
     def __post_init__(self):
@@ -135,8 +139,15 @@ class CMGNetEstimator:
             not isinstance(self.refine_deg, (int, float)) or not self.refine_deg >= 0
         ):
             raise ConfigError(f"cmgnet: refine_deg must be an angle >= 0 degrees, got {self.refine_deg!r}")
-        if self.normal_filter is not None and not isinstance(self.normal_filter, bool):
-            raise ConfigError(f"cmgnet: normal_filter must be true or false, got {self.normal_filter!r}")
+        nf = self.normal_filter
+        if (
+            nf is not None
+            and not isinstance(nf, bool)
+            and not (isinstance(nf, dict) and set(nf) <= FILTER_SET)
+        ):
+            raise ConfigError(
+                f"cmgnet: normal_filter must be true, false or settings of {sorted(FILTER_SET)}, got {nf!r}"
+            )
 
     def load(self):
         """(model, metadata) of the weights, from the process's model cache (``weights.MODELS``)."""
@@ -230,18 +241,26 @@ class CMGNetEstimator:
         from cmgpipe.geometry.neighbours import cloud_noise_ratio
         from cmgpipe.models.cmgnet.weights import default_normal_filter
 
-        d = {} if self.normal_filter is False else default_normal_filter(self.load()[1])
-        gate = float(d.pop("skip_below", 0.0))
+        if isinstance(self.normal_filter, dict):
+            d, tiers, gate = {**FILTER_DEFAULTS, **self.normal_filter}, [], 0.0
+        else:
+            d = {} if self.normal_filter is False else default_normal_filter(self.load()[1])
+            tiers, gate = d.pop("tiers", []), float(d.pop("skip_below", 0.0))
         if self.normal_filter is True:
             d, gate = {**FILTER_DEFAULTS, **d}, 0.0
-        if d and gate > 0 and len(points) > 2:
+        if d and (gate > 0 or tiers) and len(points) > 2:
             ratio = cloud_noise_ratio(points, FILTER_NOISE_K)
             if stats is not None:
                 stats["filter_noise_ratio"] = ratio
             if ratio < gate:
                 d = {}
+            for tier in tiers:  # the strongest tier whose gate the cloud's noise reaches
+                if ratio >= tier.get("skip_below", 0.0):
+                    d = {key: v for key, v in tier.items() if key != "skip_below"}
         if stats is not None:
             stats["normal_filter"] = bool(d)
+            if d:
+                stats["normal_filter_k"], stats["normal_filter_passes"] = int(d["k"]), int(d["iterations"])
         return d
 
     def estimate(
@@ -262,7 +281,8 @@ class CMGNetEstimator:
         smooth = self.filter_settings(pts, stats)
         if not smooth:
             return self._network_normals(pts, query, stats, index, start)
-        start -= FILTER_SECONDS_PER_POINT * len(pts)  # a time budget leaves the filter its time
+        passes = smooth["k"] * smooth["iterations"] / 16  # its cost in 16-neighbour passes
+        start -= FILTER_SECONDS_PER_POINT * passes * len(pts)  # a time budget leaves the filter its time
 
         def network(rows):
             return self._network_normals(pts, rows, stats, index, start)

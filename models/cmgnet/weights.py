@@ -65,12 +65,20 @@ def default_geodesic(meta: dict) -> int:
     return int(meta.get("inference", {}).get("geodesic", {}).get("degree", 0))
 
 
+FILTER_KEYS = ("k", "angle_deg", "iterations", "skip_below")
+
+
 def default_normal_filter(meta: dict) -> dict:
     """Bilateral normal filter after the network an entry's metadata asks for (``inference.normal_filter``:
-    ``k``, ``angle_deg``, ``iterations``, ``skip_below``, chosen on validation shapes); {} when it names
-    none (no filter)."""
+    ``k``, ``angle_deg``, ``iterations``, ``skip_below``, chosen on validation shapes, and optionally
+    ``tiers``: stronger settings for noisier clouds, each with its own ``skip_below``, in ascending order of
+    it); {} when it names none (no filter)."""
     d = dict(meta.get("inference", {}).get("normal_filter", {}))
-    return {key: d[key] for key in ("k", "angle_deg", "iterations", "skip_below") if key in d}
+    out = {key: d[key] for key in FILTER_KEYS if key in d}
+    tiers = [{key: t[key] for key in FILTER_KEYS if key in t} for t in d.get("tiers", [])]
+    if tiers:
+        out["tiers"] = sorted(tiers, key=lambda t: t.get("skip_below", 0.0))
+    return out
 
 
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
