@@ -85,11 +85,14 @@ def score_cloud(scores: dict, cands, cloud, ratio: float, base, nb, unfiltered: 
 
 
 def choose(scores: dict, cands) -> tuple:
-    """({candidate: mean}, the rule's choice) for {candidate: [CND per cloud]}."""
+    """({candidate: mean}, the rule's choice, its params with ``skip_below`` or None) for {candidate: [CND
+    per cloud]}."""
     means = {c: float(np.mean(v)) for c, v in scores.items()}
     best = min(means.values())
     order = {c[0]: c[3] for c in cands}
-    return means, min((c for c in means if means[c] <= best + TIE_DEG), key=lambda c: order[c])
+    chosen = min((c for c in means if means[c] <= best + TIE_DEG), key=lambda c: order[c])
+    params = next({**c[1], "skip_below": c[2]} if c[1] else None for c in cands if c[0] == chosen)
+    return means, chosen, params
 
 
 def validation_clouds(points, noise, cad_parts):
@@ -145,8 +148,7 @@ def main():
         for cloud, ratio, nb in zip(clouds, ratios, neighbours):
             base = cached_normals(name, params, cloud.points, a.cache, f"{cloud.name}_{len(cloud.points)}")
             score_cloud(scores, cands, cloud, ratio, base, nb, rms_cnd(base, cloud))
-        means, chosen = choose(scores, cands)
-        params = next({**c[1], "skip_below": c[2]} if c[1] else None for c in cands if c[0] == chosen)
+        means, chosen, params = choose(scores, cands)
         result["estimators"][name] = {"per_cloud": scores, "mean": means, "chosen": chosen, "params": params}
     if a.update_metadata and "cmgnet" in result["estimators"]:
         update_metadata(a.weights or default_weights(), result, " ".join(sys.argv[1:]))
@@ -261,8 +263,7 @@ def choose_tier(shipped: dict, clouds, ratios, bases, neighbours) -> dict:
         )
         score_cloud(scores, cands, cloud, ratio, base, nb, rms_cnd(own, cloud))
         print(f"tiers: {cloud.name} done", file=sys.stderr, flush=True)
-    means, chosen = choose(scores, cands)
-    tier = next({**c[1], "skip_below": c[2]} if c[1] else None for c in cands if c[0] == chosen)
+    means, chosen, tier = choose(scores, cands)
     return {"per_cloud": scores, "mean": means, "chosen": chosen, "params": tier}
 
 

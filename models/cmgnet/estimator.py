@@ -281,8 +281,8 @@ class CMGNetEstimator:
         smooth = self.filter_settings(pts, stats)
         if not smooth:
             return self._network_normals(pts, query, stats, index, start)
-        passes = smooth["k"] * smooth["iterations"] / 16  # its cost in 16-neighbour passes
-        start -= FILTER_SECONDS_PER_POINT * passes * len(pts)  # a time budget leaves the filter its time
+        cost = smooth["k"] * smooth["iterations"] / 16  # in 16-neighbour passes
+        start -= FILTER_SECONDS_PER_POINT * cost * len(pts)  # a time budget leaves the filter its time
 
         def network(rows):
             return self._network_normals(pts, rows, stats, index, start)
