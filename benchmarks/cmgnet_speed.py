@@ -13,7 +13,8 @@ CND, the fraction of points that ran the network), bf16's mean angle change, the
 2 and 4 test-time views on 10k of the cloud's points and of the weights' default views, and the
 default (``--normals cmgnet`` as shipped) on a 1M-point cloud: seconds, network fraction, and its
 CND minus that of the network on every point (default views) at 4,000 random points
-(``default_1m_*``, with the support scale and the sparse views it chose; ``--no-million`` skips it,
+(``default_1m_*``, with the support scale, the sparse views, the noise ratio and the normal filter's k it
+chose; ``--no-million`` skips it,
 ``--million-only`` runs only it). ``--time-budget S`` adds the same cloud under
 ``CMGNetEstimator(time_budget=S)`` (``budget_1m_*``; ``--no-default`` leaves out the default run).
 
@@ -127,6 +128,8 @@ def million(wpath, time_budget=None, default=True) -> dict:
                 f"{run}_1m_support_scale": st["support_scale"],
                 f"{run}_1m_seed_views": seed_views,
                 f"{run}_1m_refine_views": refine_views,
+                f"{run}_1m_filter_noise_ratio": st.get("filter_noise_ratio"),
+                f"{run}_1m_normal_filter_k": st.get("normal_filter_k"),
             }
         )
         if run == "budget":
