@@ -160,15 +160,7 @@ def main():
         print(f"| {c.name} | {r:.4f} |")
     for name, res in result["estimators"].items():
         print(f"\n{name}: chosen {res['chosen']!r}\n")
-        top = sorted(res["mean"], key=res["mean"].get)[:12]
-        shown = ["none"] + [c for c in top if c != "none"]
-        levels = sorted({c.noise for c in clouds})
-        print("| candidate | " + " | ".join(f"σ={s:g}" for s in levels) + " | mean CND |")
-        print("|---|" + "---|" * (len(levels) + 1))
-        for c in shown:
-            per = res["per_cloud"][c]
-            by = [np.mean([v for v, cl in zip(per, clouds) if cl.noise == s]) for s in levels]
-            print(f"| {c} | " + " | ".join(f"{v:.2f}" for v in by) + f" | {res['mean'][c]:.3f} |")
+        print_levels(res, clouds, "none", "candidate")
 
 
 def tiers_main(a, noise) -> None:
@@ -209,11 +201,18 @@ def tiers_main(a, noise) -> None:
     for i, (c, r) in enumerate(zip(clouds, ratios)):
         base, chosen = res["per_cloud"]["no tier"][i], res["per_cloud"][res["chosen"]][i]
         print(f"| {c.name} | {r:.4f} | {base:.2f} | {chosen:.2f} |")
+    print()
+    print_levels(res, clouds, "no tier", "tier")
+
+
+def print_levels(res: dict, clouds, baseline: str, header: str) -> None:
+    """Markdown: ``baseline`` and the 12 best candidates of ``res`` (``per_cloud``, ``mean``), each with its
+    mean CND per noise level of ``clouds`` and over all of them."""
     levels = sorted({c.noise for c in clouds})
-    print("\n| tier | " + " | ".join(f"σ={s:g}" for s in levels) + " | mean CND |")
+    print(f"| {header} | " + " | ".join(f"σ={s:g}" for s in levels) + " | mean CND |")
     print("|---|" + "---|" * (len(levels) + 1))
     top = sorted(res["mean"], key=res["mean"].get)[:12]
-    for c in ["no tier"] + [c for c in top if c != "no tier"]:
+    for c in [baseline] + [c for c in top if c != baseline]:
         per = res["per_cloud"][c]
         by = [np.mean([v for v, cl in zip(per, clouds) if cl.noise == s]) for s in levels]
         print(f"| {c} | " + " | ".join(f"{v:.2f}" for v in by) + f" | {res['mean'][c]:.3f} |")
