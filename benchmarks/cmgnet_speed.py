@@ -16,10 +16,12 @@ CND minus that of the network on every point (default views) at 4,000 random poi
 (``default_1m_*``, with the support scale, the sparse views, the noise ratio and the normal filter's k it
 chose; ``--no-million`` skips it,
 ``--million-only`` runs only it). ``--time-budget S`` adds the same cloud under
-``CMGNetEstimator(time_budget=S)`` (``budget_1m_*``; ``--no-default`` leaves out the default run).
+``CMGNetEstimator(time_budget=S)`` (``budget_1m_*``, with the points to refine the time skipped and
+how many of those took a seed's normal; ``--no-default`` leaves out the default run). The 1M-point
+cloud is fandisk at noise 0.006 (``--million-noise`` another level, e.g. 0 for a clean scan).
 
     python benchmarks/cmgnet_speed.py [--json] [--quick] [--no-million | --million-only]
-        [--time-budget S] [--weights-fast PATH]
+        [--time-budget S] [--million-noise 0.006] [--weights-fast PATH]
 """
 
 from __future__ import annotations
@@ -66,14 +68,14 @@ def patches_per_s(model, batch, precision, min_patches) -> float:
     return n / (time.perf_counter() - t)
 
 
-def noisy_fandisk(n_points: int):
-    """((N, 3) points, (N, 3) reference normals) of the benchmark cloud: fandisk at noise 0.006."""
+def noisy_fandisk(n_points: int, noise: float = 0.006):
+    """((N, 3) points, (N, 3) reference normals) of the benchmark cloud: fandisk at ``noise``."""
     from cmgpipe.core.data import State
     from cmgpipe.geometry.closest import reference_normals
     from cmgpipe.stages.corrupt import Corrupt
     from cmgpipe.stages.load import LoadShape
 
-    s = Corrupt(noise=0.006).apply(LoadShape("fandisk", n_points).apply(State(seed=0)))
+    s = Corrupt(noise=noise).apply(LoadShape("fandisk", n_points).apply(State(seed=0)))
     return s.cloud.points, reference_normals(s)
 
 
@@ -88,15 +90,15 @@ def network_rows(est, pts, q) -> int:
     return len(query_rings(pts, q, int(smooth["k"]), int(smooth["iterations"]))[0][-1])
 
 
-def million(wpath, time_budget=None, default=True) -> dict:
-    """The shipped default on 1M points of fandisk (noise 0.006): seconds, network fraction, and CND
+def million(wpath, time_budget=None, default=True, noise=0.006) -> dict:
+    """The shipped default on 1M points of fandisk (at ``noise``): seconds, network fraction, and CND
     against the network on every point with the default views, both at 4,000 random points; with
     ``time_budget`` the same under that budget (``budget_1m_*``; ``default=False``: only that)."""
     from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
     from cmgpipe.models.cmgnet.weights import default_views
 
-    pts, ref = noisy_fandisk(1_000_000)
+    pts, ref = noisy_fandisk(1_000_000, noise)
     q = np.sort(np.random.default_rng(3).choice(len(pts), 4000, replace=False))
     t = time.perf_counter()
     every = CMGNetEstimator(weights=str(wpath), device="cpu", seeds=1.0)
@@ -104,6 +106,7 @@ def million(wpath, time_budget=None, default=True) -> dict:
     dense_seconds = time.perf_counter() - t
     cnd_dense = rms(unoriented_angles_deg(dense, ref[q]))
     res = {
+        "million_noise": noise,
         "all_points_1m_cnd_deg": cnd_dense,
         "all_points_1m_seconds_estimate": dense_seconds * len(pts) / network_rows(every, pts, q),
     }
@@ -133,7 +136,11 @@ def million(wpath, time_budget=None, default=True) -> dict:
             }
         )
         if run == "budget":
-            res.update(budget_1m_time_budget=time_budget, budget_1m_refine_skipped=st["refine_skipped"])
+            res.update(
+                budget_1m_time_budget=time_budget,
+                budget_1m_refine_skipped=st["refine_skipped"],
+                budget_1m_seed_picked=st["seed_picked"],
+            )
     return res
 
 
@@ -146,6 +153,7 @@ def main():
     ap.add_argument("--million-only", action="store_true", help="only the 1M-point default run")
     ap.add_argument("--time-budget", type=float, help="also the 1M-point cloud under this time budget (s)")
     ap.add_argument("--no-default", action="store_true", help="with --time-budget: skip the 1M default run")
+    ap.add_argument("--million-noise", type=float, default=0.006, help="the 1M-point cloud's noise level")
     a = ap.parse_args()
     if a.million_only:
         from cmgpipe.models.cmgnet.runtime import tune_allocator
@@ -154,7 +162,9 @@ def main():
         tune_allocator()
         res = {
             "matmul_gflops": matmul_gflops(),
-            **million(a.weights_fast or shipped_weights("fast"), a.time_budget, not a.no_default),
+            **million(
+                a.weights_fast or shipped_weights("fast"), a.time_budget, not a.no_default, a.million_noise
+            ),
         }
         print(json.dumps(res) if a.json else "\n".join(f"{k}: {v:.4g}" for k, v in res.items()))
         return
@@ -263,7 +273,7 @@ def main():
             "cnd_deg": rms(unoriented_angles_deg(n, ref[qv])),
         }
     if wpath and not a.no_million:
-        res.update(million(wpath, a.time_budget, not a.no_default))
+        res.update(million(wpath, a.time_budget, not a.no_default, a.million_noise))
     if a.json:
         print(json.dumps(res))
         return

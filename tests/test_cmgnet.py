@@ -415,6 +415,35 @@ def test_sparse_inference_refines_where_seeds_disagree_so_edges_stay_sharp():
     assert 0.045 * len(pts) <= capped["refined"] <= 0.05 * len(pts) and capped["threshold_deg"] > 12.0
 
 
+def test_picking_a_seed_normal_sharpens_a_clean_crease_and_leaves_a_sphere_averaged():
+    from cmgpipe.models.cmgnet.sparse import fill_from_seeds, lattice_seeds, pick_seed_normals
+
+    def rms_deg(n, ref):
+        return float(np.sqrt((unoriented_angles_deg(n, ref) ** 2).mean()))
+
+    pts, exact = _box_surface(30_000)
+    seeds = lattice_seeds(pts, 32)
+    fill, spread = fill_from_seeds(pts, seeds, exact[seeds], np.arange(len(pts)))
+    hard = np.flatnonzero(spread >= 12.0)  # points whose seeds lie on two or three faces
+    n, took = pick_seed_normals(pts, seeds, exact[seeds], hard, fill[hard])
+    a = unoriented_angles_deg(n, exact[hard])
+    assert (unoriented_angles_deg(fill[hard], exact[hard]) > 1).mean() > 0.9  # the average mixes faces
+    assert took.mean() > 0.95 and (a > 1).mean() < 0.03  # its own face's seed: the exact normal
+    assert np.allclose(n[~took], fill[hard][~took]) and np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-5)
+    # noise hides part of the difference: fewer points pick, and those that do still gain
+    noisy = pts + np.random.default_rng(1).normal(0, 0.01, pts.shape).astype(np.float32)
+    n_noisy, took_noisy = pick_seed_normals(noisy, seeds, exact[seeds], hard, fill[hard])
+    picked = hard[took_noisy]
+    assert 0 < took_noisy.mean() < 0.5 * took.mean()
+    assert rms_deg(n_noisy[took_noisy], exact[picked]) < 0.5 * rms_deg(fill[picked], exact[picked])
+    # a sphere: every seed's plane fits about as well as the average, which stays
+    sp = sphere_points(20_000)
+    s2 = lattice_seeds(sp, 32)
+    f2, _ = fill_from_seeds(sp, s2, sp[s2], np.arange(len(sp)))
+    n2, took2 = pick_seed_normals(sp, s2, sp[s2], np.arange(len(sp)), f2)
+    assert took2.mean() < 0.01 and rms_deg(n2, sp) < rms_deg(f2, sp) + 0.02
+
+
 def test_sparse_inference_under_a_deadline_refines_the_largest_spreads_first(monkeypatch):
     from cmgpipe.models.cmgnet import sparse
 
@@ -426,25 +455,36 @@ def test_sparse_inference_under_a_deadline_refines_the_largest_spreads_first(mon
         clock[0] += 1e-3 * len(idx)
         return exact[idx]
 
+    def picked_fill(seeds, threshold):  # the fill, with the seed normals ``pick_seed_normals`` takes
+        fill, spread = sparse.fill_from_seeds(pts, seeds, exact[seeds], q)
+        hard = np.flatnonzero(spread >= threshold)
+        picked, took = sparse.pick_seed_normals(pts, seeds, exact[seeds], hard, fill[hard])
+        fill[hard] = picked
+        return fill, spread, hard, took
+
     q = np.arange(len(pts))
     free = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0)
     seeds = sparse.lattice_seeds(pts, 32)
-    fill, spread = sparse.fill_from_seeds(pts, seeds, exact[seeds], q)
-    hard = np.flatnonzero(spread >= 12.0)
-    assert len(hard) > 1500  # more than the budget below affords
+    fill, spread, hard, took = picked_fill(seeds, 12.0)
+    assert len(hard) > 1500 and (~took).sum() > 50  # more than the budget below affords
     clock[0], st = 0.0, {}
     n = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=len(seeds) * 1e-3 + 1.0)
     assert clock[0] <= len(seeds) * 1e-3 + 1.0 + 1e-9 and 960 <= st["refined"] <= 1000
     assert st["refine_skipped"] == len(hard) - st["refined"]
-    top = hard[np.argsort(-spread[hard], kind="stable")[: st["refined"]]]
+    # the points no seed normal fits first, then the rest, each by largest spread
+    by_spread = np.argsort(-spread[hard], kind="stable")
+    order = hard[np.concatenate([by_spread[~took[by_spread]], by_spread[took[by_spread]]])]
+    top, skipped = order[: st["refined"]], order[st["refined"] :]
     rest = np.setdiff1d(q, np.concatenate([top, seeds]))
-    assert np.allclose(n[top], exact[top]) and np.allclose(n[rest], fill[rest])  # largest spreads refined
-    assert not np.allclose(n[hard], exact[hard], atol=1e-3)  # the rest kept their fill (edges blurred)
+    assert np.allclose(n[top], exact[top]) and np.allclose(n[rest], fill[rest])
+    assert st["seed_picked"] == np.isin(hard[took], skipped).sum() > 0
+    a_skipped = unoriented_angles_deg(n[skipped], exact[skipped])
+    assert (a_skipped > 1).mean() < 0.05  # edges the time did not reach took their face's seed normal
     clock[0] = 0.0
     late = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=0.5)  # the probe overran
     coarsest = sparse.lattice_seeds(pts, st["stride"])
     assert st["refined"] == 0 and len(coarsest) == st["seeds"] >= sparse.MIN_SEEDS and st["stride"] > 32 * 8
-    assert np.allclose(late, sparse.fill_from_seeds(pts, coarsest, exact[coarsest], q)[0], atol=1e-6)
+    assert np.allclose(late, picked_fill(coarsest, st["threshold_deg"])[0], atol=1e-6)
     clock[0] = 0.0
     ample = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=1e9)
     assert np.allclose(ample, free) and st["stride"] == 32  # a deadline never reached changes nothing
@@ -456,6 +496,26 @@ def test_sparse_inference_under_a_deadline_refines_the_largest_spreads_first(mon
     assert clock[0] <= 0.9 + 1e-9 and st["network_fraction"] * len(pts) - st["seeds"] == st["refined"] > 0
     s64 = sparse.lattice_seeds(pts, 64)
     assert np.allclose(coarse[s64], exact[s64])  # the coarser lattice's seeds, each run once
+
+
+def test_a_run_summary_says_what_a_time_budget_left_unrefined(monkeypatch):
+    from cmgpipe.models.cmgnet import sparse
+    from cmgpipe.stages.normals import _facts
+
+    pts, exact = _box_surface(30_000)
+    clock = [0.0]
+    monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
+
+    def oracle(idx):
+        clock[0] += 1e-3 * len(idx)
+        return exact[idx]
+
+    st = {}
+    sparse.predict_sparse(oracle, pts, np.arange(len(pts)), 32, 12.0, 0.0, stats=st, deadline=2.0)
+    said = _facts(st)
+    assert f"time budget: {st['refine_skipped']} points to refine not reached" in said
+    assert f"{st['seed_picked']} of them took a seed's normal" in said and 0 < st["seed_picked"]
+    assert "time budget" not in _facts({**st, "refine_skipped": 0})
 
 
 def test_sparse_cmgnet_estimator_follows_the_weights_metadata_and_dense_on_request(tmp_path):

@@ -9,6 +9,12 @@ first and at most a fraction ``refine_max`` of the points (a bound on the time).
 closer to an edge than the seed spacing whose nearest seeds all lie across that edge takes their
 (agreeing) normal, undetected: 2 of 30,000 points of a sampled cube at 1 seed in 32 were off by more
 than 0.5°, one of them 0.0003 from the edge.
+
+Under a deadline, points to refine that the time does not reach keep a filled normal; first each of them
+tries its nearest seeds' own normals (``pick_seed_normals``): where one seed's plane through the point
+fits the point's cloud neighbours far better than the averaged normal does (a crease between seeds,
+the point on one side of it), the point takes that seed's normal, and the refinement runs first on
+the points no seed fits.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from cmgpipe.geometry.neighbours import knn
+from cmgpipe.geometry.neighbours import KnnIndex, knn
 from cmgpipe.geometry.points import normalize, spatial_order
 
 log = logging.getLogger(__name__)
@@ -29,6 +35,8 @@ FIRST_CHUNK, CHUNK = 512, 4096  # refined points per network call under a deadli
 WARM_UP = 32  # seeds run before the timed ones (first calls pay one-off set-up costs)
 MIN_SEEDS = 64  # the coarsest lattice a deadline can ask for
 DEADLINE_MARGIN = 0.95  # the last chunk plans on 95 % of the time left (its rate varies, calls cost extra)
+PICK_K = 32  # cloud neighbours a seed normal's plane is fitted to (benchmarks/select_budget_fill.py)
+PICK_GAIN = 10.0  # how many times better than the averaged normal's a seed's fit must be to replace it
 
 
 def lattice_seeds(points: np.ndarray, stride: int) -> np.ndarray:
@@ -94,11 +102,13 @@ def predict_sparse(
     (len, 3) normals`` (the network) on the lattice seeds and on the filled points whose spread
     reaches ``refine_threshold`` (at most ``refine_max`` of them; ``predict_refined`` there when
     given, e.g. the network with fewer views). ``deadline`` (a ``time.perf_counter()`` value): the
-    seeds' lattice is coarsened if timing its first seeds says it would overrun (``budget_seeds``), and
-    the refined points run largest spread first, in chunks, stopping before the chunk that the last
-    chunk's rate says would end past it; the rest keep their filled normals. ``stats`` receives
+    seeds' lattice is coarsened if timing its first seeds says it would overrun (``budget_seeds``); the
+    points to refine first try their seeds' own normals (``pick_seed_normals``), then those that took
+    none run largest spread first, then the others, in chunks, stopping before the chunk that the last
+    chunk's rate says would end past it; the rest keep their picked or filled normals. ``stats`` receives
     ``network_fraction`` (points that ran the network, per query point), ``seeds``, ``stride``,
-    ``refined`` and ``threshold_deg`` (and with a deadline ``refine_skipped``: points past it)."""
+    ``refined`` and ``threshold_deg`` (and with a deadline ``refine_skipped``: points past it, and
+    ``seed_picked``: those of them that took a seed's normal, ``pick_seed_normals``)."""
     q = np.asarray(query, np.int64)
     if deadline is None:
         seeds = lattice_seeds(points, stride)
@@ -109,21 +119,26 @@ def predict_sparse(
     thr = refine_threshold(spread, refine_deg, refine_rel, refine_max)
     hard = np.flatnonzero(spread >= thr)
     run = predict_refined or predict
+    picked_kept = 0
     if deadline is None:
         if len(hard):
             normals[hard] = run(q[hard])
         refined = len(hard)
     else:
-        order = hard[np.argsort(-spread[hard], kind="stable")]
+        normals[hard], picked = pick_seed_normals(points, seeds, seed_normals, q[hard], normals[hard])
+        by_spread = np.argsort(-spread[hard], kind="stable")
+        order = hard[np.concatenate([by_spread[~picked[by_spread]], by_spread[picked[by_spread]]])]
         # the first chunk sized as if a refined point cost twice a seed: edges get more views
         refined = refine_until(run, q, normals, order, deadline, 2 * rate)
+        picked_kept = int(picked.sum()) - int(picked[np.searchsorted(hard, order[:refined])].sum())
     skipped = len(hard) - refined
     if skipped:
         log.warning(
-            "cmgnet: time budget reached: %d of the %d points to refine kept their filled normals "
-            "(the largest seed disagreements were refined first)",
+            "cmgnet: time budget reached: %d of the %d points to refine were not (%d of them took the "
+            "normal of the seed whose plane fits them; the rest kept their filled normals)",
             skipped,
             len(hard),
+            picked_kept,
         )
     log.info(
         "cmgnet: network on %d seeds (1 in %d points) and %d points whose seeds disagree by >= %.1f° "
@@ -144,8 +159,49 @@ def predict_sparse(
             refined=refined,
             threshold_deg=thr,
             refine_skipped=skipped,
+            seed_picked=picked_kept,
         )
     return normals
+
+
+def pick_seed_normals(
+    points: np.ndarray,
+    seeds: np.ndarray,
+    seed_normals: np.ndarray,
+    query: np.ndarray,
+    filled: np.ndarray,
+    k: int = PICK_K,
+    gain: float = PICK_GAIN,
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Normals at (Q,) ``query`` indices of the (N, 3) points whose (Q, 3) ``filled`` normals averaged
+    their ``FILL_K`` nearest of the (S,) ``seeds`` ((S, 3) unit normals) → ((Q, 3) float32 unit normals,
+    (Q,) bool: a seed's normal was taken). Each candidate (those seeds' normals and the filled one) is
+    scored by the plane through the query point: the mean of the smaller half of the squared distances
+    of the point's ``k`` nearest cloud points to it. A seed's normal replaces the filled one where its
+    score is ``gain`` times lower: on a crease the point's own side wins clearly; where noise or a
+    smooth bend makes the fits alike the average stays (on noisy clouds it is the better estimate)."""
+    out = np.array(filled, np.float32, copy=True)
+    took = np.zeros(len(query), bool)
+    k = min(int(k), len(points) - 1)
+    if not len(query) or k < 2:
+        return out, took
+    seed_index, point_index = KnnIndex(points[seeds]), KnnIndex(points)
+    half = max(1, k // 2)
+    for s in range(0, len(query), 16_384):  # bounded (chunk, candidates, k) temporaries
+        qp = points[query[s : s + 16_384]].astype(np.float64)
+        near = seed_index.indices(qp, min(FILL_K, len(seeds)))
+        cands = np.concatenate([seed_normals[near], out[s : s + len(qp), None]], axis=1).astype(np.float64)
+        off = points[point_index.indices(qp, k + 1)[:, 1:]] - qp[:, None]  # the point itself left out
+        r2 = np.einsum("qkd,qcd->qck", off, cands) ** 2
+        score = np.partition(r2, half - 1, axis=2)[..., :half].mean(axis=2)  # (chunk, candidates)
+        best = score[:, :-1].argmin(axis=1)
+        rows = np.arange(len(qp))
+        take = score[:, -1] > gain * score[rows, best]
+        pick = cands[rows, best]
+        pick *= np.sign(np.einsum("qd,qd->q", pick, cands[:, -1]) + 1e-12)[:, None]  # the fill's side
+        out[s : s + len(qp)][take] = pick[take]
+        took[s : s + len(qp)] = take
+    return out, took
 
 
 def budget_seeds(
