@@ -10,11 +10,11 @@ closer to an edge than the seed spacing whose nearest seeds all lie across that 
 (agreeing) normal, undetected: 2 of 30,000 points of a sampled cube at 1 seed in 32 were off by more
 than 0.5°, one of them 0.0003 from the edge.
 
-Under a deadline, points to refine that the time does not reach keep a filled normal; first each of them
-tries its nearest seeds' own normals (``pick_seed_normals``): where one seed's plane through the point
-fits the point's cloud neighbours far better than the averaged normal does (a crease between seeds,
-the point on one side of it), the point takes that seed's normal, and the refinement runs first on
-the points no seed fits.
+Under a deadline, every point to refine first tries its nearest seeds' own normals
+(``pick_seed_normals``): where one seed's plane through the point fits the point's cloud neighbours far
+better than the averaged normal does (a crease between seeds, the point on one side of it), the point
+takes that seed's normal. The refinement then runs first on the points no seed fits; those the time
+does not reach keep their picked or filled normals.
 """
 
 from __future__ import annotations
@@ -134,8 +134,8 @@ def predict_sparse(
     skipped = len(hard) - refined
     if skipped:
         log.warning(
-            "cmgnet: time budget reached: %d of the %d points to refine were not (%d of them took the "
-            "normal of the seed whose plane fits them; the rest kept their filled normals)",
+            "cmgnet: time budget reached: %d of the %d points to refine were not reached (%d of them "
+            "took the normal of the seed whose plane fits them; the rest kept their filled normals)",
             skipped,
             len(hard),
             picked_kept,
