@@ -109,8 +109,9 @@ def estimator_options(f):
         type=click.FloatRange(min=0, min_open=True),
         metavar="SECONDS",
         help="CMG-Net: normals within about this many seconds (shared among tiles in tiled runs): sparse "
-        "inference with a lattice of seeds that fits, the points whose seeds disagree most refined "
-        "first until the time is spent.",
+        "inference with a lattice of seeds that fits; where seeds disagree, a point takes the seed "
+        "normal whose plane clearly fits it best, and the others are refined, most disagreeing first, "
+        "until the time is spent.",
     )
     @click.option(
         "--geodesic",
