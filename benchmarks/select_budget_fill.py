@@ -4,7 +4,8 @@ Under ``CMGNetEstimator(time_budget=...)`` the points to refine that the time do
 normal filled from their seeds. This script scores, on large validation clouds (``heldout.val_specs``
 and the validation CAD parts, sampled to ``--points`` at each ``--noise``), what those points get: the
 seeds' average (no picking) or ``pick_seed_normals`` with each (k, gain) of the grid, when the budget
-reaches a fraction (``--reached``) of the points to refine, in the order ``predict_sparse`` runs them.
+reaches a fraction (``--reached``) of the points to refine, in the order ``predict_sparse`` runs them
+(``sparse.refine_order``).
 The network runs once per cloud, at the weights' seed lattice and at 4,000 random points (the
 refined points' normals; with the seeds' views), kept under ``--cache``. CND is scored before the
 normal filter, and where none of the points to refine is reached also after it, as the weights' filter
@@ -72,15 +73,6 @@ def picked_fill(points, seeds, seed_normals, rows, threshold, rule):
     return fill, spread, hard, picked
 
 
-def budget_order(hard, spread, picked):
-    """``hard`` (sorted indices) in the order a deadline refines them: those no seed fits first, then the
-    rest, each by largest spread (``predict_sparse``); without ``picked``, by spread alone."""
-    by_spread = np.argsort(-spread[hard], kind="stable")
-    if picked is None:
-        return hard[by_spread]
-    return hard[np.concatenate([by_spread[~picked[by_spread]], by_spread[picked[by_spread]]])]
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, default=500_000)
@@ -99,7 +91,7 @@ def main():
     from cmgpipe.models.cmgnet.data import load_sources
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
     from cmgpipe.models.cmgnet.runtime import tune_allocator
-    from cmgpipe.models.cmgnet.sparse import fill_from_seeds, lattice_seeds, refine_threshold
+    from cmgpipe.models.cmgnet.sparse import fill_from_seeds, lattice_seeds, refine_order, refine_threshold
 
     tune_allocator()
     est = CMGNetEstimator(device="cpu", normal_filter=False)
@@ -122,7 +114,7 @@ def main():
         rows = []
         for rule in rules:
             base, spread, hard, picked = picked_fill(c.points, seeds, seed_normals, q, thr, rule)
-            order = budget_order(hard, spread, picked)
+            order = hard[refine_order(spread[hard], np.zeros(len(hard), bool) if picked is None else picked)]
             row = []
             for f in reached:
                 n = base.copy()

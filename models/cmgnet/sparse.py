@@ -126,11 +126,10 @@ def predict_sparse(
         refined = len(hard)
     else:
         normals[hard], picked = pick_seed_normals(points, seeds, seed_normals, q[hard], normals[hard])
-        by_spread = np.argsort(-spread[hard], kind="stable")
-        order = hard[np.concatenate([by_spread[~picked[by_spread]], by_spread[picked[by_spread]]])]
+        order = refine_order(spread[hard], picked)
         # the first chunk sized as if a refined point cost twice a seed: edges get more views
-        refined = refine_until(run, q, normals, order, deadline, 2 * rate)
-        picked_kept = int(picked.sum()) - int(picked[np.searchsorted(hard, order[:refined])].sum())
+        refined = refine_until(run, q, normals, hard[order], deadline, 2 * rate)
+        picked_kept = int(picked[order[refined:]].sum())
     skipped = len(hard) - refined
     if skipped:
         log.warning(
@@ -162,6 +161,14 @@ def predict_sparse(
             seed_picked=picked_kept,
         )
     return normals
+
+
+def refine_order(spread: np.ndarray, picked: np.ndarray) -> np.ndarray:
+    """(H,) positions of the points to refine, with their (H,) ``spread`` and (H,) bool ``picked`` (a seed's
+    normal taken), in the order a deadline refines them: those that took none first, then the others,
+    each by largest spread (ties in their given order)."""
+    by_spread = np.argsort(-np.asarray(spread), kind="stable")
+    return np.concatenate([by_spread[~picked[by_spread]], by_spread[picked[by_spread]]])
 
 
 def pick_seed_normals(
