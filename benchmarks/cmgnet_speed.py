@@ -18,10 +18,12 @@ chose; ``--no-million`` skips it,
 ``--million-only`` runs only it). ``--time-budget S`` adds the same cloud under
 ``CMGNetEstimator(time_budget=S)`` (``budget_1m_*``, with the points to refine the time skipped and
 how many of those took a seed's normal; ``--no-default`` leaves out the default run). The 1M-point
-cloud is fandisk at noise 0.006 (``--million-noise`` another level, e.g. 0 for a clean scan).
+cloud is fandisk at noise 0.006 (``--million-noise`` another level, e.g. 0 for a clean scan). The
+network on every point at the 4,000 points (1,000 s or more here) is kept under ``--reference-cache DIR``
+when given, keyed by a digest of the cloud's points and of the weights file (``all_points_1m_cached``).
 
     python benchmarks/cmgnet_speed.py [--json] [--quick] [--no-million | --million-only]
-        [--time-budget S] [--million-noise 0.006] [--weights-fast PATH]
+        [--time-budget S] [--million-noise 0.006] [--weights-fast PATH] [--reference-cache DIR]
 """
 
 from __future__ import annotations
@@ -90,25 +92,53 @@ def network_rows(est, pts, q) -> int:
     return len(query_rings(pts, q, int(smooth["k"]), int(smooth["iterations"]))[0][-1])
 
 
-def million(wpath, time_budget=None, default=True, noise=0.006) -> dict:
+def digest(data: bytes) -> str:
+    import hashlib
+
+    return hashlib.sha256(data).hexdigest()[:12]
+
+
+def all_points_reference(wpath, pts, q, cache=None):
+    """((Q, 3) normals, seconds, cached) of the network on every point (default views) at ``q`` of (N, 3)
+    ``pts``; kept under ``cache`` (a folder) by digests of the points and the weights file, the seconds
+    those of the run that computed them."""
+    from pathlib import Path
+
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+
+    name = f"all_points_{digest(np.ascontiguousarray(pts).tobytes())}_{digest(Path(wpath).read_bytes())}.npz"
+    f = Path(cache) / name if cache else None
+    if f and f.exists():
+        z = np.load(f)
+        return z["normals"], float(z["seconds"]), True
+    t = time.perf_counter()
+    dense = CMGNetEstimator(weights=str(wpath), device="cpu", seeds=1.0).estimate(pts, q)
+    seconds = time.perf_counter() - t
+    if f:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(f, normals=dense, seconds=seconds)
+    return dense, seconds, False
+
+
+def million(wpath, time_budget=None, default=True, noise=0.006, cache=None) -> dict:
     """The shipped default on 1M points of fandisk (at ``noise``): seconds, network fraction, and CND
     against the network on every point with the default views, both at 4,000 random points; with
-    ``time_budget`` the same under that budget (``budget_1m_*``; ``default=False``: only that)."""
+    ``time_budget`` the same under that budget (``budget_1m_*``; ``default=False``: only that).
+    ``cache``: a folder for the every-point reference (``all_points_reference``)."""
     from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
     from cmgpipe.models.cmgnet.weights import default_views
 
     pts, ref = noisy_fandisk(1_000_000, noise)
     q = np.sort(np.random.default_rng(3).choice(len(pts), 4000, replace=False))
-    t = time.perf_counter()
+    dense, dense_seconds, cached = all_points_reference(wpath, pts, q, cache)
     every = CMGNetEstimator(weights=str(wpath), device="cpu", seeds=1.0)
-    dense = every.estimate(pts, q)
-    dense_seconds = time.perf_counter() - t
     cnd_dense = rms(unoriented_angles_deg(dense, ref[q]))
     res = {
         "million_noise": noise,
         "all_points_1m_cnd_deg": cnd_dense,
         "all_points_1m_seconds_estimate": dense_seconds * len(pts) / network_rows(every, pts, q),
+        "all_points_1m_cached": cached,
     }
     runs = (["default"] if default else []) + (["budget"] if time_budget else [])
     for run in runs:
@@ -154,6 +184,7 @@ def main():
     ap.add_argument("--time-budget", type=float, help="also the 1M-point cloud under this time budget (s)")
     ap.add_argument("--no-default", action="store_true", help="with --time-budget: skip the 1M default run")
     ap.add_argument("--million-noise", type=float, default=0.006, help="the 1M-point cloud's noise level")
+    ap.add_argument("--reference-cache", help="a folder keeping the 1M-point every-point reference")
     a = ap.parse_args()
     if a.million_only:
         from cmgpipe.models.cmgnet.runtime import tune_allocator
@@ -163,7 +194,11 @@ def main():
         res = {
             "matmul_gflops": matmul_gflops(),
             **million(
-                a.weights_fast or shipped_weights("fast"), a.time_budget, not a.no_default, a.million_noise
+                a.weights_fast or shipped_weights("fast"),
+                a.time_budget,
+                not a.no_default,
+                a.million_noise,
+                a.reference_cache,
             ),
         }
         print(json.dumps(res) if a.json else "\n".join(f"{k}: {v:.4g}" for k, v in res.items()))
@@ -273,7 +308,7 @@ def main():
             "cnd_deg": rms(unoriented_angles_deg(n, ref[qv])),
         }
     if wpath and not a.no_million:
-        res.update(million(wpath, a.time_budget, not a.no_default, a.million_noise))
+        res.update(million(wpath, a.time_budget, not a.no_default, a.million_noise, a.reference_cache))
     if a.json:
         print(json.dumps(res))
         return

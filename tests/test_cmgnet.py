@@ -918,3 +918,37 @@ def test_run_record_gives_the_estimators_decisions(tmp_path):
         assert json.loads(report.to_json())["stages"][0]["details"]["normal_filter"] is filtered
     _, report = Pipeline([("n", EstimateNormals("pca"))]).run(State(cloud=PointCloud(noisy)))
     assert report.stages[0].details == {} and "(" not in report.stages[0].summary
+
+
+@pytest.mark.parametrize("whole_cloud", [True, False])
+def test_a_time_budget_leaves_the_normal_filter_its_timed_passes(monkeypatch, whole_cloud):
+    from cmgpipe.geometry import normal_filter
+    from cmgpipe.models.cmgnet import estimator as est_mod
+    from cmgpipe.models.cmgnet.estimator import FILTER_MARGIN, CMGNetEstimator
+
+    pts = sphere_points(3000)
+    q = None if whole_cloud else np.arange(0, 3000, 50)
+    seen = {}
+    monkeypatch.setattr(est_mod.time, "perf_counter", lambda: 100.0)  # a clock standing still
+    monkeypatch.setattr(normal_filter, "pass_seconds_per_row", lambda p, nb, a=30.0: 1e-3)
+
+    def network(self, points, query, stats, index, start):
+        seen["start"], seen["asked"] = start, query
+        rows = np.arange(len(points)) if query is None else query
+        return points[rows] / np.linalg.norm(points[rows], axis=1, keepdims=True)
+
+    monkeypatch.setattr(CMGNetEstimator, "_network_normals", network)
+    settings = {"k": 8, "angle_deg": 30.0, "iterations": 2}
+    budget = CMGNetEstimator(device="cpu", normal_filter=settings, time_budget=60.0)
+    n = budget.estimate(pts, q)
+    rows = 2 * len(pts)  # two passes over every point
+    if not whole_cloud:
+        rings = normal_filter.query_rings(pts, q, 8, 2)[0]
+        rows = len(rings[0]) + len(rings[1])  # the passes' rows: the query, then its ring
+        assert np.array_equal(np.sort(seen["asked"]), rings[2])
+    assert seen["start"] == pytest.approx(100.0 - FILTER_MARGIN * rows * 1e-3)
+    exact = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    filtered = normal_filter.bilateral_normal_filter(pts, exact, **settings)  # the filter still runs
+    assert unoriented_angles_deg(n, filtered if whole_cloud else filtered[q]).max() < 1e-3
+    CMGNetEstimator(device="cpu", normal_filter=settings).estimate(pts, q)
+    assert seen["start"] == 100.0  # no budget: nothing reserved

@@ -2,7 +2,13 @@ import numpy as np
 import pytest
 
 from cmgpipe.geometry.metrics import unoriented_angles_deg
-from cmgpipe.geometry.normal_filter import bilateral_normal_filter, filtered_at
+from cmgpipe.geometry.neighbours import knn
+from cmgpipe.geometry.normal_filter import (
+    bilateral_normal_filter,
+    filtered_at,
+    pass_seconds_per_row,
+    query_rings,
+)
 
 
 def noisy_plane_normals(n=4000, spread_deg=10.0, seed=0):
@@ -59,6 +65,13 @@ def test_query_rows_equal_the_whole_cloud_filter_and_ask_only_for_their_rings(it
     whole = bilateral_normal_filter(pts, nrm, k=8, angle_deg=30, iterations=iterations)[query]
     assert unoriented_angles_deg(at, whole).max() < 1e-3
     assert len(asked) == 1 and asked[0] <= 50 * 8**iterations and asked[0] < len(pts)
+    rings = query_rings(pts, query, 8, iterations)  # tables built ahead (a time budget's order)
+    ahead = filtered_at(pts, query, estimate, k=8, angle_deg=30, iterations=iterations, rings=rings)
+    assert np.array_equal(ahead, at) and asked[1] == asked[0]
+    nb = knn(pts, pts, 8).astype(np.int32)
+    given = bilateral_normal_filter(pts, nrm, k=8, angle_deg=30, iterations=iterations, neighbours=nb)
+    assert np.array_equal(given[query], whole)
+    assert 0 < pass_seconds_per_row(pts, nb) < 1e-3
 
 
 def test_mismatched_normals_are_refused():

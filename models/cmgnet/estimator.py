@@ -21,7 +21,7 @@ FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
 FILTER_NOISE_K = 32  # neighbours of the normal filter's noise gate (the denoise gate's)
 FILTER_DEFAULTS = {"k": 16, "angle_deg": 30.0, "iterations": 1}  # normal_filter=True, weights naming none
 FILTER_SET = {"k", "angle_deg", "iterations"}  # a normal_filter given as settings (tiles: decided per cloud)
-FILTER_SECONDS_PER_POINT = 2e-5  # a budget's time for a 16-neighbour pass (500k points: 8.0 s here, shared)
+FILTER_MARGIN = 1.25  # a time budget leaves the filter's passes this multiple of their timed cost
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
@@ -274,22 +274,36 @@ class CMGNetEstimator:
         ``network_fraction`` (network runs per queried point), ``support_scale``, ``normal_filter``, and
         with sparse inference ``seeds``, ``refined`` and ``threshold_deg``. ``index``:
         ``self.patch_index(points)`` when the caller already built it."""
-        from cmgpipe.geometry.normal_filter import bilateral_normal_filter, filtered_at
+        from cmgpipe.geometry.neighbours import knn
+        from cmgpipe.geometry.normal_filter import (
+            bilateral_normal_filter,
+            filtered_at,
+            pass_seconds_per_row,
+            query_rings,
+        )
 
         start = time.perf_counter()  # a time budget counts from here, torch's first import included
         pts = check_points(points, 3)
         smooth = self.filter_settings(pts, stats)
-        if not smooth:
+        k, passes = int(min(smooth.get("k", 0), len(pts))), int(smooth.get("iterations", 0))
+        if k < 2 or passes < 1:
             return self._network_normals(pts, query, stats, index, start)
-        cost = smooth["k"] * smooth["iterations"] / 16  # in 16-neighbour passes
-        start -= FILTER_SECONDS_PER_POINT * cost * len(pts)  # a time budget leaves the filter its time
+        # The filter's neighbours come first, inside a time budget; its passes are timed and left their time.
+        if query is None:
+            nb = knn(pts, pts, k).astype(np.int32)  # held through the network: half the bytes
+            table, pass_rows = nb, passes * len(pts)
+        else:
+            rings = query_rings(pts, np.asarray(query, np.int64), k, passes)
+            table, pass_rows = rings[1][0], sum(len(r) for r in rings[0][:-1])
+        if self.time_budget is not None:
+            start -= FILTER_MARGIN * pass_rows * pass_seconds_per_row(pts, table, smooth["angle_deg"])
 
         def network(rows):
             return self._network_normals(pts, rows, stats, index, start)
 
         if query is None:
-            return bilateral_normal_filter(pts, network(None), **smooth)
-        return filtered_at(pts, np.asarray(query, np.int64), network, **smooth)
+            return bilateral_normal_filter(pts, network(None), **smooth, neighbours=nb)
+        return filtered_at(pts, np.asarray(query, np.int64), network, **smooth, rings=rings)
 
     def _network_normals(self, points, query, stats, index, start):
         """``estimate`` without the normal filter: the network (sparse where it applies) at ``query``;

@@ -75,17 +75,19 @@ def filtered_at(
     k: int = 16,
     angle_deg: float = 30.0,
     iterations: int = 1,
+    rings: Optional[tuple] = None,
 ) -> np.ndarray:
     """(Q, 3) filtered normals at ``query`` indices of (N, 3) ``points``, the same as
     ``bilateral_normal_filter`` of every point's normals at those rows, where ``estimate(idx)`` gives
     the unfiltered (len(idx), 3) normals and is asked only for the rows the passes read: the query's
-    neighbours, and for each further pass their neighbours (rings grow by up to k per pass)."""
+    neighbours, and for each further pass their neighbours (rings grow by up to k per pass).
+    ``rings``: ``query_rings(points, query, k, iterations)`` when the caller has it."""
     pts = np.asarray(points, np.float32)
     k = int(min(k, len(pts)))
     query = np.asarray(query, np.int64)
     if k < 2 or iterations < 1:
         return estimate(query)
-    rings, tables = query_rings(pts, query, k, iterations)
+    rings, tables = rings or query_rings(pts, query, k, iterations)
     normals = np.zeros((len(pts), 3), np.float32)
     normals[rings[-1]] = estimate(rings[-1])
     for i in range(iterations - 1, -1, -1):
@@ -105,3 +107,17 @@ def query_rings(points: np.ndarray, query: np.ndarray, k: int, iterations: int):
         tables.append(nb)
         rings.append(np.union1d(rings[-1], nb.ravel()))
     return rings, tables
+
+
+def pass_seconds_per_row(points: np.ndarray, nb: np.ndarray, angle_deg: float = 30.0) -> float:
+    """Seconds one filter pass takes per row on this machine now, timed on up to one block of the
+    (R, k) neighbour table ``nb`` of (N, 3) ``points`` (the work does not depend on the normals)."""
+    import time
+
+    m = int(min(len(nb), CHUNK, max(1024, len(nb) // 16)))
+    rows = np.arange(m)
+    normals = np.zeros((len(points), 3), np.float32)
+    normals[:, 2] = 1.0
+    t = time.perf_counter()
+    filter_pass(points, normals, rows, np.asarray(nb[:m]), angle_deg)
+    return (time.perf_counter() - t) / max(m, 1)
