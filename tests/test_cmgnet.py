@@ -445,14 +445,18 @@ def test_picking_a_seed_normal_sharpens_a_clean_crease_and_leaves_a_sphere_avera
 
 
 def test_sparse_inference_under_a_deadline_refines_the_largest_spreads_first(monkeypatch):
+    from cmgpipe.geometry.points import spatial_order
     from cmgpipe.models.cmgnet import sparse
 
     pts, exact = _box_surface(30_000)
     clock = [0.0]
     monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
 
+    asked = []
+
     def oracle(idx):  # exact normals at 1 ms of (fake) time per point
         clock[0] += 1e-3 * len(idx)
+        asked.append(np.asarray(idx))
         return exact[idx]
 
     def picked_fill(seeds, threshold):  # the fill, with the seed normals ``pick_seed_normals`` takes
@@ -480,22 +484,29 @@ def test_sparse_inference_under_a_deadline_refines_the_largest_spreads_first(mon
     assert st["seed_picked"] == np.isin(hard[took], skipped).sum() > 0
     a_skipped = unoriented_angles_deg(n[skipped], exact[skipped])
     assert (a_skipped > 1).mean() < 0.05  # edges the time did not reach took their face's seed normal
+    lattice = spatial_order(pts)[::32]  # 938 points; the first 512 run (and are timed) first
+
+    def thinned(n):  # the timed 512 and n of the other 426, evenly along the curve
+        rest = lattice[512:][np.unique(np.linspace(0, 425, n).round().astype(int))]
+        assert len(rest) == n
+        return np.sort(np.concatenate([lattice[:512], rest]))
+
     clock[0] = 0.0
     late = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=0.5)  # the probe overran
-    coarsest = sparse.lattice_seeds(pts, st["stride"])
-    assert st["refined"] == 0 and len(coarsest) == st["seeds"] >= sparse.MIN_SEEDS and st["stride"] > 32 * 8
-    assert np.allclose(late, picked_fill(coarsest, st["threshold_deg"])[0], atol=1e-6)
+    assert st["refined"] == 0 and st["seeds"] == 512 + sparse.MIN_SEEDS
+    assert st["stride"] == pytest.approx(len(pts) / st["seeds"])
+    assert np.allclose(late, picked_fill(thinned(sparse.MIN_SEEDS), st["threshold_deg"])[0], atol=1e-6)
     clock[0] = 0.0
     ample = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=1e9)
     assert np.allclose(ample, free) and st["stride"] == 32  # a deadline never reached changes nothing
     # seeds that would overrun: timing the first 512 says the other 426 need 0.426 s, more than the
-    # 0.388 s left, so every 2nd lattice point: 469 seeds, the 256 timed ones among them kept
-    clock[0] = 0.0
-    coarse = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=0.9)
-    assert st["stride"] == 64 and st["seeds"] == len(sparse.lattice_seeds(pts, 64))
+    # 0.388 s left; 95 % of it affords 368 of them, spread along the curve
+    clock[0], asked[:] = 0.0, []
+    thin = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=0.9)
+    kept = thinned(368)
+    assert st["seeds"] == len(kept) and np.array_equal(np.sort(np.concatenate(asked[:3])), kept)
+    assert np.allclose(thin[kept], exact[kept])
     assert clock[0] <= 0.9 + 1e-9 and st["network_fraction"] * len(pts) - st["seeds"] == st["refined"] > 0
-    s64 = sparse.lattice_seeds(pts, 64)
-    assert np.allclose(coarse[s64], exact[s64])  # the coarser lattice's seeds, each run once
 
 
 def test_a_run_summary_says_what_a_time_budget_left_unrefined(monkeypatch):

@@ -54,8 +54,8 @@ class CMGNetEstimator:
             first; a bound on the time); None: the weights' metadata, else no bound.
         time_budget: seconds for one ``estimate`` call (tiled runs share it among tiles): sparse inference
             at any cloud size, the refined points largest spread first until the time is spent; the
-            rest keep their filled normals; a coarser seed lattice where timing the first seeds says
-            the lattice would not fit in the budget.
+            rest keep their filled normals; the seed lattice thinned to what the time affords where
+            timing the first seeds says it would not fit in the budget.
         support_scale: the patch's area against the weights' (``models/cmgnet/support.py``): above 1,
             patches from a subsample keeping 1/``support_scale`` of the points; below 1, each patch spans
             ``support_scale`` × the weights' neighbour ranks (at least the dense patch of ``patch_size``

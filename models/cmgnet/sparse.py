@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 FILL_K = 6  # seeds each filled point averages
 FIRST_CHUNK, CHUNK = 512, 4096  # refined points per network call under a deadline (the first times it)
 WARM_UP = 32  # seeds run before the timed ones (first calls pay one-off set-up costs)
-MIN_SEEDS = 64  # the coarsest lattice a deadline can ask for
+MIN_SEEDS = 64  # the fewest of the untimed lattice points a deadline keeps (spread over the cloud)
 DEADLINE_MARGIN = 0.95  # the last chunk plans on 95 % of the time left (its rate varies, calls cost extra)
 PICK_K = 32  # cloud neighbours a seed normal's plane is fitted to (benchmarks/select_budget_fill.py)
 PICK_GAIN = 10.0  # how many times better than the averaged normal's a seed's fit must be to replace it
@@ -102,12 +102,12 @@ def predict_sparse(
     (len, 3) normals`` (the network) on the lattice seeds and on the filled points whose spread
     reaches ``refine_threshold`` (at most ``refine_max`` of them; ``predict_refined`` there when
     given, e.g. the network with fewer views). ``deadline`` (a ``time.perf_counter()`` value): the
-    seeds' lattice is coarsened if timing its first seeds says it would overrun (``budget_seeds``); the
+    seeds' lattice is thinned if timing its first seeds says it would overrun (``budget_seeds``); the
     points to refine first try their seeds' own normals (``pick_seed_normals``), then those that took
     none run largest spread first, then the others, in chunks, stopping before the chunk that the last
     chunk's rate says would end past it; the rest keep their picked or filled normals. ``stats`` receives
-    ``network_fraction`` (points that ran the network, per query point), ``seeds``, ``stride``,
-    ``refined`` and ``threshold_deg`` (and with a deadline ``refine_skipped``: points past it, and
+    ``network_fraction`` (points that ran the network, per query point), ``seeds``, ``stride`` (points
+    per seed), ``refined`` and ``threshold_deg`` (and with a deadline ``refine_skipped``: points past it, and
     ``seed_picked``: those of them that took a seed's normal, ``pick_seed_normals``)."""
     q = np.asarray(query, np.int64)
     if deadline is None:
@@ -140,7 +140,7 @@ def predict_sparse(
             picked_kept,
         )
     log.info(
-        "cmgnet: network on %d seeds (1 in %d points) and %d points whose seeds disagree by >= %.1f° "
+        "cmgnet: network on %d seeds (1 in %.0f points) and %d points whose seeds disagree by >= %.1f° "
         "(%.1f%% of %d queried points); the rest filled from their %d nearest seeds",
         len(seeds),
         stride,
@@ -213,37 +213,40 @@ def pick_seed_normals(
 
 def budget_seeds(
     predict, points: np.ndarray, stride: int, deadline: float
-) -> Tuple[np.ndarray, np.ndarray, int, float]:
+) -> Tuple[np.ndarray, np.ndarray, float, float]:
     """The lattice seeds of ``stride`` and ``predict``'s normals at them → ((S,) sorted seeds, (S, 3)
-    normals, stride, seconds per seed), coarsened to ``stride`` × m when the rate of the first
-    ``FIRST_CHUNK`` seeds (after ``WARM_UP`` untimed ones) says the rest would not fit in the time
-    left before ``deadline`` (m as small as fits, at least ``MIN_SEEDS`` seeds). Every m-th lattice
-    point along the curve is the coarser lattice, so the seeds already run that belong to it are
-    kept."""
+    normals, points per seed, seconds per seed). The first ``FIRST_CHUNK`` lattice points are run first
+    (timed after ``WARM_UP`` untimed ones); when their rate says the rest would not fit in the time left
+    before ``deadline``, the rest are thinned evenly along the curve to as many as ``DEADLINE_MARGIN`` of
+    that time affords (at least ``MIN_SEEDS``): the lattice loses only the seeds the time lacks."""
     lattice = spatial_order(points)[:: max(1, int(stride))]
-    probe = lattice[:FIRST_CHUNK]
+    probe, rest = lattice[:FIRST_CHUNK], lattice[FIRST_CHUNK:]
     warm = predict(probe[:WARM_UP])
     t = time.perf_counter()
     timed = predict(probe[WARM_UP:]) if len(probe) > WARM_UP else np.zeros((0, 3))
     rate = (time.perf_counter() - t) / max(len(probe) - WARM_UP, 1)
-    probe_normals = np.concatenate([np.asarray(warm), np.asarray(timed)])
-    need, left = rate * (len(lattice) - len(probe)), deadline - time.perf_counter()
-    m = 1
+    need, left = rate * len(rest), deadline - time.perf_counter()
     if need > left:
-        m = int(np.ceil(need / max(left, 1e-9)))
-        m = max(1, min(m, len(lattice) // MIN_SEEDS))
+        rest = thin_along(rest, int(DEADLINE_MARGIN * max(left, 0.0) / max(rate, 1e-12)))
         log.warning(
-            "cmgnet: time budget: seeds 1 in %d points (1 in %d would take about %.1f s more)",
-            stride * m,
-            stride,
+            "cmgnet: time budget: %d seeds, 1 in %.0f points (the whole lattice of %d would take about "
+            "%.1f s more)",
+            len(probe) + len(rest),
+            len(points) / (len(probe) + len(rest)),
+            len(lattice),
             need,
         )
-    seeds = lattice[::m]
-    known = -(-len(probe) // m)  # the probe's points at multiples of m lead the coarser lattice
-    rest = seeds[known:]
-    normals = np.concatenate([probe_normals[::m], predict(rest) if len(rest) else np.zeros((0, 3))])
+    seeds = np.concatenate([probe, rest])
+    normals = [warm, timed, predict(rest) if len(rest) else np.zeros((0, 3))]
     o = np.argsort(seeds)
-    return seeds[o], normals[o].astype(np.float32), int(stride) * m, rate
+    spacing = float(stride) if len(seeds) == len(lattice) else len(points) / len(seeds)
+    return seeds[o], np.concatenate([np.asarray(x) for x in normals])[o].astype(np.float32), spacing, rate
+
+
+def thin_along(rows: np.ndarray, n: int) -> np.ndarray:
+    """``n`` of the (R,) ``rows`` (at least ``MIN_SEEDS``, at most all), evenly spaced in their order."""
+    n = int(min(len(rows), max(n, MIN_SEEDS)))
+    return rows[np.unique(np.linspace(0, len(rows) - 1, n).round().astype(np.int64))] if n else rows[:0]
 
 
 def refine_until(
