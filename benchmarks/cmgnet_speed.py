@@ -19,7 +19,7 @@ chose; ``--no-million`` skips it,
 ``CMGNetEstimator(time_budget=S)`` (``budget_1m_*``, with the points to refine the time skipped and
 how many of those took a seed's normal; ``--no-default`` leaves out the default run). The 1M-point
 cloud is fandisk at noise 0.006 (``--million-noise`` another level, e.g. 0 for a clean scan). The
-network on every point at the 4,000 points (1,000 s or more here) is kept under ``--reference-cache DIR``
+network on every point at the 4,000 points (about 800 s here) is kept under ``--reference-cache DIR``
 when given, keyed by a digest of the cloud's points and of the weights file (``all_points_1m_cached``).
 
     python benchmarks/cmgnet_speed.py [--json] [--quick] [--no-million | --million-only]
@@ -92,22 +92,19 @@ def network_rows(est, pts, q) -> int:
     return len(query_rings(pts, q, int(smooth["k"]), int(smooth["iterations"]))[0][-1])
 
 
-def digest(data: bytes) -> str:
-    import hashlib
-
-    return hashlib.sha256(data).hexdigest()[:12]
-
-
 def all_points_reference(wpath, pts, q, cache=None):
     """((Q, 3) normals, seconds, cached) of the network on every point (default views) at ``q`` of (N, 3)
     ``pts``; kept under ``cache`` (a folder) by digests of the points and the weights file, the seconds
     those of the run that computed them."""
+    import hashlib
     from pathlib import Path
 
+    from cmgpipe.core.io import atomic_path
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.weights import sha256
 
-    name = f"all_points_{digest(np.ascontiguousarray(pts).tobytes())}_{digest(Path(wpath).read_bytes())}.npz"
-    f = Path(cache) / name if cache else None
+    points_digest = hashlib.sha256(np.ascontiguousarray(pts).tobytes()).hexdigest()[:12]
+    f = Path(cache) / f"all_points_{points_digest}_{sha256(wpath)[:12]}.npz" if cache else None
     if f and f.exists():
         z = np.load(f)
         return z["normals"], float(z["seconds"]), True
@@ -115,8 +112,8 @@ def all_points_reference(wpath, pts, q, cache=None):
     dense = CMGNetEstimator(weights=str(wpath), device="cpu", seeds=1.0).estimate(pts, q)
     seconds = time.perf_counter() - t
     if f:
-        f.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(f, normals=dense, seconds=seconds)
+        with atomic_path(f) as tmp:  # an interrupted run leaves no partial cache file
+            np.savez(tmp, normals=dense, seconds=seconds)
     return dense, seconds, False
 
 

@@ -293,7 +293,8 @@ class CMGNetEstimator:
             nb = knn(pts, pts, k).astype(np.int32)  # held through the network: half the bytes
             table, pass_rows = nb, passes * len(pts)
         else:
-            rings = query_rings(pts, np.asarray(query, np.int64), k, passes)
+            q = np.asarray(query, np.int64)
+            rings = query_rings(pts, q, k, passes)
             table, pass_rows = rings[1][0], sum(len(r) for r in rings[0][:-1])
         if self.time_budget is not None:
             start -= FILTER_MARGIN * pass_rows * pass_seconds_per_row(pts, table, smooth["angle_deg"])
@@ -303,7 +304,7 @@ class CMGNetEstimator:
 
         if query is None:
             return bilateral_normal_filter(pts, network(None), **smooth, neighbours=nb)
-        return filtered_at(pts, np.asarray(query, np.int64), network, **smooth, rings=rings)
+        return filtered_at(pts, q, network, **smooth, rings=rings)
 
     def _network_normals(self, points, query, stats, index, start):
         """``estimate`` without the normal filter: the network (sparse where it applies) at ``query``;

@@ -246,7 +246,7 @@ def budget_seeds(
 def thin_along(rows: np.ndarray, n: int) -> np.ndarray:
     """``n`` of the (R,) ``rows`` (at least ``MIN_SEEDS``, at most all), evenly spaced in their order."""
     n = int(min(len(rows), max(n, MIN_SEEDS)))
-    return rows[np.unique(np.linspace(0, len(rows) - 1, n).round().astype(np.int64))] if n else rows[:0]
+    return rows[np.unique(np.linspace(0, len(rows) - 1, n).round().astype(np.int64))]
 
 
 def refine_until(
