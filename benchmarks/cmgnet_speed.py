@@ -167,6 +167,8 @@ def million(wpath, time_budget=None, default=True, noise=0.006, cache=None) -> d
                 budget_1m_time_budget=time_budget,
                 budget_1m_refine_skipped=st["refine_skipped"],
                 budget_1m_seed_picked=st["seed_picked"],
+                budget_1m_fallback_kept=st["fallback_kept"],
+                budget_1m_fallback_noise_ratio=st.get("fallback_noise_ratio"),
             )
     return res
 

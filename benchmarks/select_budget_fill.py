@@ -73,6 +73,20 @@ def picked_fill(points, seeds, seed_normals, rows, threshold, rule):
     return fill, spread, hard, picked
 
 
+def reached_cnd(base, order, n_hard, dense, truth, reached) -> list:
+    """CND of (Q, 3) ``base`` normals against (Q, 3) ``truth`` when the network (``dense``) replaces
+    them at the first fraction f of the ``n_hard`` positions in ``order``, one figure per f in ``reached``."""
+    from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
+
+    out = []
+    for f in reached:
+        n = base.copy()
+        top = order[: int(round(f * n_hard))]
+        n[top] = dense[top]
+        out.append(rms(unoriented_angles_deg(n, truth)))
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, default=500_000)
@@ -115,12 +129,7 @@ def main():
         for rule in rules:
             base, spread, hard, picked = picked_fill(c.points, seeds, seed_normals, q, thr, rule)
             order = hard[refine_order(spread[hard], np.zeros(len(hard), bool) if picked is None else picked)]
-            row = []
-            for f in reached:
-                n = base.copy()
-                top = order[: int(round(f * len(hard)))]
-                n[top] = dense[top]
-                row.append(rms(unoriented_angles_deg(n, c.cnd[q])))
+            row = reached_cnd(base, order, len(hard), dense, c.cnd[q], reached)
             if smooth:
                 n = filtered_at(
                     c.points,

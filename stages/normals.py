@@ -95,6 +95,11 @@ def _facts(stats: dict) -> str:
         out.append(
             f"time budget: {stats['refine_skipped']} points to refine not reached, "
             f"{stats.get('seed_picked', 0)} of them took a seed's normal"
+            + (
+                f", {stats['fallback_kept']} their patch support's plane"
+                if stats.get("fallback_kept")
+                else ""
+            )
         )
     if stats.get("tiles"):
         out.append(f"{stats['tiles']} tiles")

@@ -529,6 +529,104 @@ def test_a_run_summary_says_what_a_time_budget_left_unrefined(monkeypatch):
     assert "time budget" not in _facts({**st, "refine_skipped": 0})
 
 
+def test_support_pca_normals_fit_a_noisy_plane_in_space_and_read_only_the_kept_points():
+    from cmgpipe.geometry.neighbours import pca_normals_from_neighbors
+    from cmgpipe.models.cmgnet.patches import support_pca_normals
+
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-1, 1, (20_000, 2)), rng.normal(0, 0.01, 20_000)].astype(np.float32)
+    q = np.flatnonzero(np.abs(pts[:, :2]).max(1) < 0.8)[:500]
+    index = PatchIndex(pts)
+    n = support_pca_normals(index, q, 400, chunk=128)
+    assert n.dtype == np.float32 and unoriented_angles_deg(n, np.tile([0, 0, 1.0], (len(q), 1))).max() < 3
+    few = support_pca_normals(index, q, 8)  # 8 noisy points do not make a plane
+    assert unoriented_angles_deg(few, np.tile([0, 0, 1.0], (len(q), 1))).mean() > 10
+    index.geodesic = 10  # patches along the graph; the support's plane stays in space
+    assert np.array_equal(support_pca_normals(index, q[:50], 400), n[:50])
+    keep = rng.random(len(pts)) < 0.25
+    kept = PatchIndex(pts, keep=keep)
+    got = support_pca_normals(kept, q[:20], 50)
+    for row, i in zip(got, q[:20]):
+        others = np.flatnonzero(keep & (np.arange(len(pts)) != i))
+        near = others[np.argsort(np.linalg.norm(pts[others] - pts[i], axis=1))[:49]]
+        want = pca_normals_from_neighbors(pts[np.r_[i, near]][None])[0]
+        assert unoriented_angles_deg(row[None], want[None])[0] < 1e-3
+
+
+def test_a_time_budget_gives_the_points_it_leaves_unrefined_the_fallback_first(monkeypatch):
+    from cmgpipe.models.cmgnet import sparse
+    from cmgpipe.stages.normals import _facts
+
+    pts, exact = _box_surface(30_000)
+    clock = [0.0]
+    monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
+    marker = np.array([[0.6, 0.8, 0.0]], np.float32)
+    asked = []
+
+    def oracle(idx):  # exact normals at 1 ms of (fake) time per point
+        clock[0] += 1e-3 * len(idx)
+        return exact[idx]
+
+    def fallback(idx):  # a marked normal at 10 µs per point
+        clock[0] += 1e-5 * len(idx)
+        asked.append(np.asarray(idx))
+        return np.repeat(marker, len(idx), axis=0)
+
+    q = np.arange(len(pts))
+    seeds = sparse.lattice_seeds(pts, 32)
+    fill, spread = sparse.fill_from_seeds(pts, seeds, exact[seeds], q)
+    hard = np.flatnonzero(spread >= 12.0)
+    picked, took = sparse.pick_seed_normals(pts, seeds, exact[seeds], hard, fill[hard])
+    by_spread = np.argsort(-spread[hard], kind="stable")
+    unpicked = hard[by_spread[~took[by_spread]]]  # the fallback's order: largest spread first
+    deadline = len(seeds) * 1e-3 + 0.05 + 1e-5 * len(unpicked)
+    st = {}
+    n = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=deadline, fallback=fallback)
+    assert np.array_equal(np.sort(np.concatenate(asked)), np.sort(unpicked))  # each once, no others
+    reached = unpicked[: st["refined"]]
+    assert 0 < st["refined"] < len(unpicked) and np.allclose(n[reached], exact[reached])
+    assert np.allclose(n[unpicked[st["refined"] :]], marker)
+    assert st["fallback_kept"] == len(unpicked) - st["refined"]
+    assert np.allclose(n[hard[took]], picked[took])  # picked points keep their seed's normal
+    assert f", {st['fallback_kept']} their patch support's plane" in _facts(st)
+    clock[0], asked[:] = 0.0, []
+    sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=0.5, fallback=fallback)
+    assert asked == [] and st["fallback_kept"] == 0  # no time left after the seeds: no fallback either
+    clock[0] = 0.0
+    free = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, fallback=fallback)
+    assert asked == [] and np.allclose(free, sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0))
+
+
+def test_the_budget_fallback_runs_on_clouds_as_noisy_as_the_weights_gate(tmp_path):
+    from cmgpipe.geometry.neighbours import cloud_noise_ratio
+    from cmgpipe.models.cmgnet.estimator import FILTER_NOISE_K, CMGNetEstimator
+    from cmgpipe.models.cmgnet.patches import support_pca_normals
+
+    m = CMGNet(get_preset("fast")).eval()
+    sp = sphere_points(5000)
+    noisy = sp + np.random.default_rng(2).normal(0, 0.02, sp.shape).astype(np.float32)
+    ratio = cloud_noise_ratio(noisy, FILTER_NOISE_K)
+    assert ratio > 10 * cloud_noise_ratio(sp, FILTER_NOISE_K)
+    for name, gate in (("none", None), ("low", ratio / 2), ("high", ratio * 2)):
+        meta = {"inference": {"views": 1}}
+        if gate is not None:
+            meta["inference"]["budget_fallback"] = {"method": "support_pca", "min_noise_ratio": gate}
+        save_weights(tmp_path / f"{name}.pt", m, "fast", meta)
+    est = {
+        k: CMGNetEstimator(weights=str(tmp_path / f"{k}.pt"), device="cpu") for k in ("none", "low", "high")
+    }
+    index = est["low"].patch_index(noisy)
+    st = {}
+    fb = est["low"]._budget_fallback(noisy, est["low"].load()[1], index, st)
+    assert st["fallback_noise_ratio"] == pytest.approx(ratio)
+    rows = np.arange(0, 5000, 97)
+    plane = fb(rows)  # the plane of the network's whole support: on a sphere, about the radius
+    assert np.array_equal(plane, support_pca_normals(index, rows, m.cfg.neighbours_needed))
+    assert unoriented_angles_deg(plane, sp[rows]).mean() < 5
+    assert est["high"]._budget_fallback(noisy, est["high"].load()[1], index, {}) is None
+    assert est["none"]._budget_fallback(noisy, est["none"].load()[1], index, {}) is None
+
+
 def test_sparse_cmgnet_estimator_follows_the_weights_metadata_and_dense_on_request(tmp_path):
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
 

@@ -21,7 +21,9 @@ FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
 FILTER_NOISE_K = 32  # neighbours of the normal filter's noise gate (the denoise gate's)
 FILTER_DEFAULTS = {"k": 16, "angle_deg": 30.0, "iterations": 1}  # normal_filter=True, weights naming none
 FILTER_SET = {"k", "angle_deg", "iterations"}  # a normal_filter given as settings (tiles: decided per cloud)
-FILTER_MARGIN = 1.25  # a time budget leaves the filter's passes this multiple of their timed cost
+FILTER_MARGIN = (
+    1.5  # a time budget leaves the filter's passes this multiple of their timed cost (1M: 1.26 taken)
+)
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
@@ -54,8 +56,10 @@ class CMGNetEstimator:
             first; a bound on the time); None: the weights' metadata, else no bound.
         time_budget: seconds for one ``estimate`` call (tiled runs share it among tiles): sparse inference
             at any cloud size, the refined points largest spread first until the time is spent; the
-            rest keep their filled normals; the seed lattice thinned to what the time affords where
-            timing the first seeds says it would not fit in the budget.
+            rest keep their filled normals, a seed's where its plane fits far better, or on clouds at least
+            as noisy as the weights' ``inference.budget_fallback`` gate the PCA plane of their patch
+            support; the seed lattice thinned to what the time affords where timing the first seeds says
+            it would not fit in the budget.
         support_scale: the patch's area against the weights' (``models/cmgnet/support.py``): above 1,
             patches from a subsample keeping 1/``support_scale`` of the points; below 1, each patch spans
             ``support_scale`` × the weights' neighbour ranks (at least the dense patch of ``patch_size``
@@ -353,6 +357,7 @@ class CMGNetEstimator:
         def network(n_views):
             return lambda idx: predict_cloud(model, pts, idx, batch, **dict(kw, views=n_views))
 
+        fallback = self._budget_fallback(pts, meta, index, stats) if self.time_budget is not None else None
         return predict_sparse(
             network(seed_views),
             pts,
@@ -362,4 +367,24 @@ class CMGNetEstimator:
             stats=stats,
             predict_refined=network(refine_views),
             deadline=None if self.time_budget is None else start + self.time_budget,
+            fallback=fallback,
         )
+
+    def _budget_fallback(self, points, meta, index, stats):
+        """What a time budget's unreached points take before the network refines them: the PCA normal of
+        their patch support (``patches.support_pca_normals``) on clouds whose noise ratio reaches the weights'
+        ``inference.budget_fallback``; None elsewhere. ``stats`` receives ``fallback_noise_ratio``."""
+        from cmgpipe.geometry.neighbours import cloud_noise_ratio
+        from cmgpipe.models.cmgnet.patches import support_pca_normals
+        from cmgpipe.models.cmgnet.weights import default_budget_fallback
+
+        gate = default_budget_fallback(meta)
+        if gate is None or len(points) < 3:
+            return None
+        ratio = cloud_noise_ratio(points, FILTER_NOISE_K)
+        if stats is not None:
+            stats["fallback_noise_ratio"] = ratio
+        if ratio < gate:
+            return None
+        k = index.support or self.load()[0].cfg.neighbours_needed
+        return lambda rows: support_pca_normals(index, rows, k)

@@ -31,8 +31,9 @@ class PatchIndex:
         tree_points = self.points if self.kept is None else self.points[self.kept]
         self._tree = cKDTree(tree_points, balanced_tree=False, compact_nodes=False)
 
-    def neighbors(self, query: np.ndarray, k: int) -> np.ndarray:
-        """(Q,) query indices → (Q, k) int64 nearest-first neighbour indices (query first)."""
+    def neighbors(self, query: np.ndarray, k: int, euclidean: bool = False) -> np.ndarray:
+        """(Q,) query indices → (Q, k) int64 nearest-first neighbour indices (query first);
+        ``euclidean``: nearest in space even where patches are gathered geodesically."""
         query = np.asarray(query, np.int64)
         size = len(self.points) if self.kept is None else len(self.kept) + 1
         k = min(int(k), size)
@@ -43,7 +44,7 @@ class PatchIndex:
             idx = np.asarray(idx, np.int64).reshape(len(query), -1)[:, :k]
             # a duplicate point may come before the query itself: put the query at rank 0
             idx[:, 0] = query
-        return self._geodesic_neighbors(query, idx) if self.geodesic and k > 1 else idx
+        return self._geodesic_neighbors(query, idx) if self.geodesic and k > 1 and not euclidean else idx
 
     def halo_reach(self) -> dict:
         """How far a patch reads beyond its k nearest points, as ``tiling.halo_shortfall``'s ``scale`` and
@@ -88,6 +89,20 @@ class PatchIndex:
             order = np.argsort(~other, axis=1, kind="stable")
             out[:, 1:] = np.take_along_axis(idx, order, axis=1)[:, : k - 1]
         return out
+
+
+def support_pca_normals(index: PatchIndex, query: np.ndarray, k: int, chunk: int = 4096) -> np.ndarray:
+    """(Q,) query indices → (Q, 3) float32 PCA normals of each query's ``k`` nearest points in
+    ``index`` (its kept subsample where it has one; in space, not along the graph): the plane of the
+    support a patch of ``k`` neighbour ranks spans, a noise-robust estimate at the network's scale."""
+    from cmgpipe.geometry.neighbours import pca_normals_from_neighbors
+
+    q = np.asarray(query, np.int64)
+    out = np.empty((len(q), 3), np.float32)
+    for s in range(0, len(q), chunk):  # bounded (chunk, k, 3) temporaries
+        nb = index.neighbors(q[s : s + chunk], k, euclidean=True)
+        out[s : s + chunk] = pca_normals_from_neighbors(index.points[nb])
+    return out
 
 
 def normalize_patches(raw: torch.Tensor, frame: str = "canonical") -> Tuple[torch.Tensor, torch.Tensor]:

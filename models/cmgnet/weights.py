@@ -52,6 +52,14 @@ def default_sparse(meta: dict) -> dict:
     return dict(meta.get("inference", {}).get("sparse", {}))
 
 
+def default_budget_fallback(meta: dict) -> Optional[float]:
+    """Noise ratio from which a time budget's unreached points take their patch support's PCA normal
+    (``inference.budget_fallback.min_noise_ratio``, chosen on validation shapes; ``sparse.predict_sparse``'s
+    ``fallback``); None when the entry names none (they keep their filled normals)."""
+    v = meta.get("inference", {}).get("budget_fallback", {}).get("min_noise_ratio")
+    return None if v is None else float(v)
+
+
 def default_support(meta: dict) -> dict:
     """Density-aware patch support an entry's metadata asks for (``inference.support``:
     ``noise_ratio_ref``, ``max_scale``, ``min_scale``, chosen on validation shapes); {} when it names none

@@ -110,8 +110,8 @@ def estimator_options(f):
         metavar="SECONDS",
         help="CMG-Net: normals within about this many seconds (shared among tiles in tiled runs): sparse "
         "inference with a lattice of seeds that fits; where seeds disagree, a point takes the seed "
-        "normal whose plane clearly fits it best, and the others are refined, most disagreeing first, "
-        "until the time is spent.",
+        "normal whose plane clearly fits it best, on noisy clouds the others the plane of the network's "
+        "patch support, and they are refined, most disagreeing first, until the time is spent.",
     )
     @click.option(
         "--geodesic",
