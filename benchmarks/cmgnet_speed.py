@@ -160,6 +160,8 @@ def million(wpath, time_budget=None, default=True, noise=0.006, cache=None) -> d
                 f"{run}_1m_refine_views": refine_views,
                 f"{run}_1m_filter_noise_ratio": st.get("filter_noise_ratio"),
                 f"{run}_1m_normal_filter_k": st.get("normal_filter_k"),
+                f"{run}_1m_support_plane": st.get("support_plane", 0),
+                f"{run}_1m_plane_noise_ratio": st.get("plane_noise_ratio"),
             }
         )
         if run == "budget":
@@ -167,8 +169,6 @@ def million(wpath, time_budget=None, default=True, noise=0.006, cache=None) -> d
                 budget_1m_time_budget=time_budget,
                 budget_1m_refine_skipped=st["refine_skipped"],
                 budget_1m_seed_picked=st["seed_picked"],
-                budget_1m_fallback_kept=st["fallback_kept"],
-                budget_1m_fallback_noise_ratio=st.get("fallback_noise_ratio"),
             )
     return res
 

@@ -91,15 +91,16 @@ def _facts(stats: dict) -> str:
         out.append(f"support ×{stats['support_scale']:.3g}")
     if "network_fraction" in stats and stats["network_fraction"] < 1:
         out.append(f"network on {100 * stats['network_fraction']:.1f} % of the points")
+    plane = stats.get("support_plane", 0)
+    if plane:
+        out.append(
+            f"{plane} points to refine took their patch support's plane, {stats.get('seed_picked', 0)} "
+            "a seed's normal"
+        )
     if stats.get("refine_skipped"):
         out.append(
-            f"time budget: {stats['refine_skipped']} points to refine not reached, "
-            f"{stats.get('seed_picked', 0)} of them took a seed's normal"
-            + (
-                f", {stats['fallback_kept']} their patch support's plane"
-                if stats.get("fallback_kept")
-                else ""
-            )
+            f"time budget: {stats['refine_skipped']} points to refine not reached"
+            + ("" if plane else f", {stats.get('seed_picked', 0)} of them took a seed's normal")
         )
     if stats.get("tiles"):
         out.append(f"{stats['tiles']} tiles")

@@ -553,7 +553,7 @@ def test_support_pca_normals_fit_a_noisy_plane_in_space_and_read_only_the_kept_p
         assert unoriented_angles_deg(row[None], want[None])[0] < 1e-3
 
 
-def test_a_time_budget_gives_the_points_it_leaves_unrefined_the_fallback_first(monkeypatch):
+def test_with_a_support_plane_the_points_no_seed_fits_take_it_and_the_network_refines_none(monkeypatch):
     from cmgpipe.models.cmgnet import sparse
     from cmgpipe.stages.normals import _facts
 
@@ -561,15 +561,16 @@ def test_a_time_budget_gives_the_points_it_leaves_unrefined_the_fallback_first(m
     clock = [0.0]
     monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
     marker = np.array([[0.6, 0.8, 0.0]], np.float32)
-    asked = []
+    asked, planed = [], []
 
     def oracle(idx):  # exact normals at 1 ms of (fake) time per point
         clock[0] += 1e-3 * len(idx)
+        asked.append(np.asarray(idx))
         return exact[idx]
 
-    def fallback(idx):  # a marked normal at 10 µs per point
+    def plane(idx):  # a marked normal at 1 ms per 100 points
         clock[0] += 1e-5 * len(idx)
-        asked.append(np.asarray(idx))
+        planed.append(np.asarray(idx))
         return np.repeat(marker, len(idx), axis=0)
 
     q = np.arange(len(pts))
@@ -578,26 +579,44 @@ def test_a_time_budget_gives_the_points_it_leaves_unrefined_the_fallback_first(m
     hard = np.flatnonzero(spread >= 12.0)
     picked, took = sparse.pick_seed_normals(pts, seeds, exact[seeds], hard, fill[hard])
     by_spread = np.argsort(-spread[hard], kind="stable")
-    unpicked = hard[by_spread[~took[by_spread]]]  # the fallback's order: largest spread first
-    deadline = len(seeds) * 1e-3 + 0.05 + 1e-5 * len(unpicked)
-    st = {}
-    n = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=deadline, fallback=fallback)
-    assert np.array_equal(np.sort(np.concatenate(asked)), np.sort(unpicked))  # each once, no others
-    reached = unpicked[: st["refined"]]
-    assert 0 < st["refined"] < len(unpicked) and np.allclose(n[reached], exact[reached])
-    assert np.allclose(n[unpicked[st["refined"] :]], marker)
-    assert st["fallback_kept"] == len(unpicked) - st["refined"]
-    assert np.allclose(n[hard[took]], picked[took])  # picked points keep their seed's normal
-    assert f", {st['fallback_kept']} their patch support's plane" in _facts(st)
-    clock[0], asked[:] = 0.0, []
-    sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=0.5, fallback=fallback)
-    assert asked == [] and st["fallback_kept"] == 0  # no time left after the seeds: no fallback either
-    clock[0] = 0.0
-    free = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, fallback=fallback)
-    assert asked == [] and np.allclose(free, sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0))
+    unpicked = hard[by_spread[~took[by_spread]]]  # the plane's order: largest spread first
+    assert len(unpicked) > 50
+    for deadline in (None, 1e9):
+        clock[0], asked[:], planed[:], st = 0.0, [], [], {}
+        n = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=deadline, plane=plane)
+        assert np.array_equal(np.sort(np.concatenate(asked)), seeds)  # the network on the seeds alone
+        assert np.array_equal(np.sort(np.concatenate(planed)), np.sort(unpicked))  # each once
+        assert np.allclose(n[unpicked], marker) and np.allclose(n[hard[took]], picked[took])
+        rest = np.setdiff1d(q, hard)
+        assert np.allclose(n[rest], fill[rest])
+        assert st["refined"] == 0 and st["support_plane"] == len(unpicked) and st["refine_skipped"] == 0
+        assert st["seed_picked"] == took.sum() and st["network_fraction"] == len(seeds) / len(pts)
+    assert f"{len(unpicked)} points to refine took their patch support's plane" in _facts(st)
+    assert "time budget" not in _facts(st)
+    # noise: fewer points take a seed's normal; a deadline that leaves the plane time for about half of
+    # the others gives it the largest spreads
+    noisy = pts + np.random.default_rng(1).normal(0, 0.01, pts.shape).astype(np.float32)
+    seeds = sparse.lattice_seeds(noisy, 32)
+    sn = exact[seeds].astype(np.float32)  # as a deadline's seeds come back
+    fill, spread = sparse.fill_from_seeds(noisy, seeds, sn, q)
+    hard = np.flatnonzero(spread >= 12.0)
+    took = sparse.pick_seed_normals(noisy, seeds, sn, hard, fill[hard])[1]
+    by_spread = np.argsort(-spread[hard], kind="stable")
+    unpicked = hard[by_spread[~took[by_spread]]]
+    assert len(unpicked) > 2 * sparse.FIRST_CHUNK
+    clock[0], planed[:] = 0.0, []
+    half = len(seeds) * 1e-3 + 1e-5 * len(unpicked) / 2
+    n = sparse.predict_sparse(oracle, noisy, q, 32, 12.0, 0.0, stats=st, deadline=half, plane=plane)
+    got = st["support_plane"]
+    assert 0.4 * len(unpicked) < got < 0.55 * len(unpicked) and st["refine_skipped"] == len(unpicked) - got
+    assert np.allclose(n[unpicked[:got]], marker) and np.allclose(n[unpicked[got:]], fill[unpicked[got:]])
+    assert f"time budget: {len(unpicked) - got} points to refine not reached" in _facts(st)
+    clock[0], planed[:] = 0.0, []
+    sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=0.5, plane=plane)
+    assert planed == [] and st["support_plane"] == 0  # no time left after the seeds
 
 
-def test_the_budget_fallback_runs_on_clouds_as_noisy_as_the_weights_gate(tmp_path):
+def test_the_support_plane_runs_on_clouds_as_noisy_as_the_weights_gate(tmp_path):
     from cmgpipe.geometry.neighbours import cloud_noise_ratio
     from cmgpipe.models.cmgnet.estimator import FILTER_NOISE_K, CMGNetEstimator
     from cmgpipe.models.cmgnet.patches import support_pca_normals
@@ -607,24 +626,30 @@ def test_the_budget_fallback_runs_on_clouds_as_noisy_as_the_weights_gate(tmp_pat
     noisy = sp + np.random.default_rng(2).normal(0, 0.02, sp.shape).astype(np.float32)
     ratio = cloud_noise_ratio(noisy, FILTER_NOISE_K)
     assert ratio > 10 * cloud_noise_ratio(sp, FILTER_NOISE_K)
+    sparse = {"min_points": 2000, "stride": 20, "refine_deg": 8.0, "refine_rel": 0.0}
     for name, gate in (("none", None), ("low", ratio / 2), ("high", ratio * 2)):
-        meta = {"inference": {"views": 1}}
+        meta = {"inference": {"views": 1, "sparse": sparse}}
         if gate is not None:
-            meta["inference"]["budget_fallback"] = {"method": "support_pca", "min_noise_ratio": gate}
+            meta["inference"]["support_plane"] = {"method": "support_pca", "min_noise_ratio": gate}
         save_weights(tmp_path / f"{name}.pt", m, "fast", meta)
     est = {
         k: CMGNetEstimator(weights=str(tmp_path / f"{k}.pt"), device="cpu") for k in ("none", "low", "high")
     }
     index = est["low"].patch_index(noisy)
     st = {}
-    fb = est["low"]._budget_fallback(noisy, est["low"].load()[1], index, st)
-    assert st["fallback_noise_ratio"] == pytest.approx(ratio)
+    fb = est["low"]._support_plane(noisy, est["low"].load()[1], index, st)
+    assert st["plane_noise_ratio"] == pytest.approx(ratio)
     rows = np.arange(0, 5000, 97)
     plane = fb(rows)  # the plane of the network's whole support: on a sphere, about the radius
     assert np.array_equal(plane, support_pca_normals(index, rows, m.cfg.neighbours_needed))
     assert unoriented_angles_deg(plane, sp[rows]).mean() < 5
-    assert est["high"]._budget_fallback(noisy, est["high"].load()[1], index, {}) is None
-    assert est["none"]._budget_fallback(noisy, est["none"].load()[1], index, {}) is None
+    assert est["high"]._support_plane(noisy, est["high"].load()[1], index, {}) is None
+    assert est["none"]._support_plane(noisy, est["none"].load()[1], index, {}) is None
+    low, high = {}, {}
+    est["low"].estimate(noisy, stats=low)  # sparse (5,000 points, 1 seed in 20), no budget
+    est["high"].estimate(noisy, stats=high)
+    assert low["refined"] == 0 and low["support_plane"] > 0 and low["network_fraction"] == 250 / 5000
+    assert high["refined"] == low["support_plane"] + low["seed_picked"] and high["support_plane"] == 0
 
 
 def test_sparse_cmgnet_estimator_follows_the_weights_metadata_and_dense_on_request(tmp_path):

@@ -48,18 +48,19 @@ class CMGNetEstimator:
             the points, evenly spread (seeds), every other point takes the mean of its nearest seeds'
             normals, and points whose seeds disagree by ``refine_spread`` degrees or more (or by
             ``refine_rel`` × the cloud's median disagreement, whichever is larger; at most
-            ``refine_max`` of the points) get their own network pass. 1: the network on every point.
-            None: the weights' metadata ``inference.sparse`` (chosen on validation shapes) on clouds
-            of at least its ``min_points`` points, else 1.
+            ``refine_max`` of the points) get their own network pass; on clouds at least as noisy as
+            the weights' ``inference.support_plane`` gate they take instead a seed's normal where its
+            plane fits far better, else the PCA plane of their patch support. 1: the network on every
+            point. None: the weights' metadata ``inference.sparse`` (chosen on validation shapes) on
+            clouds of at least its ``min_points`` points, else 1.
         refine_spread: the disagreement above (degrees); None: the weights' metadata, else 12.
         refine_max: at most this fraction of the points get their own pass (the largest spreads
             first; a bound on the time); None: the weights' metadata, else no bound.
         time_budget: seconds for one ``estimate`` call (tiled runs share it among tiles): sparse inference
             at any cloud size, the refined points largest spread first until the time is spent; the
-            rest keep their filled normals, a seed's where its plane fits far better, or on clouds at least
-            as noisy as the weights' ``inference.budget_fallback`` gate the PCA plane of their patch
-            support; the seed lattice thinned to what the time affords where timing the first seeds says
-            it would not fit in the budget.
+            rest keep their filled normals, or a seed's where its plane fits far better; the seed
+            lattice thinned to what the time affords where timing the first seeds says it would not fit
+            in the budget.
         support_scale: the patch's area against the weights' (``models/cmgnet/support.py``): above 1,
             patches from a subsample keeping 1/``support_scale`` of the points; below 1, each patch spans
             ``support_scale`` × the weights' neighbour ranks (at least the dense patch of ``patch_size``
@@ -357,7 +358,6 @@ class CMGNetEstimator:
         def network(n_views):
             return lambda idx: predict_cloud(model, pts, idx, batch, **dict(kw, views=n_views))
 
-        fallback = self._budget_fallback(pts, meta, index, stats) if self.time_budget is not None else None
         return predict_sparse(
             network(seed_views),
             pts,
@@ -367,23 +367,24 @@ class CMGNetEstimator:
             stats=stats,
             predict_refined=network(refine_views),
             deadline=None if self.time_budget is None else start + self.time_budget,
-            fallback=fallback,
+            plane=self._support_plane(pts, meta, index, stats),
         )
 
-    def _budget_fallback(self, points, meta, index, stats):
-        """What a time budget's unreached points take before the network refines them: the PCA normal of
-        their patch support (``patches.support_pca_normals``) on clouds whose noise ratio reaches the weights'
-        ``inference.budget_fallback``; None elsewhere. ``stats`` receives ``fallback_noise_ratio``."""
+    def _support_plane(self, points, meta, index, stats):
+        """What sparse inference's points to refine that took no seed's normal get instead of the network:
+        the PCA normal of their patch support (``patches.support_pca_normals``) on clouds whose noise ratio
+        reaches the weights' ``inference.support_plane``; None elsewhere (the network refines them).
+        ``stats`` receives ``plane_noise_ratio``."""
         from cmgpipe.geometry.neighbours import cloud_noise_ratio
         from cmgpipe.models.cmgnet.patches import support_pca_normals
-        from cmgpipe.models.cmgnet.weights import default_budget_fallback
+        from cmgpipe.models.cmgnet.weights import default_support_plane
 
-        gate = default_budget_fallback(meta)
+        gate = default_support_plane(meta)
         if gate is None or len(points) < 3:
             return None
         ratio = cloud_noise_ratio(points, FILTER_NOISE_K)
         if stats is not None:
-            stats["fallback_noise_ratio"] = ratio
+            stats["plane_noise_ratio"] = ratio
         if ratio < gate:
             return None
         k = index.support or self.load()[0].cfg.neighbours_needed

@@ -13,9 +13,12 @@ than 0.5°, one of them 0.0003 from the edge.
 Under a deadline, every point to refine first tries its nearest seeds' own normals
 (``pick_seed_normals``): where one seed's plane through the point fits the point's cloud neighbours far
 better than the averaged normal does (a crease between seeds, the point on one side of it), the point
-takes that seed's normal. With a ``fallback`` (a cheap estimate: on noisy clouds the PCA plane of the
-network's own patch support), the points no seed fits take it next. The refinement then runs first on
-the points no seed fits; those the time does not reach keep their picked, fallback or filled normals.
+takes that seed's normal. The refinement then runs first on the points no seed fits; those the time
+does not reach keep their picked or filled normals.
+
+With a ``plane`` (a cheap estimate: on noisy clouds the PCA plane of the network's own patch support,
+which there scores as well as the network's refinement), the points to refine try the seeds' normals
+and those no seed fits take ``plane``'s, deadline or not; the network refines none of them.
 """
 
 from __future__ import annotations
@@ -98,21 +101,23 @@ def predict_sparse(
     stats: Optional[dict] = None,
     predict_refined=None,
     deadline: Optional[float] = None,
-    fallback=None,
+    plane=None,
 ) -> np.ndarray:
     """(N, 3) points → (Q, 3) float32 unit normals at (Q,) ``query``, running ``predict(indices) →
     (len, 3) normals`` (the network) on the lattice seeds and on the filled points whose spread
     reaches ``refine_threshold`` (at most ``refine_max`` of them; ``predict_refined`` there when
     given, e.g. the network with fewer views). ``deadline`` (a ``time.perf_counter()`` value): the
     seeds' lattice is thinned if timing its first seeds says it would overrun (``budget_seeds``); the
-    points to refine first try their seeds' own normals (``pick_seed_normals``), those that took none
-    then get ``fallback(indices) → (len, 3) normals`` when given (largest spread first, until the
-    deadline), then they run largest spread first, then the others, in chunks, stopping before the chunk
-    that the last chunk's rate says would end past it; the rest keep their picked, fallback or filled
-    normals. ``stats`` receives ``network_fraction`` (points that ran the network, per query point),
-    ``seeds``, ``stride`` (points per seed), ``refined`` and ``threshold_deg`` (and with a deadline
-    ``refine_skipped``: points past it, ``seed_picked``: those of them that took a seed's normal,
-    ``pick_seed_normals``, and ``fallback_kept``: those of them that kept ``fallback``'s normal)."""
+    points to refine first try their seeds' own normals (``pick_seed_normals``), then those that took
+    none run largest spread first, then the others, in chunks, stopping before the chunk that the last
+    chunk's rate says would end past it; the rest keep their picked or filled normals. ``plane(indices)
+    → (len, 3) normals``: the points to refine try their seeds' normals, and those that took none get
+    ``plane``'s instead of the network's (largest spread first, until the deadline when there is one).
+    ``stats`` receives ``network_fraction`` (points that ran the network, per query point), ``seeds``,
+    ``stride`` (points per seed), ``refined``, ``threshold_deg`` and ``refine_skipped`` (points to refine
+    the deadline left with their filled or picked normals; with a ``plane``, those the plane did not
+    reach), with a deadline or a ``plane`` ``seed_picked`` (of those, or with a ``plane`` of all, the
+    points that took a seed's normal), and with a ``plane`` ``support_plane`` (the points that took it)."""
     q = np.asarray(query, np.int64)
     if deadline is None:
         seeds = lattice_seeds(points, stride)
@@ -123,31 +128,40 @@ def predict_sparse(
     thr = refine_threshold(spread, refine_deg, refine_rel, refine_max)
     hard = np.flatnonzero(spread >= thr)
     run = predict_refined or predict
-    picked_kept = fell_kept = 0
-    if deadline is None:
+    picked_kept = planed = 0
+    if plane is not None:
+        normals[hard], picked = pick_seed_normals(points, seeds, seed_normals, q[hard], normals[hard])
+        own = hard[refine_order(spread[hard], picked)[: int((~picked).sum())]]  # largest spread first
+        if deadline is None:
+            normals[own] = plane(q[own])
+            planed = len(own)
+        else:
+            planed = refine_until(plane, q, normals, own, deadline)
+        refined, skipped, picked_kept = 0, len(own) - planed, int(picked.sum())
+    elif deadline is None:
         if len(hard):
             normals[hard] = run(q[hard])
-        refined = len(hard)
+        refined, skipped = len(hard), 0
     else:
         normals[hard], picked = pick_seed_normals(points, seeds, seed_normals, q[hard], normals[hard])
         order = refine_order(spread[hard], picked)
-        fell = 0
-        if fallback is not None:  # the unpicked first in ``order``
-            fell = refine_until(fallback, q, normals, hard[order[: int((~picked).sum())]], deadline)
         # the first chunk sized as if a refined point cost twice a seed: edges get more views
         refined = refine_until(run, q, normals, hard[order], deadline, 2 * rate)
-        picked_kept = int(picked[order[refined:]].sum())
-        fell_kept = max(0, fell - refined)  # both ran along ``order``
-    skipped = len(hard) - refined
-    if skipped:
+        skipped, picked_kept = len(hard) - refined, int(picked[order[refined:]].sum())
+    if skipped and plane is not None:
+        log.warning(
+            "cmgnet: time budget reached: %d of the %d points to refine that took no seed's normal did not "
+            "get their patch support's plane (they kept their filled normals)",
+            skipped,
+            skipped + planed,
+        )
+    elif skipped:
         log.warning(
             "cmgnet: time budget reached: %d of the %d points to refine were not reached (%d of them "
-            "took the normal of the seed whose plane fits them, %d their patch support's plane; the rest "
-            "kept their filled normals)",
+            "took the normal of the seed whose plane fits them; the rest kept their filled normals)",
             skipped,
             len(hard),
             picked_kept,
-            fell_kept,
         )
     log.info(
         "cmgnet: network on %d seeds (1 in %.0f points) and %d points whose seeds disagree by >= %.1f° "
@@ -169,7 +183,7 @@ def predict_sparse(
             threshold_deg=thr,
             refine_skipped=skipped,
             seed_picked=picked_kept,
-            fallback_kept=fell_kept,
+            support_plane=planed,
         )
     return normals
 

@@ -52,11 +52,11 @@ def default_sparse(meta: dict) -> dict:
     return dict(meta.get("inference", {}).get("sparse", {}))
 
 
-def default_budget_fallback(meta: dict) -> Optional[float]:
-    """Noise ratio from which a time budget's unreached points take their patch support's PCA normal
-    (``inference.budget_fallback.min_noise_ratio``, chosen on validation shapes; ``sparse.predict_sparse``'s
-    ``fallback``); None when the entry names none (they keep their filled normals)."""
-    v = meta.get("inference", {}).get("budget_fallback", {}).get("min_noise_ratio")
+def default_support_plane(meta: dict) -> Optional[float]:
+    """Noise ratio from which sparse inference's points to refine take their patch support's PCA normal
+    instead of the network's (``inference.support_plane.min_noise_ratio``, chosen on validation shapes;
+    ``sparse.predict_sparse``'s ``plane``); None when the entry names none (the network refines them)."""
+    v = meta.get("inference", {}).get("support_plane", {}).get("min_noise_ratio")
     return None if v is None else float(v)
 
 

@@ -1,21 +1,25 @@
-"""Choose on which clouds a time budget's unreached points take their patch support's PCA normal
-(``inference.budget_fallback.min_noise_ratio``; ``sparse.predict_sparse``'s ``fallback``).
+"""Choose on which clouds sparse inference's points to refine take their patch support's PCA normal instead of
+the network's (``inference.support_plane.min_noise_ratio``; ``sparse.predict_sparse``'s ``plane``).
 
-Under ``CMGNetEstimator(time_budget=...)`` the points to refine that took no seed's normal
-(``pick_seed_normals``) keep the seeds' average unless a fallback gives them another: here the PCA
-plane of the patch support the network would read (``patches.support_pca_normals``), on clouds whose
-noise ratio (``cloud_noise_ratio``, 32 neighbours) reaches a gate. This script scores both on large
-validation clouds (``heldout.val_specs`` and the validation CAD parts at ``--points``, each ``--noise``)
-when the budget reaches a fraction (``--reached``) of the points to refine in ``predict_sparse``'s
-order, before the normal filter, and where none is reached also after it (the weights' filter settings
-for that cloud). The network normals come from ``select_budget_fill.py``'s cache (``--cache``). Each
-cloud is judged on what the product gives it: the filtered column where the weights' filter runs on it,
-else the unfiltered ones. Rule: of the gates with no cloud worse than without the fallback by more than
-``--tolerance`` (0.1°) in those columns, the highest whose mean CND over the clouds is within 0.01° of
-the lowest (fewest clouds changed).
+Sparse CMG-Net inference runs the network on a lattice of seeds and again at the points whose seeds
+disagree (the points to refine), within a time budget as far as it reaches (the rest keep the seeds'
+average, or a seed's normal where its plane fits far better: ``pick_seed_normals``). With the plane, the
+points to refine that took no seed's normal take the PCA plane of the patch support the network would
+read (``patches.support_pca_normals``) and the network refines none, on clouds whose noise ratio
+(``cloud_noise_ratio``, 32 neighbours) reaches a gate. This script scores both on large validation
+clouds (``heldout.val_specs`` and the validation CAD parts at ``--points``, each ``--noise``): without
+the plane when the network reaches a fraction (``--reached``; 1: the default without a budget) of the
+points to refine in ``predict_sparse``'s order, and where none is reached also after the normal filter
+(the weights' settings for that cloud); with the plane, before and after the filter. The network
+normals come from ``select_budget_fill.py``'s cache (``--cache``). Each cloud is judged on what the
+product gives it: the filtered column where the weights' filter runs on it, else the unfiltered ones.
+Rule: of the gates with no cloud worse than without the plane by more than ``--tolerance`` (0.1°) in
+those columns, the highest whose mean CND over the clouds is within 0.01° of the lowest (fewest clouds
+changed). The network on every point is printed beside (sparse inference's own rule keeps every cloud
+within 0.5° of it, ``select_sparse.py``).
 
-    python benchmarks/select_budget_fallback.py [--points 500000] [--noise 0,0.00125,0.006,0.012]
-        [--gates 0.02,0.1,0.2,0.3,0.5] [--cache DIR] [--json] [--update-metadata]
+    python benchmarks/select_support_plane.py [--points 500000] [--noise 0,0.00125,0.006,0.012]
+        [--reached 0,0.04,0.16,1] [--gates 0.02,0.1,0.2,0.3,0.5] [--cache DIR] [--json] [--update-metadata]
 """
 
 from __future__ import annotations
@@ -31,9 +35,9 @@ from select_budget_fill import network_normals, picked_fill, reached_cnd
 
 
 def leave(points, seeds, seed_normals, rows, threshold, pca=None):
-    """(R, 3) normals at ``rows`` as a deadline reaching none of them leaves them: filled, picked (the
-    shipped rule), and with ``pca`` the hard rows that took no seed's normal given ``pca(rows)`` →
-    (normals, spread, hard positions, picked flags)."""
+    """(R, 3) normals at ``rows`` before the network refines any: filled, picked (the shipped rule), and
+    with ``pca`` the hard rows that took no seed's normal given ``pca(rows)`` → (normals, spread, hard
+    positions, picked flags)."""
     from cmgpipe.models.cmgnet.sparse import PICK_GAIN, PICK_K
 
     n, spread, hard, picked = picked_fill(points, seeds, seed_normals, rows, threshold, (PICK_K, PICK_GAIN))
@@ -44,8 +48,8 @@ def leave(points, seeds, seed_normals, rows, threshold, pca=None):
 
 
 def score_cloud(est, shipped, c, reached, cache):
-    """((2, columns) CND of cloud ``c`` without and with the fallback, its noise ratio, whether the
-    weights' normal filter runs on it)."""
+    """((2, columns) CND of cloud ``c`` without and with the plane, its noise ratio, whether the weights'
+    normal filter runs on it, the network on every point's CND)."""
     from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.geometry.neighbours import cloud_noise_ratio
     from cmgpipe.geometry.normal_filter import filtered_at
@@ -67,7 +71,10 @@ def score_cloud(est, shipped, c, reached, cache):
     for pca in (None, lambda rows: support_pca_normals(index, rows, k)):
         base, spread, hard, picked = leave(c.points, seeds, seed_normals, q, thr, pca)
         order = hard[refine_order(spread[hard], picked)]
-        row = reached_cnd(base, order, len(hard), dense, c.cnd[q], reached)
+        if pca is None:
+            row = reached_cnd(base, order, len(hard), dense, c.cnd[q], reached)
+        else:  # the network refines none
+            row = [rms(unoriented_angles_deg(base, c.cnd[q]))] * len(reached)
         n = base
         if smooth:
             n = filtered_at(
@@ -75,12 +82,13 @@ def score_cloud(est, shipped, c, reached, cache):
             )
         row.append(rms(unoriented_angles_deg(n, c.cnd[q])))
         out.append(row)
-    return np.array(out), cloud_noise_ratio(c.points, FILTER_NOISE_K), bool(smooth)
+    every = rms(unoriented_angles_deg(dense, c.cnd[q]))
+    return np.array(out), cloud_noise_ratio(c.points, FILTER_NOISE_K), bool(smooth), every
 
 
 def choose(cnd: np.ndarray, ratios: np.ndarray, filtered: np.ndarray, gates, tolerance: float):
-    """(clouds, 2, columns) CND without / with the fallback (the last column filtered), (clouds,) noise
-    ratios and whether the filter runs → (per gate: (gate, mean CND, worst increase over no fallback,
+    """(clouds, 2, columns) CND without / with the plane (the last column filtered), (clouds,) noise
+    ratios and whether the filter runs → (per gate: (gate, mean CND, worst increase over no plane,
     clouds changed), the chosen gate or None)."""
     rows = []
     for g in [None] + list(gates):
@@ -104,7 +112,7 @@ def main():
     ap.add_argument("--cad-parts", type=int, default=2)
     ap.add_argument("--gates", default="0.02,0.1,0.2,0.3,0.5")
     ap.add_argument(
-        "--reached", default="0,0.04,0.16", help="fractions of the points to refine the time reaches"
+        "--reached", default="0,0.04,0.16,1", help="fractions of the points to refine the network reaches"
     )
     ap.add_argument("--tolerance", type=float, default=0.1, help="CND increase allowed on any cloud (deg)")
     ap.add_argument("--cache", help="select_budget_fill.py's folder of each cloud's network normals")
@@ -123,10 +131,11 @@ def main():
     noise = tuple(float(x) for x in a.noise.split(","))
     reached = tuple(float(x) for x in a.reached.split(","))
     gates = tuple(float(x) for x in a.gates.split(","))
-    names, cnd, ratios, filtered = [], [], [], []
+    names, cnd, ratios, filtered, everywhere = [], [], [], [], []
     for c in load_sources(val_specs() + cad_specs(a.cad_parts), a.points, noise, seed=VAL_SEED):
-        scores, ratio, on = score_cloud(est, shipped, c, reached, a.cache)
+        scores, ratio, on, every = score_cloud(est, shipped, c, reached, a.cache)
         filtered.append(on)
+        everywhere.append(every)
         names.append(c.name)
         cnd.append(scores)
         ratios.append(ratio)
@@ -134,7 +143,8 @@ def main():
             f"{c.name} (noise ratio {ratio:.3f}): without "
             + " / ".join(f"{x:.2f}" for x in scores[0])
             + ", with "
-            + " / ".join(f"{x:.2f}" for x in scores[1]),
+            + " / ".join(f"{x:.2f}" for x in scores[1])
+            + f", network everywhere {every:.2f}",
             file=sys.stderr,
             flush=True,
         )
@@ -145,6 +155,7 @@ def main():
         "clouds": names,
         "noise_ratio": ratios.tolist(),
         "filtered": filtered,
+        "network_everywhere": everywhere,
         "columns": columns,
         "cnd_without": cnd[:, 0].tolist(),
         "cnd_with": cnd[:, 1].tolist(),
@@ -154,40 +165,50 @@ def main():
     if a.json:
         print(json.dumps(result))
     else:
-        print("| gate | clouds with the fallback | mean CND (columns the product gives) | worst Δ vs none |")
+        print("| gate | clouds with the plane | mean CND (columns the product gives) | worst Δ vs none |")
         print("|---|---|---|---|")
         for g, m, w, n in rows:
             print(f"| {'none' if g is None else f'{g:g}'} | {n} | {m:.3f} | {w:+.2f} |")
         print(
             f"\nchosen: {'none' if gate is None else f'{gate:g}'} (CND per cloud: " + ", ".join(columns) + ")"
         )
-        for name, r, s in zip(names, ratios, cnd):
+        for name, r, s, e in zip(names, ratios, cnd, everywhere):
             print(
                 f"  {name} ({r:.3f}): without "
                 + " / ".join(f"{x:.2f}" for x in s[0])
                 + ", with "
                 + " / ".join(f"{x:.2f}" for x in s[1])
+                + f", network everywhere {e:.2f}"
             )
     if a.update_metadata:
         update_metadata(shipped_weights("fast"), result, a.tolerance, " ".join(sys.argv[1:]))
 
 
 def update_metadata(weights, result: dict, tolerance: float, args: str) -> None:
-    """Write the chosen gate into the weights' ``inference.budget_fallback`` (removed when none)."""
+    """Write the chosen gate into the weights' ``inference.support_plane`` (removed when none)."""
     path = Path(weights).with_suffix(".json")
     m = json.loads(path.read_text())
     inf = m.setdefault("inference", {})
-    inf.pop("budget_fallback", None)
+    inf.pop("support_plane", None)
     if result["chosen"] is not None:
-        inf["budget_fallback"] = {
+        inf["support_plane"] = {
             "method": "support_pca",
             "min_noise_ratio": result["chosen"],
-            "selected_by": f"python benchmarks/select_budget_fallback.py {args}".strip(),
+            "selected_by": f"python benchmarks/select_support_plane.py {args}".strip(),
             "rule": f"no validation cloud worse by > {tolerance:g} deg (filtered where the filter runs); "
             "within 0.01 deg of the lowest mean CND, the highest gate",
             "validation": {
                 k: result[k]
-                for k in ("clouds", "noise_ratio", "filtered", "columns", "cnd_without", "cnd_with", "gates")
+                for k in (
+                    "clouds",
+                    "noise_ratio",
+                    "filtered",
+                    "network_everywhere",
+                    "columns",
+                    "cnd_without",
+                    "cnd_with",
+                    "gates",
+                )
             },
         }
     path.write_text(json.dumps(m, indent=2))
