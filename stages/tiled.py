@@ -162,7 +162,8 @@ def tiled_normals(
 
     ``out``: an (N, 3) float32 array (e.g. a memmap) to write into. ``stats`` receives ``tiles``,
     ``reruns`` (tasks rerun with a wider halo) and ``halo`` (the widest halo used), and for CMG-Net
-    ``normal_filter``: whether its normal filter runs, decided (with its settings) once on the whole cloud.
+    ``normal_filter``: whether its normal filter runs, decided (with its settings) once on the whole cloud,
+    as is whether its sparse inference uses the support plane (``plane_noise_ratio`` when measured).
     An estimator's ``time_budget`` is shared among the tiles by their owned points, as many at a time as the
     executor has workers."""
     params = dict(params or {})
@@ -175,6 +176,8 @@ def tiled_normals(
         params["normal_filter"] = settings or False
         if stats is not None:
             stats["normal_filter"] = bool(settings)
+    if hasattr(est, "plane_on"):  # likewise whether sparse inference uses the support plane
+        params["support_plane"] = est.plane_on(points, stats)
     per_point = None
     if params.get("time_budget"):
         executor = executor or InProcess()

@@ -637,14 +637,19 @@ def test_the_support_plane_runs_on_clouds_as_noisy_as_the_weights_gate(tmp_path)
     }
     index = est["low"].patch_index(noisy)
     st = {}
-    fb = est["low"]._support_plane(noisy, est["low"].load()[1], index, st)
+    fb = est["low"]._support_plane(noisy, index, st)
     assert st["plane_noise_ratio"] == pytest.approx(ratio)
     rows = np.arange(0, 5000, 97)
     plane = fb(rows)  # the plane of the network's whole support: on a sphere, about the radius
     assert np.array_equal(plane, support_pca_normals(index, rows, m.cfg.neighbours_needed))
     assert unoriented_angles_deg(plane, sp[rows]).mean() < 5
-    assert est["high"]._support_plane(noisy, est["high"].load()[1], index, {}) is None
-    assert est["none"]._support_plane(noisy, est["none"].load()[1], index, {}) is None
+    assert est["high"]._support_plane(noisy, index, {}) is None
+    assert est["none"]._support_plane(noisy, index, {}) is None
+    assert not est["low"].plane_on(sp) and est["low"].plane_on(noisy)  # the clean sphere is below the gate
+    forced = dataclasses.replace(est["high"], support_plane=True)
+    assert forced.plane_on(sp) and not dataclasses.replace(est["low"], support_plane=False).plane_on(noisy)
+    with pytest.raises(ConfigError, match="support_plane"):
+        CMGNetEstimator(support_plane="yes")
     low, high = {}, {}
     est["low"].estimate(noisy, stats=low)  # sparse (5,000 points, 1 seed in 20), no budget
     est["high"].estimate(noisy, stats=high)

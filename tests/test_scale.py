@@ -138,6 +138,26 @@ def test_tiled_cmgnet_gives_the_untiled_normals(support_scale, geodesic, normal_
     assert unoriented_gap(tiled, build_estimator("cmgnet", params).estimate(p)) <= 1e-5
 
 
+def test_tiles_share_the_whole_clouds_support_plane_choice(monkeypatch):
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.stages import tiled as tiled_mod
+
+    p = noisy_shape("torus", 5000)
+    seen = []
+    real = tiled_mod.estimate_tile
+
+    def spy(method, params, *a, **k):
+        seen.append(params.get("support_plane"))
+        return real(method, params, *a, **k)
+
+    monkeypatch.setattr(tiled_mod, "estimate_tile", spy)
+    for choice in (True, False):
+        monkeypatch.setattr(CMGNetEstimator, "plane_on", lambda self, pts, stats=None, c=choice: c)
+        seen.clear()
+        tiled_normals(p, "cmgnet", {"views": 1, "device": "cpu"}, tile_points=1500, stats={})
+        assert len(seen) >= 3 and set(seen) == {choice}  # decided once, on the whole cloud
+
+
 def test_tiles_hold_a_normal_filters_reads(monkeypatch):
     """An estimator that filters its normals over neighbour rings (as CMG-Net's normal filter does) reads
     its neighbours' neighbourhoods too: the halo must hold them, and the filter is decided once."""

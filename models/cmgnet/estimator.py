@@ -21,9 +21,8 @@ FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
 FILTER_NOISE_K = 32  # neighbours of the normal filter's noise gate (the denoise gate's)
 FILTER_DEFAULTS = {"k": 16, "angle_deg": 30.0, "iterations": 1}  # normal_filter=True, weights naming none
 FILTER_SET = {"k", "angle_deg", "iterations"}  # a normal_filter given as settings (tiles: decided per cloud)
-FILTER_MARGIN = (
-    1.5  # a time budget leaves the filter's passes this multiple of their timed cost (1M: 1.26 taken)
-)
+# a time budget leaves the filter's passes this multiple of their timed cost (a 1M-point run took 1.26)
+FILTER_MARGIN = 1.5
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
@@ -107,6 +106,7 @@ class CMGNetEstimator:
     views: Optional[int] = None
     refine_deg: Optional[float] = None
     normal_filter: Optional[object] = None  # None, True, False or a dict of settings (FILTER_SET)
+    support_plane: Optional[bool] = None
     name = "cmgnet"
 
     def __post_init__(self):
@@ -144,6 +144,8 @@ class CMGNetEstimator:
             not isinstance(self.refine_deg, (int, float)) or not self.refine_deg >= 0
         ):
             raise ConfigError(f"cmgnet: refine_deg must be an angle >= 0 degrees, got {self.refine_deg!r}")
+        if self.support_plane is not None and not isinstance(self.support_plane, bool):
+            raise ConfigError(f"cmgnet: support_plane must be true or false, got {self.support_plane!r}")
         nf = self.normal_filter
         if (
             nf is not None
@@ -367,25 +369,33 @@ class CMGNetEstimator:
             stats=stats,
             predict_refined=network(refine_views),
             deadline=None if self.time_budget is None else start + self.time_budget,
-            plane=self._support_plane(pts, meta, index, stats),
+            plane=self._support_plane(pts, index, stats),
         )
 
-    def _support_plane(self, points, meta, index, stats):
-        """What sparse inference's points to refine that took no seed's normal get instead of the network:
-        the PCA normal of their patch support (``patches.support_pca_normals``) on clouds whose noise ratio
-        reaches the weights' ``inference.support_plane``; None elsewhere (the network refines them).
-        ``stats`` receives ``plane_noise_ratio``."""
+    def plane_on(self, points: np.ndarray, stats: Optional[dict] = None) -> bool:
+        """Whether sparse inference on (N, 3) ``points`` gives its points to refine that took no seed's
+        normal their patch support's plane (``patches.support_pca_normals``) instead of the network's pass:
+        ``support_plane`` when set, else where the cloud's noise ratio (``cloud_noise_ratio``, 32
+        neighbours) reaches the weights' ``inference.support_plane`` gate. ``stats`` receives
+        ``plane_noise_ratio`` when measured."""
         from cmgpipe.geometry.neighbours import cloud_noise_ratio
-        from cmgpipe.models.cmgnet.patches import support_pca_normals
         from cmgpipe.models.cmgnet.weights import default_support_plane
 
-        gate = default_support_plane(meta)
+        if self.support_plane is not None:
+            return self.support_plane
+        gate = default_support_plane(self.load()[1])
         if gate is None or len(points) < 3:
-            return None
+            return False
         ratio = cloud_noise_ratio(points, FILTER_NOISE_K)
         if stats is not None:
             stats["plane_noise_ratio"] = ratio
-        if ratio < gate:
+        return ratio >= gate
+
+    def _support_plane(self, points, index, stats):
+        """``plane_on``'s plane for ``predict_sparse``: (R,) rows → (R, 3) normals, or None."""
+        from cmgpipe.models.cmgnet.patches import support_pca_normals
+
+        if not self.plane_on(points, stats):
             return None
         k = index.support or self.load()[0].cfg.neighbours_needed
         return lambda rows: support_pca_normals(index, rows, k)
