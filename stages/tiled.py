@@ -172,12 +172,13 @@ def tiled_normals(
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
     if hasattr(est, "filter_settings"):  # one decision for the whole cloud, not one per tile
-        settings = est.filter_settings(points, stats)
+        noise = est.noise_gauge(points)  # measured once for both gates
+        settings = est.filter_settings(points, stats, noise)
         params["normal_filter"] = settings or False
         if stats is not None:
             stats["normal_filter"] = bool(settings)
-    if hasattr(est, "plane_on"):  # likewise whether sparse inference uses the support plane
-        params["support_plane"] = est.plane_on(points, stats)
+        if hasattr(est, "plane_on"):  # likewise whether sparse inference uses the support plane
+            params["support_plane"] = est.plane_on(points, stats, noise)
     per_point = None
     if params.get("time_budget"):
         executor = executor or InProcess()

@@ -1071,7 +1071,7 @@ def test_a_time_budget_leaves_the_normal_filter_its_timed_passes(monkeypatch, wh
     monkeypatch.setattr(est_mod.time, "perf_counter", lambda: 100.0)  # a clock standing still
     monkeypatch.setattr(normal_filter, "pass_seconds_per_row", lambda p, nb, a=30.0: 1e-3)
 
-    def network(self, points, query, stats, index, start):
+    def network(self, points, query, stats, index, start, noise=None):
         seen["start"], seen["asked"] = start, query
         rows = np.arange(len(points)) if query is None else query
         return points[rows] / np.linalg.norm(points[rows], axis=1, keepdims=True)

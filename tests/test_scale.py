@@ -152,7 +152,9 @@ def test_tiles_share_the_whole_clouds_support_plane_choice(monkeypatch):
 
     monkeypatch.setattr(tiled_mod, "estimate_tile", spy)
     for choice in (True, False):
-        monkeypatch.setattr(CMGNetEstimator, "plane_on", lambda self, pts, stats=None, c=choice: c)
+        monkeypatch.setattr(
+            CMGNetEstimator, "plane_on", lambda self, pts, stats=None, noise=None, c=choice: c
+        )
         seen.clear()
         tiled_normals(p, "cmgnet", {"views": 1, "device": "cpu"}, tile_points=1500, stats={})
         assert len(seen) >= 3 and set(seen) == {choice}  # decided once, on the whole cloud
@@ -175,7 +177,11 @@ def test_tiles_hold_a_normal_filters_reads(monkeypatch):
         def support(self):
             return 8
 
-        def filter_settings(self, points, stats=None):
+        @staticmethod
+        def noise_gauge(points):
+            return lambda: 0.0
+
+        def filter_settings(self, points, stats=None, noise=None):
             decided.append(self.on)
             return dict(rule) if self.on is not False else {}
 

@@ -4,10 +4,11 @@ those seeds disagree)."""
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Callable, Optional, Tuple
 
 import numpy as np
 
@@ -21,8 +22,7 @@ FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
 FILTER_NOISE_K = 32  # neighbours of the normal filter's noise gate (the denoise gate's)
 FILTER_DEFAULTS = {"k": 16, "angle_deg": 30.0, "iterations": 1}  # normal_filter=True, weights naming none
 FILTER_SET = {"k", "angle_deg", "iterations"}  # a normal_filter given as settings (tiles: decided per cloud)
-# a time budget leaves the filter's passes this multiple of their timed cost (a 1M-point run took 1.26)
-FILTER_MARGIN = 1.5
+FILTER_MARGIN = 1.5  # a time budget leaves the filter's passes this multiple of their timed cost
 
 
 def auto_batch_size(cfg, budget_bytes: float = 256e6) -> int:
@@ -240,12 +240,21 @@ class CMGNetEstimator:
         d = default_sparse(meta)
         return int(d.get("seed_views") or views), int(d.get("refine_views") or views)
 
-    def filter_settings(self, points: np.ndarray, stats: Optional[dict] = None) -> dict:
+    @staticmethod
+    def noise_gauge(points: np.ndarray) -> Callable[[], float]:
+        """() → the (N, 3) cloud's noise ratio (``cloud_noise_ratio``, 32 neighbours), measured on the
+        first call only: the normal filter's and the support plane's gates read the same figure."""
+        from cmgpipe.geometry.neighbours import cloud_noise_ratio
+
+        return functools.cache(lambda: cloud_noise_ratio(points, FILTER_NOISE_K))
+
+    def filter_settings(
+        self, points: np.ndarray, stats: Optional[dict] = None, noise: Optional[Callable[[], float]] = None
+    ) -> dict:
         """The normal filter's parameters for (N, 3) ``points`` ({} when it does not run): the weights'
         ``inference.normal_filter`` unless ``normal_filter`` is False, and (``normal_filter`` None) only
-        where the cloud's noise ratio reaches its ``skip_below``. ``stats`` receives ``normal_filter``
-        and, when measured, ``filter_noise_ratio``."""
-        from cmgpipe.geometry.neighbours import cloud_noise_ratio
+        where the cloud's noise ratio (``noise()``, else ``noise_gauge``'s) reaches its ``skip_below``.
+        ``stats`` receives ``normal_filter`` and, when measured, ``filter_noise_ratio``."""
         from cmgpipe.models.cmgnet.weights import default_normal_filter
 
         if isinstance(self.normal_filter, dict):
@@ -256,7 +265,7 @@ class CMGNetEstimator:
         if self.normal_filter is True:
             d, gate = {**FILTER_DEFAULTS, **d}, 0.0
         if d and (gate > 0 or tiers) and len(points) > 2:
-            ratio = cloud_noise_ratio(points, FILTER_NOISE_K)
+            ratio = (noise or self.noise_gauge(points))()
             if stats is not None:
                 stats["filter_noise_ratio"] = ratio
             if ratio < gate:
@@ -291,10 +300,11 @@ class CMGNetEstimator:
 
         start = time.perf_counter()  # a time budget counts from here, torch's first import included
         pts = check_points(points, 3)
-        smooth = self.filter_settings(pts, stats)
+        noise = self.noise_gauge(pts)
+        smooth = self.filter_settings(pts, stats, noise)
         k, passes = int(min(smooth.get("k", 0), len(pts))), int(smooth.get("iterations", 0))
         if k < 2 or passes < 1:
-            return self._network_normals(pts, query, stats, index, start)
+            return self._network_normals(pts, query, stats, index, start, noise)
         # The filter's neighbours come first, inside a time budget; its passes are timed and left their time.
         if query is None:
             nb = knn(pts, pts, k).astype(np.int32)  # held through the network: half the bytes
@@ -307,15 +317,15 @@ class CMGNetEstimator:
             start -= FILTER_MARGIN * pass_rows * pass_seconds_per_row(pts, table, smooth["angle_deg"])
 
         def network(rows):
-            return self._network_normals(pts, rows, stats, index, start)
+            return self._network_normals(pts, rows, stats, index, start, noise)
 
         if query is None:
             return bilateral_normal_filter(pts, network(None), **smooth, neighbours=nb)
         return filtered_at(pts, q, network, **smooth, rings=rings)
 
-    def _network_normals(self, points, query, stats, index, start):
+    def _network_normals(self, points, query, stats, index, start, noise=None):
         """``estimate`` without the normal filter: the network (sparse where it applies) at ``query``;
-        a time budget counts from ``start``."""
+        a time budget counts from ``start``; ``noise``: the cloud's ``noise_gauge``."""
         from cmgpipe.models.cmgnet.inference import predict_cloud  # torch: imported when first used
         from cmgpipe.models.cmgnet.network import with_patch_support
         from cmgpipe.models.cmgnet.sparse import predict_sparse
@@ -369,16 +379,17 @@ class CMGNetEstimator:
             stats=stats,
             predict_refined=network(refine_views),
             deadline=None if self.time_budget is None else start + self.time_budget,
-            plane=self._support_plane(pts, index, stats),
+            plane=self._support_plane(pts, index, stats, noise),
         )
 
-    def plane_on(self, points: np.ndarray, stats: Optional[dict] = None) -> bool:
+    def plane_on(
+        self, points: np.ndarray, stats: Optional[dict] = None, noise: Optional[Callable[[], float]] = None
+    ) -> bool:
         """Whether sparse inference on (N, 3) ``points`` gives its points to refine that took no seed's
         normal their patch support's plane (``patches.support_pca_normals``) instead of the network's pass:
-        ``support_plane`` when set, else where the cloud's noise ratio (``cloud_noise_ratio``, 32
-        neighbours) reaches the weights' ``inference.support_plane`` gate. ``stats`` receives
+        ``support_plane`` when set, else where the cloud's noise ratio (``noise()``, else
+        ``noise_gauge``'s) reaches the weights' ``inference.support_plane`` gate. ``stats`` receives
         ``plane_noise_ratio`` when measured."""
-        from cmgpipe.geometry.neighbours import cloud_noise_ratio
         from cmgpipe.models.cmgnet.weights import default_support_plane
 
         if self.support_plane is not None:
@@ -386,16 +397,16 @@ class CMGNetEstimator:
         gate = default_support_plane(self.load()[1])
         if gate is None or len(points) < 3:
             return False
-        ratio = cloud_noise_ratio(points, FILTER_NOISE_K)
+        ratio = (noise or self.noise_gauge(points))()
         if stats is not None:
             stats["plane_noise_ratio"] = ratio
         return ratio >= gate
 
-    def _support_plane(self, points, index, stats):
+    def _support_plane(self, points, index, stats, noise=None):
         """``plane_on``'s plane for ``predict_sparse``: (R,) rows → (R, 3) normals, or None."""
         from cmgpipe.models.cmgnet.patches import support_pca_normals
 
-        if not self.plane_on(points, stats):
+        if not self.plane_on(points, stats, noise):
             return None
         k = index.support or self.load()[0].cfg.neighbours_needed
         return lambda rows: support_pca_normals(index, rows, k)

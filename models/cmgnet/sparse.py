@@ -132,11 +132,7 @@ def predict_sparse(
     if plane is not None:
         normals[hard], picked = pick_seed_normals(points, seeds, seed_normals, q[hard], normals[hard])
         own = hard[refine_order(spread[hard], picked)[: int((~picked).sum())]]  # largest spread first
-        if deadline is None:
-            normals[own] = plane(q[own])
-            planed = len(own)
-        else:
-            planed = refine_until(plane, q, normals, own, deadline)
+        planed = refine_until(plane, q, normals, own, deadline)
         refined, skipped, picked_kept = 0, len(own) - planed, int(picked.sum())
     elif deadline is None:
         if len(hard):
@@ -279,21 +275,23 @@ def refine_until(
     query: np.ndarray,
     normals: np.ndarray,
     rows: np.ndarray,
-    deadline: float,
+    deadline: Optional[float],
     rate: Optional[float] = None,
 ) -> int:
     """Overwrite ``normals[rows[:m]]`` with ``run(query[rows[:m]])`` chunk by chunk, in the order of
     ``rows``, stopping before a chunk that the previous chunk's rate says would end after
-    ``deadline`` (``time.perf_counter()``); a shorter last chunk fills ``DEADLINE_MARGIN`` of the
-    time left. ``rate``: seconds per point to size the first chunk by (e.g. the seeds') → m."""
+    ``deadline`` (``time.perf_counter()``; None: every row); a shorter last chunk fills
+    ``DEADLINE_MARGIN`` of the time left. ``rate``: seconds per point to size the first chunk by (e.g.
+    the seeds') → m."""
     done, size = 0, FIRST_CHUNK
     while done < len(rows):
-        left = deadline - time.perf_counter()
         n = min(size, len(rows) - done)
-        if rate is not None:
-            n = min(n, int(DEADLINE_MARGIN * left / rate))
-        if n <= 0 or left <= 0:
-            break
+        if deadline is not None:
+            left = deadline - time.perf_counter()
+            if rate is not None:
+                n = min(n, int(DEADLINE_MARGIN * left / rate))
+            if n <= 0 or left <= 0:
+                break
         part = np.sort(rows[done : done + n])  # spatial order within the chunk
         t = time.perf_counter()
         normals[part] = run(query[part])
