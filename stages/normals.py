@@ -91,6 +91,10 @@ def _facts(stats: dict) -> str:
         out.append(f"support ×{stats['support_scale']:.3g}")
     if "network_fraction" in stats and stats["network_fraction"] < 1:
         out.append(f"network on {100 * stats['network_fraction']:.1f} % of the points")
+    if stats.get("seed_kept"):
+        out.append(
+            f"{stats['seed_kept']} points to refine took a seed's normal whose plane fits them cleanly"
+        )
     plane = stats.get("support_plane", 0)
     if plane:
         out.append(

@@ -616,6 +616,60 @@ def test_with_a_support_plane_the_points_no_seed_fits_take_it_and_the_network_re
     assert planed == [] and st["support_plane"] == 0  # no time left after the seeds
 
 
+def test_points_to_refine_that_a_seed_fits_cleanly_keep_its_normal_and_skip_the_network(monkeypatch):
+    from cmgpipe.models.cmgnet import sparse
+    from cmgpipe.stages.normals import _facts
+
+    pts, exact = _box_surface(30_000)
+    clock = [0.0]
+    monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
+    asked = []
+
+    def oracle(idx):  # exact normals at 1 ms of (fake) time per point
+        clock[0] += 1e-3 * len(idx)
+        asked.append(np.asarray(idx))
+        return exact[idx]
+
+    q = np.arange(len(pts))
+    seeds = sparse.lattice_seeds(pts, 32)
+    fill, spread = sparse.fill_from_seeds(pts, seeds, exact[seeds], q)
+    hard = np.flatnonzero(spread >= 12.0)
+    rule = (16, 1000.0)
+    picked, took = sparse.pick_seed_normals(pts, seeds, exact[seeds], hard, fill[hard], *rule)
+    assert 0.5 < took.mean() < 1  # a clean crease: most points to refine lie on one face's side
+    assert (unoriented_angles_deg(picked[took], exact[hard[took]]) < 0.5).mean() > 0.99
+    for deadline in (None, 1e9):
+        clock[0], asked[:], st = 0.0, [], {}
+        n = sparse.predict_sparse(oracle, pts, q, 32, 12.0, 0.0, stats=st, deadline=deadline, pick=rule)
+        ran = np.sort(np.concatenate(asked))
+        assert np.array_equal(ran, np.sort(np.concatenate([seeds, hard[~took]])))  # the rest only
+        assert np.allclose(n[hard[took]], picked[took]) and np.allclose(n[hard[~took]], exact[hard[~took]])
+        assert st["seed_kept"] == took.sum() and st["refined"] == (~took).sum()
+        assert st["network_fraction"] == (len(seeds) + (~took).sum()) / len(pts)
+    assert f"{took.sum()} points to refine took a seed's normal" in _facts(st)
+    # noise: the clean rule keeps almost none, and the network refines the rest as without it
+    noisy = pts + np.random.default_rng(1).normal(0, 0.01, pts.shape).astype(np.float32)
+    clock[0], asked[:], st = 0.0, [], {}
+    sparse.predict_sparse(oracle, noisy, q, 32, 12.0, 0.0, stats=st, pick=rule)
+    assert st["seed_kept"] < 0.01 * st["refined"]
+
+
+def test_the_seed_pick_rule_comes_from_the_weights_and_can_be_switched(tmp_path):
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.sparse import PICK_GAIN, PICK_K
+
+    m = CMGNet(get_preset("fast")).eval()
+    save_weights(tmp_path / "with.pt", m, "fast", {"inference": {"seed_pick": {"k": 16, "gain": 1000.0}}})
+    save_weights(tmp_path / "without.pt", m, "fast", {"inference": {}})
+    on = CMGNetEstimator(weights=str(tmp_path / "with.pt"), device="cpu")
+    off = CMGNetEstimator(weights=str(tmp_path / "without.pt"), device="cpu")
+    assert on.pick_rule() == (16, 1000.0) and off.pick_rule() is None
+    assert dataclasses.replace(on, seed_pick=False).pick_rule() is None
+    assert dataclasses.replace(off, seed_pick=True).pick_rule() == (PICK_K, PICK_GAIN)
+    with pytest.raises(ConfigError, match="seed_pick"):
+        CMGNetEstimator(seed_pick="yes")
+
+
 def test_the_support_plane_runs_on_clouds_as_noisy_as_the_weights_gate(tmp_path):
     from cmgpipe.geometry.neighbours import cloud_noise_ratio
     from cmgpipe.models.cmgnet.estimator import FILTER_NOISE_K, CMGNetEstimator

@@ -49,7 +49,8 @@ class CMGNetEstimator:
             ``refine_rel`` × the cloud's median disagreement, whichever is larger; at most
             ``refine_max`` of the points) get their own network pass; on clouds at least as noisy as
             the weights' ``inference.support_plane`` gate they take instead a seed's normal where its
-            plane fits far better, else the PCA plane of their patch support. 1: the network on every
+            plane fits far better, else the PCA plane of their patch support; with ``seed_pick``, those
+            whose seed's plane fits cleanly better take its normal first. 1: the network on every
             point. None: the weights' metadata ``inference.sparse`` (chosen on validation shapes) on
             clouds of at least its ``min_points`` points, else 1.
         refine_spread: the disagreement above (degrees); None: the weights' metadata, else 12.
@@ -107,6 +108,7 @@ class CMGNetEstimator:
     refine_deg: Optional[float] = None
     normal_filter: Optional[object] = None  # None, True, False or a dict of settings (FILTER_SET)
     support_plane: Optional[bool] = None
+    seed_pick: Optional[bool] = None
     name = "cmgnet"
 
     def __post_init__(self):
@@ -146,6 +148,8 @@ class CMGNetEstimator:
             raise ConfigError(f"cmgnet: refine_deg must be an angle >= 0 degrees, got {self.refine_deg!r}")
         if self.support_plane is not None and not isinstance(self.support_plane, bool):
             raise ConfigError(f"cmgnet: support_plane must be true or false, got {self.support_plane!r}")
+        if self.seed_pick is not None and not isinstance(self.seed_pick, bool):
+            raise ConfigError(f"cmgnet: seed_pick must be true or false, got {self.seed_pick!r}")
         nf = self.normal_filter
         if (
             nf is not None
@@ -380,7 +384,20 @@ class CMGNetEstimator:
             predict_refined=network(refine_views),
             deadline=None if self.time_budget is None else start + self.time_budget,
             plane=self._support_plane(pts, index, stats, noise),
+            pick=self.pick_rule(),
         )
+
+    def pick_rule(self) -> Optional[Tuple[int, float]]:
+        """(k, gain) of ``pick_seed_normals`` by which sparse inference's points to refine take a seed's
+        normal and skip the network: the weights' ``inference.seed_pick`` unless ``seed_pick`` is False
+        (``seed_pick`` True where the weights name none: ``sparse.PICK_K``, ``PICK_GAIN``); None: off."""
+        from cmgpipe.models.cmgnet.sparse import PICK_GAIN, PICK_K
+        from cmgpipe.models.cmgnet.weights import default_seed_pick
+
+        if self.seed_pick is False:
+            return None
+        rule = default_seed_pick(self.load()[1])
+        return rule or ((PICK_K, PICK_GAIN) if self.seed_pick else None)
 
     def plane_on(
         self, points: np.ndarray, stats: Optional[dict] = None, noise: Optional[Callable[[], float]] = None

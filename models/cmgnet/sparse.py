@@ -16,6 +16,11 @@ better than the averaged normal does (a crease between seeds, the point on one s
 takes that seed's normal. The refinement then runs first on the points no seed fits; those the time
 does not reach keep their picked or filled normals.
 
+With a ``pick`` rule (the weights' ``inference.seed_pick``: a clean crease between seeds), the points to
+refine whose nearest seeds include one whose plane fits them ``gain`` times better than the average
+take that seed's normal first, and leave the points to refine: the network, a deadline and a plane see
+only the rest.
+
 With a ``plane`` (a cheap estimate: on noisy clouds the PCA plane of the network's own patch support,
 which there scores as well as the network's refinement), the points to refine try the seeds' normals
 and those no seed fits take ``plane``'s, deadline or not; the network refines none of them.
@@ -102,6 +107,7 @@ def predict_sparse(
     predict_refined=None,
     deadline: Optional[float] = None,
     plane=None,
+    pick: Optional[Tuple[int, float]] = None,
 ) -> np.ndarray:
     """(N, 3) points → (Q, 3) float32 unit normals at (Q,) ``query``, running ``predict(indices) →
     (len, 3) normals`` (the network) on the lattice seeds and on the filled points whose spread
@@ -113,11 +119,14 @@ def predict_sparse(
     chunk's rate says would end past it; the rest keep their picked or filled normals. ``plane(indices)
     → (len, 3) normals``: the points to refine try their seeds' normals, and those that took none get
     ``plane``'s instead of the network's (largest spread first, until the deadline when there is one).
-    ``stats`` receives ``network_fraction`` (points that ran the network, per query point), ``seeds``,
-    ``stride`` (points per seed), ``refined``, ``threshold_deg`` and ``refine_skipped`` (points to refine
+    ``pick`` = (k, gain): before any of that, the points to refine that ``pick_seed_normals`` with that
+    rule gives a seed's normal keep it and are refined no further. ``stats`` receives
+    ``network_fraction`` (points that ran the network, per query point), ``seeds``, ``stride`` (points
+    per seed), ``refined``, ``threshold_deg`` and ``refine_skipped`` (points to refine
     the deadline left with their filled or picked normals; with a ``plane``, those the plane did not
     reach), with a deadline or a ``plane`` ``seed_picked`` (of those, or with a ``plane`` of all, the
-    points that took a seed's normal), and with a ``plane`` ``support_plane`` (the points that took it)."""
+    points that took a seed's normal), with a ``plane`` ``support_plane`` (the points that took it), and
+    ``seed_kept`` (the points to refine that ``pick`` gave a seed's normal)."""
     q = np.asarray(query, np.int64)
     if deadline is None:
         seeds = lattice_seeds(points, stride)
@@ -127,6 +136,10 @@ def predict_sparse(
     normals, spread = fill_from_seeds(points, seeds, seed_normals, q)
     thr = refine_threshold(spread, refine_deg, refine_rel, refine_max)
     hard = np.flatnonzero(spread >= thr)
+    kept = 0
+    if pick is not None and len(hard):
+        normals[hard], took = pick_seed_normals(points, seeds, seed_normals, q[hard], normals[hard], *pick)
+        hard, kept = hard[~took], int(took.sum())
     run = predict_refined or predict
     picked_kept = planed = 0
     if plane is not None:
@@ -161,13 +174,15 @@ def predict_sparse(
         )
     log.info(
         "cmgnet: network on %d seeds (1 in %.0f points) and %d points whose seeds disagree by >= %.1f° "
-        "(%.1f%% of %d queried points); the rest filled from their %d nearest seeds",
+        "(%.1f%% of %d queried points; %d more took a seed's normal); the rest filled from their %d "
+        "nearest seeds",
         len(seeds),
         stride,
         refined,
         thr,
         100.0 * refined / max(len(q), 1),
         len(q),
+        kept,
         FILL_K,
     )
     if stats is not None:
@@ -180,6 +195,7 @@ def predict_sparse(
             refine_skipped=skipped,
             seed_picked=picked_kept,
             support_plane=planed,
+            seed_kept=kept,
         )
     return normals
 

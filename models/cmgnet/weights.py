@@ -60,6 +60,14 @@ def default_support_plane(meta: dict) -> Optional[float]:
     return None if v is None else float(v)
 
 
+def default_seed_pick(meta: dict) -> Optional[Tuple[int, float]]:
+    """(k, gain) by which sparse inference's points to refine take a seed's normal instead of the network's
+    pass (``inference.seed_pick``, chosen on validation shapes; ``sparse.pick_seed_normals``); None when
+    the entry names none (the network refines them)."""
+    v = meta.get("inference", {}).get("seed_pick")
+    return None if not v else (int(v["k"]), float(v["gain"]))
+
+
 def default_support(meta: dict) -> dict:
     """Density-aware patch support an entry's metadata asks for (``inference.support``:
     ``noise_ratio_ref``, ``max_scale``, ``min_scale``, chosen on validation shapes); {} when it names none
