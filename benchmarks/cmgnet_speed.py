@@ -14,7 +14,8 @@ CND, the fraction of points that ran the network), bf16's mean angle change, the
 default (``--normals cmgnet`` as shipped) on a 1M-point cloud: seconds, network fraction, and its
 CND minus that of the network on every point (default views) at 4,000 random points
 (``default_1m_*``, with the support scale, the sparse views, the noise ratio and the normal filter's k it
-chose; ``--no-million`` skips it,
+chose, and the points to refine that took the support plane, kept a seed's normal or were refined;
+``--no-million`` skips it,
 ``--million-only`` runs only it). ``--time-budget S`` adds the same cloud under
 ``CMGNetEstimator(time_budget=S)`` (``budget_1m_*``, with the points to refine the time skipped and
 how many of those took a seed's normal; ``--no-default`` leaves out the default run). The 1M-point
@@ -161,6 +162,8 @@ def million(wpath, time_budget=None, default=True, noise=0.006, cache=None) -> d
                 f"{run}_1m_filter_noise_ratio": st.get("filter_noise_ratio"),
                 f"{run}_1m_normal_filter_k": st.get("normal_filter_k"),
                 f"{run}_1m_support_plane": st.get("support_plane", 0),
+                f"{run}_1m_seed_kept": st.get("seed_kept", 0),
+                f"{run}_1m_refined": st.get("refined", 0),
                 f"{run}_1m_plane_noise_ratio": st.get("plane_noise_ratio"),
             }
         )
