@@ -6,7 +6,8 @@ runs it again at the points whose seeds disagree (the points to refine). On a cr
 seed's plane through the point often fits the point's cloud neighbours far better than the average does
 (``pick_seed_normals``); where it fits ``gain`` times better, the point can take that seed's normal and
 skip the network. This script scores that on large validation clouds (``heldout.val_specs`` and
-``--cad-parts`` validation CAD parts, sampled to ``--points`` at each ``--noise``) at 20,000 random
+``--cad-parts`` validation CAD parts, sampled to ``--points`` at each ``--noise``; with ``--scans`` also
+as simulated multi-view laser scans of that many points) at 20,000 random
 points: every point to refine run through the network (no picking, the rule before this setting) against
 each (k, gain) of the grid, where the points that took a seed's normal keep it and the network refines
 the rest. CND is scored before the normal filter. The network's normals (the seeds, and the points to
@@ -15,7 +16,7 @@ refine among the queries, with the seeds' views) are kept under ``--cache``.
 Rule: of the candidates with no cloud worse than no picking by more than ``--tolerance`` (0.1°), those
 whose mean CND is within 0.01° of the lowest; of those, the fewest network passes (mean over clouds).
 
-    python benchmarks/select_seed_pick.py [--points 500000] [--noise 0,0.00125] [--cad-parts 6]
+    python benchmarks/select_seed_pick.py [--points 500000] [--noise 0,0.00125] [--cad-parts 6] [--scans]
         [--cache DIR] [--json] [--update-metadata]
 """
 
@@ -108,6 +109,7 @@ def main():
     ap.add_argument("--points", type=int, default=500_000)
     ap.add_argument("--noise", default="0,0.00125")
     ap.add_argument("--cad-parts", type=int, default=6)
+    ap.add_argument("--scans", action="store_true", help="also simulated multi-view scans of the shapes")
     ap.add_argument("--tolerance", type=float, default=0.1, help="CND increase allowed on any cloud (deg)")
     ap.add_argument("--cache", help="a folder keeping each cloud's network normals")
     ap.add_argument("--json", action="store_true")
@@ -125,7 +127,9 @@ def main():
     rules = [None] + list(itertools.product(KS, GAINS))
     label = ["no picking"] + [f"k {k}, gain {g:g}" for k, g in rules[1:]]
     names, cnd, passes = [], [], []
-    for c in load_sources(val_specs() + cad_specs(a.cad_parts), a.points, noise, seed=VAL_SEED):
+    specs = val_specs() + cad_specs(a.cad_parts)
+    specs += [f"scan:{s}" for s in specs] if a.scans else []
+    for c in load_sources(specs, a.points, noise, seed=VAL_SEED):
         s, p = score_cloud(est, c, rules, a.cache)
         names.append(c.name)
         cnd.append(s)
