@@ -6,8 +6,9 @@ runs it again at the points whose seeds disagree (the points to refine). On a cr
 seed's plane through the point often fits the point's cloud neighbours far better than the average does
 (``pick_seed_normals``); where it fits ``gain`` times better, the point can take that seed's normal and
 skip the network. This script scores that on large validation clouds (``heldout.val_specs`` and
-``--cad-parts`` validation CAD parts, sampled to ``--points`` at each ``--noise``; with ``--scans`` also
-as simulated multi-view laser scans of that many points) at 20,000 random
+``--cad-parts`` validation CAD parts, sampled to ``--points`` at each ``--noise``; with ``--scans``
+simulated multi-view laser scans of them instead, which keep fewer points; clouds below sparse
+inference's ``min_points`` are left out, as the rule does not reach them) at 20,000 random
 points: every point to refine run through the network (no picking, the rule before this setting) against
 each (k, gain) of the grid, where the points that took a seed's normal keep it and the network refines
 the rest. CND is scored before the normal filter. The network's normals (the seeds, and the points to
@@ -109,7 +110,7 @@ def main():
     ap.add_argument("--points", type=int, default=500_000)
     ap.add_argument("--noise", default="0,0.00125")
     ap.add_argument("--cad-parts", type=int, default=6)
-    ap.add_argument("--scans", action="store_true", help="also simulated multi-view scans of the shapes")
+    ap.add_argument("--scans", action="store_true", help="simulated multi-view scans of the shapes instead")
     ap.add_argument("--tolerance", type=float, default=0.1, help="CND increase allowed on any cloud (deg)")
     ap.add_argument("--cache", help="a folder keeping each cloud's network normals")
     ap.add_argument("--json", action="store_true")
@@ -128,8 +129,11 @@ def main():
     label = ["no picking"] + [f"k {k}, gain {g:g}" for k, g in rules[1:]]
     names, cnd, passes = [], [], []
     specs = val_specs() + cad_specs(a.cad_parts)
-    specs += [f"scan:{s}" for s in specs] if a.scans else []
+    specs = [f"scan:{s}" for s in specs] if a.scans else specs
     for c in load_sources(specs, a.points, noise, seed=VAL_SEED):
+        if est.sparse_settings(est.load()[1], len(c.points))[0] <= 1:
+            print(f"{c.name}: {len(c.points)} points, no sparse inference: left out", file=sys.stderr)
+            continue
         s, p = score_cloud(est, c, rules, a.cache)
         names.append(c.name)
         cnd.append(s)
@@ -140,6 +144,8 @@ def main():
             file=sys.stderr,
             flush=True,
         )
+    if not names:
+        sys.exit("select_seed_pick: no cloud reaches sparse inference's min_points; raise --points")
     cnd, passes = np.array(cnd), np.array(passes)
     best = choose(cnd, passes, a.tolerance)
     worst = (cnd - cnd[:, :1]).max(axis=0)
