@@ -32,28 +32,40 @@ KS = (16, 32)
 GAINS = (3.0, 5.0, 10.0, 20.0)
 
 
-def network_normals(est, cloud, q, seeds, cache):
-    """(4000, 3) and (S, 3) network normals at ``q`` and at ``seeds`` (the sparse seeds' views), cached
-    under the cloud's name and a digest of its points (a cloud drawn with other noise levels differs)."""
-    import hashlib
-
+def cloud_network(est, cloud):
+    """(R,) rows → (R, 3) network normals on ``cloud`` with the sparse seeds' views (the weights' views
+    and ``refine_deg``), as sparse inference runs them."""
     from cmgpipe.models.cmgnet.estimator import auto_batch_size
     from cmgpipe.models.cmgnet.inference import predict_cloud
     from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
 
-    digest = hashlib.sha256(np.ascontiguousarray(cloud.points).tobytes()).hexdigest()[:12]
-    f = cache and Path(cache) / f"{cloud.name}_{digest}.npz"
-    if f and f.exists():
-        z = np.load(f)
-        return z["dense"], z["seeds"]
     model, meta = est.load()
     views = est.sparse_views(meta, default_views(meta))[0]
     kw = dict(
         views=views, refine_deg=default_refine_deg(meta), progress=False, index=est.patch_index(cloud.points)
     )
     bs = auto_batch_size(model.cfg)
-    dense = predict_cloud(model, cloud.points, q, bs, **kw)
-    seed_normals = predict_cloud(model, cloud.points, seeds, bs, **kw)
+    return lambda rows: predict_cloud(model, cloud.points, rows, bs, **kw)
+
+
+def cache_file(cache, cloud):
+    """The ``.npz`` under ``cache`` (None: none) for ``cloud``: its name and a digest of its points (a
+    cloud drawn with other noise levels differs)."""
+    import hashlib
+
+    digest = hashlib.sha256(np.ascontiguousarray(cloud.points).tobytes()).hexdigest()[:12]
+    return cache and Path(cache) / f"{cloud.name}_{digest}.npz"
+
+
+def network_normals(est, cloud, q, seeds, cache):
+    """(4000, 3) and (S, 3) network normals at ``q`` and at ``seeds`` (``cloud_network``), cached under
+    ``cache`` (``cache_file``)."""
+    f = cache_file(cache, cloud)
+    if f and f.exists():
+        z = np.load(f)
+        return z["dense"], z["seeds"]
+    network = cloud_network(est, cloud)
+    dense, seed_normals = network(q), network(seeds)
     if f:
         f.parent.mkdir(parents=True, exist_ok=True)
         np.savez(f, dense=dense, seeds=seed_normals)

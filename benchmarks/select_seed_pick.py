@@ -15,7 +15,8 @@ the rest. CND is scored before the normal filter. The network's normals (the see
 refine among the queries, with the seeds' views) are kept under ``--cache``.
 
 Rule: of the candidates with no cloud worse than no picking by more than ``--tolerance`` (0.1°), those
-whose mean CND is within 0.01° of the lowest; of those, the fewest network passes (mean over clouds).
+whose mean CND is within 0.01° of the lowest; of those, the smallest network fraction (the points that
+run the network, seeds included, per point; mean over clouds).
 
     python benchmarks/select_seed_pick.py [--points 500000] [--noise 0,0.00125] [--cad-parts 6] [--scans]
         [--cache DIR] [--json] [--update-metadata]
@@ -24,7 +25,6 @@ whose mean CND is within 0.01° of the lowest; of those, the fewest network pass
 from __future__ import annotations
 
 import argparse
-import hashlib
 import itertools
 import json
 import sys
@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 from heldout import VAL_SEED, cad_specs, val_specs
+from select_budget_fill import cache_file, cloud_network
 
 KS = (16, 32, 64)
 GAINS = (10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
@@ -39,27 +40,18 @@ QUERIES = 20_000
 
 
 def network_at(est, cloud, seeds, query, thr, cache):
-    """(S, 3) network normals at ``seeds`` and at the ``query`` points whose fill spread reaches ``thr``
-    → (seed normals, (Q, 3) fill, (H,) positions to refine, (H, 3) their network normals); cached under
-    the cloud's name and a digest of its points."""
-    from cmgpipe.models.cmgnet.estimator import auto_batch_size
-    from cmgpipe.models.cmgnet.inference import predict_cloud
+    """(S, 3) network normals at ``seeds`` and at the ``query`` points whose fill spread reaches
+    ``thr(seed normals)`` → (seed normals, (Q, 3) fill, (H,) positions to refine, (H, 3) their network
+    normals); cached under ``cache`` (``select_budget_fill.cache_file``)."""
     from cmgpipe.models.cmgnet.sparse import fill_from_seeds
-    from cmgpipe.models.cmgnet.weights import default_refine_deg, default_views
 
-    digest = hashlib.sha256(np.ascontiguousarray(cloud.points).tobytes()).hexdigest()[:12]
-    f = cache and Path(cache) / f"{cloud.name}_{digest}.npz"
+    f = cache_file(cache, cloud)
     z = np.load(f) if f and f.exists() else None
-    model, meta = est.load()
-    views = est.sparse_views(meta, default_views(meta))[0]
-    kw = dict(
-        views=views, refine_deg=default_refine_deg(meta), progress=False, index=est.patch_index(cloud.points)
-    )
-    bs = auto_batch_size(model.cfg)
-    seed_normals = z["seeds"] if z is not None else predict_cloud(model, cloud.points, seeds, bs, **kw)
+    network = None if z is not None else cloud_network(est, cloud)
+    seed_normals = z["seeds"] if z is not None else network(seeds)
     fill, spread = fill_from_seeds(cloud.points, seeds, seed_normals, query)
     hard = np.flatnonzero(spread >= thr(seed_normals))
-    net = z["net"] if z is not None else predict_cloud(model, cloud.points, query[hard], bs, **kw)
+    net = z["net"] if z is not None else network(query[hard])
     if f and z is None:
         f.parent.mkdir(parents=True, exist_ok=True)
         np.savez(f, seeds=seed_normals, net=net)
@@ -67,7 +59,7 @@ def network_at(est, cloud, seeds, query, thr, cache):
 
 
 def score_cloud(est, c, rules, cache):
-    """(rules,) CND and (rules,) network passes per point of cloud ``c`` (rule None: no picking)."""
+    """(rules,) CND and (rules,) network fraction of cloud ``c`` (rule None: no picking)."""
     from cmgpipe.geometry.metrics import rms, unoriented_angles_deg
     from cmgpipe.models.cmgnet.sparse import (
         fill_from_seeds,
@@ -85,24 +77,24 @@ def score_cloud(est, c, rules, cache):
         return refine_threshold(fill_from_seeds(c.points, seeds, seed_normals, sub)[1], deg, rel, cap)
 
     seed_normals, fill, hard, net = network_at(est, c, seeds, q, thr, cache)
-    cnd, passes = [], []
+    cnd, fraction = [], []
     for rule in rules:
         n, took = fill.copy(), np.zeros(len(hard), bool)
         if rule is not None:
             n[hard], took = pick_seed_normals(c.points, seeds, seed_normals, q[hard], fill[hard], *rule)
         n[hard[~took]] = net[~took]
         cnd.append(rms(unoriented_angles_deg(n, c.cnd[q])))
-        passes.append(len(seeds) / len(c.points) + (~took).sum() / len(q))
-    return np.array(cnd), np.array(passes)
+        fraction.append(len(seeds) / len(c.points) + (~took).sum() / len(q))
+    return np.array(cnd), np.array(fraction)
 
 
-def choose(cnd: np.ndarray, passes: np.ndarray, tolerance: float) -> int:
-    """(clouds, rules) CND and network passes, rule 0 no picking → the chosen rule's position."""
+def choose(cnd: np.ndarray, fraction: np.ndarray, tolerance: float) -> int:
+    """(clouds, rules) CND and network fraction, rule 0 no picking → the chosen rule's position."""
     worst = (cnd - cnd[:, :1]).max(axis=0)
     mean = cnd.mean(axis=0)
     ok = [i for i in range(cnd.shape[1]) if worst[i] <= tolerance]
     low = min(mean[i] for i in ok)
-    return min((i for i in ok if mean[i] <= low + 0.01), key=lambda i: passes[:, i].mean())
+    return min((i for i in ok if mean[i] <= low + 0.01), key=lambda i: fraction[:, i].mean())
 
 
 def main():
@@ -127,7 +119,7 @@ def main():
     noise = tuple(float(x) for x in a.noise.split(","))
     rules = [None] + list(itertools.product(KS, GAINS))
     label = ["no picking"] + [f"k {k}, gain {g:g}" for k, g in rules[1:]]
-    names, cnd, passes = [], [], []
+    names, cnd, fraction = [], [], []
     specs = val_specs() + cad_specs(a.cad_parts)
     specs = [f"scan:{s}" for s in specs] if a.scans else specs
     for c in load_sources(specs, a.points, noise, seed=VAL_SEED):
@@ -137,37 +129,38 @@ def main():
         s, p = score_cloud(est, c, rules, a.cache)
         names.append(c.name)
         cnd.append(s)
-        passes.append(p)
+        fraction.append(p)
         i = int(np.argmin(s))
         print(
-            f"{c.name}: no picking {s[0]:.3f} ({p[0]:.3f} passes), lowest {label[i]} {s[i]:.3f} ({p[i]:.3f})",
+            f"{c.name}: no picking {s[0]:.3f} (network on {p[0]:.3f}), "
+            f"lowest {label[i]} {s[i]:.3f} ({p[i]:.3f})",
             file=sys.stderr,
             flush=True,
         )
     if not names:
         sys.exit("select_seed_pick: no cloud reaches sparse inference's min_points; raise --points")
-    cnd, passes = np.array(cnd), np.array(passes)
-    best = choose(cnd, passes, a.tolerance)
+    cnd, fraction = np.array(cnd), np.array(fraction)
+    best = choose(cnd, fraction, a.tolerance)
     worst = (cnd - cnd[:, :1]).max(axis=0)
     result = {
         "clouds": names,
         "rules": label,
         "cnd": cnd.round(4).tolist(),
-        "network_passes": passes.round(4).tolist(),
+        "network_fraction": fraction.round(4).tolist(),
         "mean_cnd": cnd.mean(0).round(4).tolist(),
-        "mean_network_passes": passes.mean(0).round(4).tolist(),
+        "mean_network_fraction": fraction.mean(0).round(4).tolist(),
         "worst_delta": worst.round(4).tolist(),
         "chosen": label[best],
     }
     if a.json:
         print(json.dumps(result))
     else:
-        print("| rule | mean CND | worst Δ vs no picking | network passes per point |")
+        print("| rule | mean CND | worst Δ vs no picking | network fraction |")
         print("|---|---|---|---|")
         for i in sorted(range(len(rules)), key=lambda i: cnd[:, i].mean()):
-            print(f"| {label[i]} | {cnd[:, i].mean():.3f} | {worst[i]:+.3f} | {passes[:, i].mean():.4f} |")
-        print(f"\nchosen: {label[best]} (per cloud: CND, network passes per point)")
-        for name, s, p in zip(names, cnd, passes):
+            print(f"| {label[i]} | {cnd[:, i].mean():.3f} | {worst[i]:+.3f} | {fraction[:, i].mean():.4f} |")
+        print(f"\nchosen: {label[best]} (per cloud: CND, network fraction)")
+        for name, s, p in zip(names, cnd, fraction):
             print(f"  {name}: no picking {s[0]:.3f}, {p[0]:.4f}; chosen {s[best]:.3f}, {p[best]:.4f}")
     if a.update_metadata:
         update_metadata(shipped_weights("fast"), result, rules[best], a.tolerance, " ".join(sys.argv[1:]))
@@ -185,7 +178,7 @@ def update_metadata(weights, result: dict, rule, tolerance: float, args: str) ->
             "gain": float(rule[1]),
             "selected_by": f"python benchmarks/select_seed_pick.py {args}".strip(),
             "rule": f"no validation cloud worse than no picking by > {tolerance:g} deg; within 0.01 deg of "
-            "the lowest mean CND, the fewest network passes",
+            "the lowest mean CND, the smallest network fraction",
             "validation": {k: v for k, v in result.items() if k != "chosen"},
         }
     path.write_text(json.dumps(m, indent=2))

@@ -444,20 +444,29 @@ def test_picking_a_seed_normal_sharpens_a_clean_crease_and_leaves_a_sphere_avera
     assert took2.mean() < 0.01 and rms_deg(n2, sp) < rms_deg(f2, sp) + 0.02
 
 
+def _fake_clock_oracle(monkeypatch, exact):
+    """(clock, asked, oracle): ``sparse``'s ``time.perf_counter`` reads ``clock[0]``, and ``oracle(idx)``
+    returns the ``exact`` normals at ``idx`` at 1 ms of that time per point, recording ``idx`` in
+    ``asked``."""
+    from cmgpipe.models.cmgnet import sparse
+
+    clock, asked = [0.0], []
+    monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
+
+    def oracle(idx):
+        clock[0] += 1e-3 * len(idx)
+        asked.append(np.asarray(idx))
+        return exact[idx]
+
+    return clock, asked, oracle
+
+
 def test_sparse_inference_under_a_deadline_refines_the_largest_spreads_first(monkeypatch):
     from cmgpipe.geometry.points import spatial_order
     from cmgpipe.models.cmgnet import sparse
 
     pts, exact = _box_surface(30_000)
-    clock = [0.0]
-    monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
-
-    asked = []
-
-    def oracle(idx):  # exact normals at 1 ms of (fake) time per point
-        clock[0] += 1e-3 * len(idx)
-        asked.append(np.asarray(idx))
-        return exact[idx]
+    clock, asked, oracle = _fake_clock_oracle(monkeypatch, exact)
 
     def picked_fill(seeds, threshold):  # the fill, with the seed normals ``pick_seed_normals`` takes
         fill, spread = sparse.fill_from_seeds(pts, seeds, exact[seeds], q)
@@ -514,12 +523,7 @@ def test_a_run_summary_says_what_a_time_budget_left_unrefined(monkeypatch):
     from cmgpipe.stages.normals import _facts
 
     pts, exact = _box_surface(30_000)
-    clock = [0.0]
-    monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
-
-    def oracle(idx):
-        clock[0] += 1e-3 * len(idx)
-        return exact[idx]
+    clock, _, oracle = _fake_clock_oracle(monkeypatch, exact)
 
     st = {}
     sparse.predict_sparse(oracle, pts, np.arange(len(pts)), 32, 12.0, 0.0, stats=st, deadline=2.0)
@@ -558,15 +562,9 @@ def test_with_a_support_plane_the_points_no_seed_fits_take_it_and_the_network_re
     from cmgpipe.stages.normals import _facts
 
     pts, exact = _box_surface(30_000)
-    clock = [0.0]
-    monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
+    clock, asked, oracle = _fake_clock_oracle(monkeypatch, exact)
     marker = np.array([[0.6, 0.8, 0.0]], np.float32)
-    asked, planed = [], []
-
-    def oracle(idx):  # exact normals at 1 ms of (fake) time per point
-        clock[0] += 1e-3 * len(idx)
-        asked.append(np.asarray(idx))
-        return exact[idx]
+    planed = []
 
     def plane(idx):  # a marked normal at 1 ms per 100 points
         clock[0] += 1e-5 * len(idx)
@@ -621,14 +619,7 @@ def test_points_to_refine_that_a_seed_fits_cleanly_keep_its_normal_and_skip_the_
     from cmgpipe.stages.normals import _facts
 
     pts, exact = _box_surface(30_000)
-    clock = [0.0]
-    monkeypatch.setattr(sparse.time, "perf_counter", lambda: clock[0])
-    asked = []
-
-    def oracle(idx):  # exact normals at 1 ms of (fake) time per point
-        clock[0] += 1e-3 * len(idx)
-        asked.append(np.asarray(idx))
-        return exact[idx]
+    clock, asked, oracle = _fake_clock_oracle(monkeypatch, exact)
 
     q = np.arange(len(pts))
     seeds = sparse.lattice_seeds(pts, 32)

@@ -136,14 +136,22 @@ def predict_sparse(
     normals, spread = fill_from_seeds(points, seeds, seed_normals, q)
     thr = refine_threshold(spread, refine_deg, refine_rel, refine_max)
     hard = np.flatnonzero(spread >= thr)
+    picks = len(hard) > 0 and (pick is not None or plane is not None or deadline is not None)
+    cloud = KnnIndex(points) if picks else None  # one search index for every pick below
+
+    def pick_at(rows, rule=()):
+        return pick_seed_normals(
+            points, seeds, seed_normals, q[rows], normals[rows], *rule, point_index=cloud
+        )
+
     kept = 0
-    if pick is not None and len(hard):
-        normals[hard], took = pick_seed_normals(points, seeds, seed_normals, q[hard], normals[hard], *pick)
+    if pick is not None:
+        normals[hard], took = pick_at(hard, pick)
         hard, kept = hard[~took], int(took.sum())
     run = predict_refined or predict
     picked_kept = planed = 0
     if plane is not None:
-        normals[hard], picked = pick_seed_normals(points, seeds, seed_normals, q[hard], normals[hard])
+        normals[hard], picked = pick_at(hard)
         own = hard[refine_order(spread[hard], picked)[: int((~picked).sum())]]  # largest spread first
         planed = refine_until(plane, q, normals, own, deadline)
         refined, skipped, picked_kept = 0, len(own) - planed, int(picked.sum())
@@ -152,7 +160,7 @@ def predict_sparse(
             normals[hard] = run(q[hard])
         refined, skipped = len(hard), 0
     else:
-        normals[hard], picked = pick_seed_normals(points, seeds, seed_normals, q[hard], normals[hard])
+        normals[hard], picked = pick_at(hard)
         order = refine_order(spread[hard], picked)
         # the first chunk sized as if a refined point cost twice a seed: edges get more views
         refined = refine_until(run, q, normals, hard[order], deadline, 2 * rate)
@@ -216,6 +224,7 @@ def pick_seed_normals(
     filled: np.ndarray,
     k: int = PICK_K,
     gain: float = PICK_GAIN,
+    point_index: Optional[KnnIndex] = None,
 ) -> Tuple[np.ndarray, np.ndarray]:
     """Normals at (Q,) ``query`` indices of the (N, 3) points whose (Q, 3) ``filled`` normals averaged
     their ``FILL_K`` nearest of the (S,) ``seeds`` ((S, 3) unit normals) → ((Q, 3) float32 unit normals,
@@ -223,13 +232,14 @@ def pick_seed_normals(
     scored by the plane through the query point: the mean of the smaller half of the squared distances
     of the point's ``k`` nearest cloud points to it. A seed's normal replaces the filled one where its
     score is ``gain`` times lower: on a crease the point's own side wins clearly; where noise or a
-    smooth bend makes the fits alike the average stays (on noisy clouds it is the better estimate)."""
+    smooth bend makes the fits alike the average stays (on noisy clouds it is the better estimate).
+    ``point_index``: a ``KnnIndex`` of ``points`` when the caller has one."""
     out = np.array(filled, np.float32, copy=True)
     took = np.zeros(len(query), bool)
     k = min(int(k), len(points) - 1)
     if not len(query) or k < 2:
         return out, took
-    seed_index, point_index = KnnIndex(points[seeds]), KnnIndex(points)
+    seed_index, point_index = KnnIndex(points[seeds]), point_index or KnnIndex(points)
     half = max(1, k // 2)
     for s in range(0, len(query), 16_384):  # bounded (chunk, candidates, k) temporaries
         qp = points[query[s : s + 16_384]].astype(np.float64)
