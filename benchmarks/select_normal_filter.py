@@ -16,11 +16,15 @@ already name (``TIER_*``: k up to 128, 1 or 2 passes, applied instead of it wher
 the tier's gate), chosen by the same rule (no tier first among ties). A cloud below every tier gate scores
 the same under every candidate, so ``--noise 0.006,0.012`` chooses as all four levels would (the script
 checks that the clouds left out lie below the gates) at half the network time; ``--update-metadata``
-then writes only ``inference.normal_filter.tiers``.
+then writes only ``inference.normal_filter.tiers``. ``--above``: a further tier above the weights' own
+tiers instead (the baseline is their whole filter, tiers included; ``--tier-gates`` must lie above their
+highest gate); clouds whose noise ratio is below every candidate gate score the same under every
+candidate, so they are left out before their network normals are computed, and the mean is over the
+clouds that remain; ``--update-metadata`` appends the tier.
 
     python benchmarks/select_normal_filter.py [--points 20000] [--noise 0,0.00125,0.006,0.012]
-        [--cad-parts 2] [--estimators cmgnet,pca] [--cache runs/nf] [--weights W.pt] [--tiers]
-        [--update-metadata]
+        [--cad-parts 2] [--estimators cmgnet,pca] [--cache runs/nf] [--weights W.pt] [--tiers [--above]
+        [--tier-gates 0.5,0.6] [--sampled-only]] [--update-metadata]
 
 ``--update-metadata`` writes CMG-Net's choice into the weights' ``inference.normal_filter`` (which the
 ``cmgnet`` estimator applies by default); no filter chosen removes it.
@@ -58,10 +62,10 @@ def candidates():
     return out
 
 
-def tier_candidates():
+def tier_candidates(gates=TIER_GATES):
     """[(name, params or None, gate, changes)] of the stronger tier (None: no tier)."""
     out = [("no tier", None, float("inf"), (0,))]
-    for k, a, it, g in itertools.product(TIER_KS, TIER_ANGLES, TIER_PASSES, TIER_GATES):
+    for k, a, it, g in itertools.product(TIER_KS, TIER_ANGLES, TIER_PASSES, gates):
         p = {"k": k, "angle_deg": a, "iterations": it}
         out.append((f"from {g:g}: k={k} θ₀={a} passes={it}", p, g, (1, k, it, a, -g)))
     return out
@@ -95,11 +99,11 @@ def choose(scores: dict, cands) -> tuple:
     return means, chosen, params
 
 
-def validation_clouds(points, noise, cad_parts):
+def validation_clouds(points, noise, cad_parts, scans: bool = True):
     from cmgpipe.models.cmgnet.data import load_sources
 
     specs = val_specs() + cad_specs(cad_parts)
-    return load_sources(specs + [f"scan:{s}" for s in specs], points, noise, seed=VAL_SEED)
+    return load_sources(specs + ([f"scan:{s}" for s in specs] if scans else []), points, noise, seed=VAL_SEED)
 
 
 def default_weights() -> Path:
@@ -125,6 +129,9 @@ def main():
     ap.add_argument(
         "--tiers", action="store_true", help="also choose a stronger tier for the noisiest clouds"
     )
+    ap.add_argument("--above", action="store_true", help="with --tiers: a tier above the weights' own tiers")
+    ap.add_argument("--tier-gates", help="with --tiers: comma-separated noise-ratio gates of the candidates")
+    ap.add_argument("--sampled-only", action="store_true", help="leave out the simulated scans")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--update-metadata", action="store_true", help="write CMG-Net's choice into the weights")
     a = ap.parse_args()
@@ -169,16 +176,25 @@ def tiers_main(a, noise) -> None:
     from cmgpipe.stages.denoise import NOISE_K
 
     weights = a.weights or default_weights()
-    shipped = weights_filter(weights)
-    clouds = validation_clouds(a.points, noise, a.cad_parts)
+    base_filter = weights_filter(weights, keep_tiers=a.above)
+    gates = tuple(float(g) for g in a.tier_gates.split(",")) if a.tier_gates else TIER_GATES
+    top = max((t["skip_below"] for t in base_filter.get("tiers", [])), default=-1.0)
+    if min(gates) <= top:
+        sys.exit(f"error: --tier-gates must lie above the weights' highest tier gate {top:g}")
+    clouds = validation_clouds(a.points, noise, a.cad_parts, scans=not a.sampled_only)
     ratios = [cloud_noise_ratio(c.points, NOISE_K) for c in clouds]
+    below = []
+    if a.above:  # below every candidate gate: the same score under every candidate
+        below = [(c.name, r) for c, r in zip(clouds, ratios) if r < min(gates)]
+        kept = [i for i, r in enumerate(ratios) if r >= min(gates)]
+        clouds, ratios = [clouds[i] for i in kept], [ratios[i] for i in kept]
     left_out = [s for s in LEVELS if s not in noise]
-    others = validation_clouds(a.points, left_out, a.cad_parts) if left_out else []
+    others = validation_clouds(a.points, left_out, a.cad_parts, not a.sampled_only) if left_out else []
     params = {"device": "cpu", "normal_filter": False, **({"weights": a.weights} if a.weights else {})}
     bases = [cached_normals("cmgnet", params, c.points, a.cache, f"{c.name}_{len(c.points)}") for c in clouds]
     neighbours = [knn(c.points, c.points, max(TIER_KS)) for c in clouds]
-    res = choose_tier(shipped, clouds, ratios, bases, neighbours)
-    res["base"] = shipped
+    res = choose_tier(base_filter, clouds, ratios, bases, neighbours, gates)
+    res["base"], res["below_gates"] = base_filter, below
     res["left_out_max_ratio"] = max((cloud_noise_ratio(c.points, NOISE_K) for c in others), default=0.0)
     res["clouds"], res["noise_ratio"] = [c.name for c in clouds], ratios
     gate = res["params"]["skip_below"] if res["params"] else float("inf")
@@ -189,14 +205,16 @@ def tiers_main(a, noise) -> None:
             file=sys.stderr,
         )
     elif a.update_metadata:
-        update_tiers(weights, res, " ".join(sys.argv[1:]))
+        update_tiers(weights, res, " ".join(sys.argv[1:]), append=a.above)
     if a.json:
         print(json.dumps(res))
         return
     print(
-        f"base filter (the weights'): {shipped}; chosen tier: {res['chosen']!r}; noise ratio of the "
+        f"base filter (the weights'): {base_filter}; chosen tier: {res['chosen']!r}; noise ratio of the "
         f"left-out levels at most {res['left_out_max_ratio']:.4f}\n"
     )
+    if below:
+        print("left out, below every gate: " + ", ".join(f"{n} ({r:.4f})" for n, r in below) + "\n")
     print("| cloud | noise ratio | base | chosen |\n|---|---|---|---|")
     for i, (c, r) in enumerate(zip(clouds, ratios)):
         base, chosen = res["per_cloud"]["no tier"][i], res["per_cloud"][res["chosen"]][i]
@@ -218,14 +236,17 @@ def print_levels(res: dict, clouds, baseline: str, header: str) -> None:
         print(f"| {c} | " + " | ".join(f"{v:.2f}" for v in by) + f" | {res['mean'][c]:.3f} |")
 
 
-def update_tiers(weights, res: dict, args: str) -> None:
-    """Write the chosen tier into the weights' ``inference.normal_filter.tiers`` (none: removed)."""
+def update_tiers(weights, res: dict, args: str, append: bool = False) -> None:
+    """Write the chosen tier into the weights' ``inference.normal_filter.tiers`` (none: removed), or with
+    ``append`` add it after the tiers there (none: they stay)."""
     path = Path(weights).with_suffix(".json")
     m = json.loads(path.read_text())
     nf = m["inference"]["normal_filter"]
-    nf.pop("tiers", None)
+    kept = nf.pop("tiers", []) if append else []
+    if kept:
+        nf["tiers"] = kept
     if res["params"] is not None:
-        nf["tiers"] = [
+        nf["tiers"] = kept + [
             {
                 **res["params"],
                 "selected_by": f"python benchmarks/select_normal_filter.py {args}".strip(),
@@ -236,30 +257,27 @@ def update_tiers(weights, res: dict, args: str) -> None:
     path.write_text(json.dumps(m, indent=2))
 
 
-def weights_filter(weights) -> dict:
-    """The normal filter the weights' metadata names, without its tiers ({}: none)."""
+def weights_filter(weights, keep_tiers: bool = False) -> dict:
+    """The normal filter the weights' metadata names, without its tiers unless ``keep_tiers`` ({}: none)."""
     from cmgpipe.models.cmgnet.weights import default_normal_filter, load_weights
 
     d = default_normal_filter(load_weights(str(weights))[1])
-    d.pop("tiers", None)
+    if not keep_tiers:
+        d.pop("tiers", None)
     return d
 
 
-def choose_tier(shipped: dict, clouds, ratios, bases, neighbours) -> dict:
-    """The stronger tier over the weights' filter ``shipped``: each tier candidate replaces it on the
-    clouds whose noise ratio reaches the tier's gate."""
+def choose_tier(shipped: dict, clouds, ratios, bases, neighbours, gates=TIER_GATES) -> dict:
+    """The stronger tier over the weights' filter ``shipped`` (its own ``tiers`` included, if any): each
+    tier candidate replaces it on the clouds whose noise ratio reaches the tier's gate."""
     from cmgpipe.geometry.normal_filter import bilateral_normal_filter
+    from cmgpipe.models.cmgnet.weights import reached_normal_filter
 
-    cands = tier_candidates()
+    cands = tier_candidates(gates)
     scores = {c[0]: [] for c in cands}
-    gate0 = shipped.get("skip_below", 0.0)
-    plain = {key: v for key, v in shipped.items() if key != "skip_below"}
     for cloud, ratio, base, nb in zip(clouds, ratios, bases, neighbours):
-        own = (
-            base
-            if not plain or ratio < gate0
-            else bilateral_normal_filter(cloud.points, base, neighbours=nb, **plain)
-        )
+        plain = reached_normal_filter(shipped, ratio)
+        own = base if not plain else bilateral_normal_filter(cloud.points, base, neighbours=nb, **plain)
         score_cloud(scores, cands, cloud, ratio, base, nb, rms_cnd(own, cloud))
         print(f"tiers: {cloud.name} done", file=sys.stderr, flush=True)
     means, chosen, tier = choose(scores, cands)

@@ -1071,6 +1071,16 @@ def test_a_stronger_filter_tier_runs_where_the_noise_reaches_its_gate_tiled_or_n
         CMGNetEstimator(normal_filter={"k": 8, "radius": 1.0})
 
 
+def test_the_strongest_filter_tier_a_noise_ratio_reaches_applies():
+    from cmgpipe.models.cmgnet.weights import reached_normal_filter
+
+    base, mid, top = ({"k": k, "angle_deg": 30, "iterations": 1} for k in (16, 32, 128))
+    rule = {**base, "skip_below": 0.02, "tiers": [{**mid, "skip_below": 0.2}, {**top, "skip_below": 0.5}]}
+    for ratio, settings in ((0.01, {}), (0.02, base), (0.3, mid), (0.5, top), (0.9, top)):
+        assert reached_normal_filter(rule, ratio) == settings
+    assert reached_normal_filter(base, 0.0) == base  # no gate: every cloud
+
+
 def test_run_record_gives_the_estimators_decisions(tmp_path):
     from cmgpipe.core.composition import Pipeline
     from cmgpipe.core.data import PointCloud, State

@@ -259,7 +259,7 @@ class CMGNetEstimator:
         ``inference.normal_filter`` unless ``normal_filter`` is False, and (``normal_filter`` None) only
         where the cloud's noise ratio (``noise()``, else ``noise_gauge``'s) reaches its ``skip_below``.
         ``stats`` receives ``normal_filter`` and, when measured, ``filter_noise_ratio``."""
-        from cmgpipe.models.cmgnet.weights import default_normal_filter
+        from cmgpipe.models.cmgnet.weights import default_normal_filter, reached_normal_filter
 
         if isinstance(self.normal_filter, dict):
             d, tiers, gate = {**FILTER_DEFAULTS, **self.normal_filter}, [], 0.0
@@ -272,11 +272,7 @@ class CMGNetEstimator:
             ratio = (noise or self.noise_gauge(points))()
             if stats is not None:
                 stats["filter_noise_ratio"] = ratio
-            if ratio < gate:
-                d = {}
-            for tier in tiers:  # the strongest tier whose gate the cloud's noise reaches
-                if ratio >= tier.get("skip_below", 0.0):
-                    d = {key: v for key, v in tier.items() if key != "skip_below"}
+            d = reached_normal_filter({**d, "skip_below": gate, "tiers": tiers}, ratio)
         if stats is not None:
             stats["normal_filter"] = bool(d)
             if d:

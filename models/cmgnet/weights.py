@@ -97,6 +97,17 @@ def default_normal_filter(meta: dict) -> dict:
     return out
 
 
+def reached_normal_filter(d: dict, ratio: float) -> dict:
+    """The settings (``k``, ``angle_deg``, ``iterations``) that a cloud of noise ``ratio`` gets from the
+    filter ``d`` (``default_normal_filter``'s form): the strongest of its ``tiers`` whose ``skip_below``
+    the ratio reaches, else ``d`` itself where the ratio reaches its ``skip_below``; {}: none."""
+    out = d if ratio >= d.get("skip_below", 0.0) else {}
+    for tier in d.get("tiers", []):  # ascending gates: the last reached is the strongest
+        if ratio >= tier.get("skip_below", 0.0):
+            out = tier
+    return {key: v for key, v in out.items() if key not in ("skip_below", "tiers")}
+
+
 def save_weights(path, model: CMGNet, preset: str, meta: Optional[dict] = None, half: bool = False) -> dict:
     """Write ``path`` (.pt state_dict; fp16 floats when ``half``) and its ``.json`` metadata; returns
     the metadata."""
