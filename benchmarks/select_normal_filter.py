@@ -183,11 +183,12 @@ def tiers_main(a, noise) -> None:
         sys.exit(f"error: --tier-gates must lie above the weights' highest tier gate {top:g}")
     clouds = validation_clouds(a.points, noise, a.cad_parts, scans=not a.sampled_only)
     ratios = [cloud_noise_ratio(c.points, NOISE_K) for c in clouds]
-    below = []
-    if a.above:  # below every candidate gate: the same score under every candidate
-        below = [(c.name, r) for c, r in zip(clouds, ratios) if r < min(gates)]
-        kept = [i for i, r in enumerate(ratios) if r >= min(gates)]
-        clouds, ratios = [clouds[i] for i in kept], [ratios[i] for i in kept]
+    low = [a.above and r < min(gates) for r in ratios]  # the same score under every candidate
+    below = [(c.name, r) for c, r, out in zip(clouds, ratios, low) if out]
+    clouds, ratios = (
+        [c for c, out in zip(clouds, low) if not out],
+        [r for r, out in zip(ratios, low) if not out],
+    )
     left_out = [s for s in LEVELS if s not in noise]
     others = validation_clouds(a.points, left_out, a.cad_parts, not a.sampled_only) if left_out else []
     params = {"device": "cpu", "normal_filter": False, **({"weights": a.weights} if a.weights else {})}
@@ -242,18 +243,19 @@ def update_tiers(weights, res: dict, args: str, append: bool = False) -> None:
     path = Path(weights).with_suffix(".json")
     m = json.loads(path.read_text())
     nf = m["inference"]["normal_filter"]
-    kept = nf.pop("tiers", []) if append else []
-    if kept:
-        nf["tiers"] = kept
+    tiers = nf.pop("tiers", []) if append else []
+    nf.pop("tiers", None)
     if res["params"] is not None:
-        nf["tiers"] = kept + [
+        tiers.append(
             {
                 **res["params"],
                 "selected_by": f"python benchmarks/select_normal_filter.py {args}".strip(),
                 "rule": f"lowest mean validation CND over the clouds; within {TIE_DEG:g} deg, fewest changes",
                 "validation_mean_cnd": {"base": res["mean"]["no tier"], "chosen": res["mean"][res["chosen"]]},
             }
-        ]
+        )
+    if tiers:
+        nf["tiers"] = tiers
     path.write_text(json.dumps(m, indent=2))
 
 

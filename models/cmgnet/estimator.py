@@ -262,17 +262,17 @@ class CMGNetEstimator:
         from cmgpipe.models.cmgnet.weights import default_normal_filter, reached_normal_filter
 
         if isinstance(self.normal_filter, dict):
-            d, tiers, gate = {**FILTER_DEFAULTS, **self.normal_filter}, [], 0.0
+            d = {**FILTER_DEFAULTS, **self.normal_filter}
         else:
             d = {} if self.normal_filter is False else default_normal_filter(self.load()[1])
-            tiers, gate = d.pop("tiers", []), float(d.pop("skip_below", 0.0))
         if self.normal_filter is True:
-            d, gate = {**FILTER_DEFAULTS, **d}, 0.0
-        if d and (gate > 0 or tiers) and len(points) > 2:
+            d = {**FILTER_DEFAULTS, **d, "skip_below": 0.0}
+        if d and (d.get("skip_below", 0.0) > 0 or d.get("tiers")) and len(points) > 2:
             ratio = (noise or self.noise_gauge(points))()
             if stats is not None:
                 stats["filter_noise_ratio"] = ratio
-            d = reached_normal_filter({**d, "skip_below": gate, "tiers": tiers}, ratio)
+            d = reached_normal_filter(d, ratio)
+        d = {key: v for key, v in d.items() if key in FILTER_SET}
         if stats is not None:
             stats["normal_filter"] = bool(d)
             if d:
