@@ -77,111 +77,30 @@ def _compile(cc: str, flags: list, target: Path) -> bool:
             os.unlink(tmp)
 
 
+# each kernel's arguments, one letter an argument: p pointer, q int64, i int, f float
+SIGNATURES = {
+    "cmg_knn": "pqqqqqiip",
+    "cmg_gather_add_max": "piqpppqqip",
+    "cmg_affine_relu": "pippqqqpii",
+    "cmg_edge_block": "ppppqqqqip",
+    "cmg_max_mid": "piqqqpi",
+    "cmg_max_dist": "piqpqqqqip",
+    "cmg_scaled_offsets": "ppqqqqqfip",
+    "cmg_sheet_knn": "ppppqpppqffqqipp",
+}
+SIZE_LIMITS = ("cmg_edge_block_max_g", "cmg_edge_block_max_layers", "cmg_knn_max_k", "cmg_knn_max_n")
+CTYPES = {"p": ctypes.c_void_p, "q": ctypes.c_int64, "i": ctypes.c_int, "f": ctypes.c_float}
+
+
 def _load(path: Path):
     import torch  # noqa: F401  (PyTorch's libgomp first, so the kernel binds to it; see above)
 
     lib = ctypes.CDLL(str(path))
-    i64 = ctypes.c_int64
-    lib.cmg_knn.argtypes = [
-        ctypes.c_void_p,
-        i64,
-        i64,
-        i64,
-        i64,
-        i64,
-        ctypes.c_int,
-        ctypes.c_int,
-        ctypes.c_void_p,
-    ]
-    lib.cmg_knn.restype = None
-    lib.cmg_gather_add_max.argtypes = [
-        ctypes.c_void_p,
-        ctypes.c_int,
-        i64,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        i64,
-        i64,
-        ctypes.c_int,
-        ctypes.c_void_p,
-    ]
-    lib.cmg_gather_add_max.restype = None
-    lib.cmg_affine_relu.argtypes = [
-        ctypes.c_void_p,
-        ctypes.c_int,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        i64,
-        i64,
-        i64,
-        ctypes.c_void_p,
-        ctypes.c_int,
-        ctypes.c_int,
-    ]
-    lib.cmg_affine_relu.restype = None
-    lib.cmg_edge_block.argtypes = [
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        i64,
-        i64,
-        i64,
-        i64,
-        ctypes.c_int,
-        ctypes.c_void_p,
-    ]
-    lib.cmg_edge_block.restype = None
-    lib.cmg_max_mid.argtypes = [ctypes.c_void_p, ctypes.c_int, i64, i64, i64, ctypes.c_void_p, ctypes.c_int]
-    lib.cmg_max_mid.restype = None
-    lib.cmg_max_dist.argtypes = [
-        ctypes.c_void_p,
-        ctypes.c_int,
-        i64,
-        ctypes.c_void_p,
-        i64,
-        i64,
-        i64,
-        i64,
-        ctypes.c_int,
-        ctypes.c_void_p,
-    ]
-    lib.cmg_max_dist.restype = None
-    lib.cmg_scaled_offsets.argtypes = [
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        i64,
-        i64,
-        i64,
-        i64,
-        i64,
-        ctypes.c_float,
-        ctypes.c_int,
-        ctypes.c_void_p,
-    ]
-    lib.cmg_scaled_offsets.restype = None
-    lib.cmg_sheet_knn.argtypes = [
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        i64,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-        i64,
-        ctypes.c_float,
-        ctypes.c_float,
-        i64,
-        i64,
-        ctypes.c_int,
-        ctypes.c_void_p,
-        ctypes.c_void_p,
-    ]
-    lib.cmg_sheet_knn.restype = None
-    lib.cmg_edge_block_max_g.restype = lib.cmg_edge_block_max_layers.restype = ctypes.c_int
-    lib.cmg_knn_max_k.restype = lib.cmg_knn_max_n.restype = ctypes.c_int
+    for name, args in SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = [CTYPES[a] for a in args], None
+    for name in SIZE_LIMITS:
+        getattr(lib, name).restype = ctypes.c_int
     return lib
 
 
