@@ -112,6 +112,7 @@ def test_train_command_stops_after_its_minutes_and_exports_at_the_end(tmp_path):
     again = ["train", "--quiet", "--resume", str(tmp_path / "r"), "--export", str(tmp_path / "w.pt")]
     r = run_cli(again)
     assert r.exit_code == 0 and (tmp_path / "w.pt").exists(), r.output
+    assert r.stdout == ""  # --quiet: the export is written, nothing printed
 
 
 def test_train_command_resume_and_use_exported_weights(tmp_path):
@@ -163,9 +164,7 @@ def test_train_command_resume_and_use_exported_weights(tmp_path):
     r = run_cli(["train", "--data", "builtin:box", "--val-noise", "0,-0.1", "-o", str(tmp_path / "bad")])
     assert r.exit_code == 2 and "--val-noise" in r.stderr and not (tmp_path / "bad").exists()
     (run / "log.csv").write_text("")  # as a kill right after creating it leaves it
-    r = run_cli(
-        ["train", "--quiet", "--resume", str(run), "--export", str(tmp_path / "last.pt"), "--select", "last"]
-    )
+    r = run_cli(["train", "--resume", str(run), "--export", str(tmp_path / "last.pt"), "--select", "last"])
     assert (run / "log.csv").read_text().startswith("epoch,step,")
     assert r.exit_code == 0 and "val_cnd" in r.stdout  # already finished: resumes at the end, exports again
     assert json.loads((tmp_path / "last.json").read_text())["training"]["selected"] == "last"

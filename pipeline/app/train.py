@@ -304,7 +304,8 @@ def train(
         write_text(cfg_file, json.dumps(saved, indent=2))
     trainer.resume()
     result = trainer.fit(progress=not o.quiet, stop_after=None if stop_minutes is None else stop_minutes * 60)
-    click.echo(json.dumps(result))
+    if not o.quiet:
+        click.echo(json.dumps(result))
     if "stopped" in result:
         at = result["stopped"]
         click.echo(
@@ -322,7 +323,10 @@ def train(
             bn_batches=bn_batches,
             average=select == "average",
         )
-        click.echo(f"exported {export_path} ({info['num_params']} parameters, sha256 {info['sha256'][:12]})")
+        if not o.quiet:
+            click.echo(
+                f"exported {export_path} ({info['num_params']} parameters, sha256 {info['sha256'][:12]})"
+            )
 
 
 def _levels(option: str, text: str) -> tuple:
