@@ -586,3 +586,18 @@ def test_init_average_refuses_another_architecture_and_needs_init(tmp_path):
     )
     assert r.exit_code == 2 and "--init" in r.output and r.output.count("\n") == 1, r.output
     assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("name", ["checkpoint.pt", "best.pt", "train_config.pt"])
+def test_an_export_over_the_run_folders_own_files_is_refused_before_training(tmp_path, name):
+    from tests.conftest import run_cli
+
+    run = tmp_path / "r"
+    args = ["train", "--data", "builtin:box", "--epochs", "1", "--iters-per-epoch", "1", "--batch-size", "4"]
+    args += ["--points", "2000", "--noise", "0", "--quiet", "-o", str(run), "--export", str(run / name)]
+    r = run_cli(args)
+    stem = name.split(".")[0]
+    assert r.exit_code == 2 and f"run's own {stem}." in r.output and r.output.count("\n") == 1, r.output
+    assert not run.exists()
+    r = run_cli(args[:-2] + ["--export", str(run / "w.pt")])  # an entry of its own name inside it is fine
+    assert r.exit_code == 0 and (run / "w.pt").exists() and (run / "checkpoint.pt").exists(), r.output

@@ -29,6 +29,8 @@ from cmgpipe.models.cmgnet.network import CMGNet, with_patch_support
 from cmgpipe.models.cmgnet.weights import load_weights, save_weights, sha256
 
 log = logging.getLogger(__name__)
+CHECKPOINT, BEST, LOG = "checkpoint.pt", "best.pt", "log.csv"  # a run folder's files
+RUN_FILES = (CHECKPOINT, BEST, LOG)
 INHERITED = ("inference", "inference_patch_support")  # init-entry metadata a fine-tune's export keeps
 BN_DRAW = 1_000_000  # the patch draw precise BatchNorm reads: beyond every epoch's draw
 AVERAGE_BN_BATCHES = 200  # BatchNorm batches a weight average's export reads unless told otherwise
@@ -112,7 +114,7 @@ class Trainer:
             torch.manual_seed(cfg.seed)
             self.model = CMGNet(mcfg).to(self.device)
             self.torch_rng = torch.get_rng_state()
-        self.ckpt = self.run_dir / "checkpoint.pt"
+        self.ckpt = self.run_dir / CHECKPOINT
         # a resumed run takes its weights and its record of the init entry from the checkpoint
         self.init_meta = self._load_init(cfg.init) if cfg.init and not self.ckpt.exists() else None
         if cfg.init_average and not cfg.init:
@@ -278,7 +280,7 @@ class Trainer:
             return
         self.history.append({"epoch": -1, "samples_seen": 0, **val})
         self.best_val = val["val_cnd"]
-        torch.save(self.model.state_dict(), self.run_dir / "best.pt")
+        torch.save(self.model.state_dict(), self.run_dir / BEST)
         log.info("init entry: %s", val)
 
     def _batch_ranks(self) -> np.ndarray:
@@ -312,7 +314,7 @@ class Trainer:
         cfg = self.cfg
         started = time.perf_counter()
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        csv_path = self.run_dir / "log.csv"
+        csv_path = self.run_dir / LOG
         fields = ["epoch", "step", "lr", "loss", "normal", "weight", "ortho", "zdir", "samples_per_s"]
         new_csv = not csv_path.exists() or csv_path.stat().st_size == 0  # a kill can leave it empty
         fh = open(csv_path, "a", newline="")
@@ -381,7 +383,7 @@ class Trainer:
             log.info("epoch %d: %s", self.epoch, val)
             if val and val["val_cnd"] < self.best_val:
                 self.best_val = val["val_cnd"]
-                torch.save(self.model.state_dict(), self.run_dir / "best.pt")
+                torch.save(self.model.state_dict(), self.run_dir / BEST)
             self.epoch += 1
             self.step_in_epoch = 0
             self._checkpoint()
@@ -408,7 +410,7 @@ class Trainer:
         over ``bn_batches`` (``AVERAGE_BN_BATCHES`` when 0), recorded in ``training.average``."""
         averaged = self._load_average() if average else None
         use_best = use_best and averaged is None
-        best = self.run_dir / "best.pt"
+        best = self.run_dir / BEST
         if use_best and best.exists():
             self.model.load_state_dict(torch.load(best, map_location=self.device, weights_only=True))
         if averaged is not None:

@@ -219,6 +219,8 @@ def train(
         raise CmgpipeError("give exactly one of -o RUN_DIR (new run) or --resume RUN_DIR")
     folder = Path(resume_dir or run_dir)
     cfg_file = folder / "train_config.json"
+    if export_path:
+        _check_export(Path(export_path), folder, cfg_file.name)
     if resume_dir:
         if not cfg_file.exists():
             raise CmgpipeError(f"{folder}: not a training run (no train_config.json)")
@@ -345,3 +347,17 @@ def _counts(option: str, text: str):
 def _command_line(ctx: click.Context) -> str:
     """The ``cmgpipe train …`` line of this run: the options given, none added (``options.command_line``)."""
     return shlex.join(command_line(ctx))
+
+
+def _check_export(path: Path, folder: Path, config_name: str):
+    """One-line error before any training when ``--export`` (the ``.pt`` or the ``.json`` beside it)
+    would write over a file the run folder keeps (checkpoint, best state, log, configuration)."""
+    from cmgpipe.models.cmgnet.train import RUN_FILES
+
+    own = {(folder / name).resolve() for name in (*RUN_FILES, config_name)}
+    hit = [p for p in (path, path.with_suffix(".json")) if p.resolve() in own]
+    if hit:
+        raise CmgpipeError(
+            f"--export {path}: would write over the run's own {hit[0].name}; export outside the run folder "
+            "or under another name"
+        )
