@@ -601,3 +601,22 @@ def test_an_export_over_the_run_folders_own_files_is_refused_before_training(tmp
     assert not run.exists()
     r = run_cli(args[:-2] + ["--export", str(run / "w.pt")])  # an entry of its own name inside it is fine
     assert r.exit_code == 0 and (run / "w.pt").exists() and (run / "checkpoint.pt").exists(), r.output
+
+
+def test_runs_of_any_seed_validate_on_one_draw_of_the_validation_clouds(tmp_path):
+    from tests.conftest import run_cli
+
+    train, val = clouds()
+    own = [Trainer(config(seed=s), train, val, tmp_path / f"o{s}")._val_sets[0][1] for s in (1, 2)]
+    fixed = [Trainer(config(seed=s, val_seed=5), train, val, tmp_path / f"f{s}")._val_sets[0][1] for s in (1, 2)]
+    assert not np.array_equal(*own) and np.array_equal(*fixed)
+    entry = "models/cmgnet/weights/cmgnet_fast.pt"
+    args = ["train", "--data", "builtin:box", "--val", "builtin:sphere", "--epochs", "0", "--init", entry]
+    args += ["--points", "2000", "--noise", "0", "--val-noise", "0.01", "--val-queries", "30"]
+    scores = []
+    for s in ("1", "2"):
+        r = run_cli(["--seed", s] + args + ["-o", str(tmp_path / s)])
+        assert r.exit_code == 0, r.output
+        scores.append(json.loads(r.stdout.splitlines()[-1])["val_cnd"])
+        assert json.loads((tmp_path / s / "train_config.json").read_text())["train"]["val_seed"] == 2023
+    assert scores[0] == scores[1] and scores[0] > 0

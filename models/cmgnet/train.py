@@ -68,6 +68,7 @@ class TrainConfig:
     geodesic: int = 0  # patches on the query's own sheet along this neighbour graph (inference's --geodesic)
     precision: str = "fp32"  # bf16: the forward under CPU/CUDA bf16 autocast (weights, loss and Adam in fp32)
     average_from: int = -1  # ≥ 0: keep the equal average of the weights after each epoch from this one (SWA)
+    val_seed: Optional[int] = None  # validation queries (and `cmgpipe train`'s clouds); None: the seed
     init_average: List[str] = field(default_factory=list)  # entries averaged with ``init`` (a weight soup)
 
 
@@ -242,9 +243,9 @@ class Trainer:
 
     # --- validation ---
     def _make_val_sets(self):
-        out = []
+        out, seed = [], self.cfg.seed if self.cfg.val_seed is None else self.cfg.val_seed
         for i, c in enumerate(self.val_clouds):
-            rng = np.random.default_rng([self.cfg.seed, 7, i])
+            rng = np.random.default_rng([seed, 7, i])
             q = rng.choice(len(c.points), size=min(self.cfg.val_queries, len(c.points)), replace=False)
             out.append((c, q))
         return out

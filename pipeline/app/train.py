@@ -20,6 +20,7 @@ from cmgpipe.core.io import write_text
 from cmgpipe.core.specs import number_list
 
 DEFAULT_SEED = 2022
+VAL_SEED = DEFAULT_SEED + 1  # the validation clouds of every new run, whatever its --seed
 
 
 class _FinitePositive(click.ParamType):
@@ -273,6 +274,7 @@ def train(
             geodesic=geodesic,
             precision=precision,
             average_from=average_from,
+            val_seed=VAL_SEED,
         )
         command = _command_line(click.get_current_context())
         saved = {
@@ -289,10 +291,10 @@ def train(
             f"--epochs {cfg.epochs}); give --average-from E with 0 <= E < epochs"
         )
     cache = folder / "data_cache"
+    # the validation clouds' noise draw (None: a run begun before the fixed draw followed its seed)
+    val_seed = cfg.seed + 1 if cfg.val_seed is None else cfg.val_seed
     train_clouds = load_sources(cfg.data, points, noise_levels, cache, cfg.seed)
-    val_clouds = (
-        load_sources(cfg.val_data, val_counts, val_levels, cache, cfg.seed + 1) if cfg.val_data else []
-    )
+    val_clouds = load_sources(cfg.val_data, val_counts, val_levels, cache, val_seed) if cfg.val_data else []
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.precision == "bf16" and resolve_device(cfg.device).type == "cpu" and not onednn_bf16():
