@@ -607,8 +607,11 @@ def test_runs_of_any_seed_validate_on_one_draw_of_the_validation_clouds(tmp_path
     from tests.conftest import run_cli
 
     train, val = clouds()
-    own = [Trainer(config(seed=s), train, val, tmp_path / f"o{s}")._val_sets[0][1] for s in (1, 2)]
-    fixed = [Trainer(config(seed=s, val_seed=5), train, val, tmp_path / f"f{s}")._val_sets[0][1] for s in (1, 2)]
+
+    def queries(**kw):
+        return [Trainer(config(seed=s, **kw), train, val, tmp_path / f"t{s}")._val_sets[0][1] for s in (1, 2)]
+
+    own, fixed = queries(), queries(val_seed=5)
     assert not np.array_equal(*own) and np.array_equal(*fixed)
     entry = "models/cmgnet/weights/cmgnet_fast.pt"
     args = ["train", "--data", "builtin:box", "--val", "builtin:sphere", "--epochs", "0", "--init", entry]
