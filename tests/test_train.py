@@ -623,3 +623,14 @@ def test_runs_of_any_seed_validate_on_one_draw_of_the_validation_clouds(tmp_path
         scores.append(json.loads(r.stdout.splitlines()[-1])["val_cnd"])
         assert json.loads((tmp_path / s / "train_config.json").read_text())["train"]["val_seed"] == 2023
     assert scores[0] == scores[1] and scores[0] > 0
+
+
+def test_validating_on_a_training_shape_is_warned_about(tmp_path):
+    from cmgpipe.models.cmgnet.data import shapes_in_both
+
+    box = load_sources(["builtin:box"], points=[2000, 1000], noise_levels=(0.0,))
+    scans = load_sources(["scan:builtin:box,sphere"], points=2000, noise_levels=(0.01,))
+    assert shapes_in_both(box, scans) == ["box"] and shapes_in_both(box, clouds()[1]) == []
+    assert "--val shapes also in --data" not in _tiny_train(tmp_path / "apart").stderr
+    r = _tiny_train(tmp_path / "same", "--val", "builtin:box")
+    assert r.exit_code == 0 and "--val shapes also in --data (box)" in r.stderr, r.output

@@ -13,6 +13,7 @@ bbox diagonal (so S = 1e-2, 5e-2, 1e-1 give the paper's 0.12 %, 0.6 %, 1.2 %) an
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional, Sequence, Union
@@ -113,6 +114,16 @@ def clouds_from_pcpnet(
         _, nearest = cKDTree(clean.points).query(pts, k=1, workers=-1)
         out.append(TrainingCloud(name, pts, clean.gt_normals[nearest], clean.gt_normals, sigma))
     return out
+
+
+def shapes_in_both(train: Sequence[TrainingCloud], val: Sequence[TrainingCloud]) -> List[str]:
+    """The shapes that clouds of both lists are drawn from, by the clouds' names (``scan:box:3000@0.01``
+    and ``box@0`` are both the shape ``box``), sorted."""
+
+    def shape(name: str) -> str:
+        return re.split(r"[:@]", name.removeprefix("scan:"), maxsplit=1)[0]
+
+    return sorted({shape(c.name) for c in train} & {shape(c.name) for c in val})
 
 
 def load_sources(

@@ -205,7 +205,7 @@ def train(
     import torch
 
     from cmgpipe.models.cmgnet.config import get_preset
-    from cmgpipe.models.cmgnet.data import load_sources
+    from cmgpipe.models.cmgnet.data import load_sources, shapes_in_both
     from cmgpipe.models.cmgnet.inference import resolve_device
     from cmgpipe.models.cmgnet.layers import onednn_bf16
     from cmgpipe.models.cmgnet.train import TrainConfig, Trainer
@@ -295,6 +295,13 @@ def train(
     val_seed = cfg.seed + 1 if cfg.val_seed is None else cfg.val_seed
     train_clouds = load_sources(cfg.data, points, noise_levels, cache, cfg.seed)
     val_clouds = load_sources(cfg.val_data, val_counts, val_levels, cache, val_seed) if cfg.val_data else []
+    shared = shapes_in_both(train_clouds, val_clouds)
+    if shared:
+        logging.getLogger(__name__).warning(
+            "--val shapes also in --data (%s): their validation CND measures the fit to training shapes, "
+            "not what the weights do on shapes they never saw",
+            ", ".join(shared),
+        )
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.precision == "bf16" and resolve_device(cfg.device).type == "cpu" and not onednn_bf16():
