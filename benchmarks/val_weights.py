@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import numpy as np
 from heldout import VAL_SEED, val_specs
@@ -72,4 +73,10 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    from cmgpipe.core.errors import CmgpipeError
+
+    try:
+        main()
+    except CmgpipeError as e:  # a bad --weights entry: one line, exit 2
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -634,3 +634,13 @@ def test_validating_on_a_training_shape_is_warned_about(tmp_path):
     assert "--val shapes also in --data" not in _tiny_train(tmp_path / "apart").stderr
     r = _tiny_train(tmp_path / "same", "--val", "builtin:box")
     assert r.exit_code == 0 and "--val shapes also in --data (box)" in r.stderr, r.output
+
+
+def test_a_run_folders_own_state_is_not_taken_for_a_weights_entry(tmp_path):
+    from cmgpipe.core.errors import InputError
+
+    r = _tiny_train(tmp_path / "r")
+    assert r.exit_code == 0, r.output
+    for name in ("best.pt", "checkpoint.pt"):
+        with pytest.raises(InputError, match=r"training run's own state.*--resume .* --export"):
+            load_weights(tmp_path / "r" / name)

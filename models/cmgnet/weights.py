@@ -144,6 +144,11 @@ def load_weights(path, device: str = "cpu", digest: Optional[str] = None) -> Tup
     if not meta_path.exists():
         obj = official.read_checkpoint(path)
         if not official.is_official(obj):
+            if (path.parent / "train_config.json").exists():  # a state kept inside a training run folder
+                raise InputError(
+                    f"{path}: a training run's own state, not a weights entry; export one with "
+                    f"cmgpipe train --resume {path.parent} --select best|last --export ENTRY.pt"
+                )
             raise InputError(
                 f"{path}: missing metadata file {meta_path.name}, and not a checkpoint of the "
                 f"authors' train.py either"
