@@ -26,11 +26,11 @@ from cmgpipe.models.cmgnet.data import PatchSampler, TrainingCloud
 from cmgpipe.models.cmgnet.inference import predict_cloud, resolve_device
 from cmgpipe.models.cmgnet.loss import cmgnet_loss
 from cmgpipe.models.cmgnet.network import CMGNet, with_patch_support
-from cmgpipe.models.cmgnet.weights import load_weights, save_weights, sha256
+from cmgpipe.models.cmgnet.weights import RUN_CONFIG, load_weights, save_weights, sha256
 
 log = logging.getLogger(__name__)
 CHECKPOINT, BEST, LOG = "checkpoint.pt", "best.pt", "log.csv"  # a run folder's files
-RUN_FILES = (CHECKPOINT, BEST, LOG)
+RUN_FILES = (RUN_CONFIG, CHECKPOINT, BEST, LOG)
 INHERITED = ("inference", "inference_patch_support")  # init-entry metadata a fine-tune's export keeps
 BN_DRAW = 1_000_000  # the patch draw precise BatchNorm reads: beyond every epoch's draw
 AVERAGE_BN_BATCHES = 200  # BatchNorm batches a weight average's export reads unless told otherwise

@@ -22,6 +22,7 @@ from cmgpipe.models.cmgnet.config import CMGNetConfig
 from cmgpipe.models.cmgnet.network import CMGNet, count_parameters
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+RUN_CONFIG = "train_config.json"  # the file that marks a training run folder (``cmgpipe train -o``)
 
 
 sha256 = file_sha256  # the weights' digest (a module name, so tests can count the calls)
@@ -144,7 +145,7 @@ def load_weights(path, device: str = "cpu", digest: Optional[str] = None) -> Tup
     if not meta_path.exists():
         obj = official.read_checkpoint(path)
         if not official.is_official(obj):
-            if (path.parent / "train_config.json").exists():  # a state kept inside a training run folder
+            if (path.parent / RUN_CONFIG).exists():  # a state kept inside a training run folder
                 raise InputError(
                     f"{path}: a training run's own state, not a weights entry; export one with "
                     f"cmgpipe train --resume {path.parent} --select best|last --export ENTRY.pt"

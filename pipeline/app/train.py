@@ -208,7 +208,7 @@ def train(
     from cmgpipe.models.cmgnet.data import load_sources, shapes_in_both
     from cmgpipe.models.cmgnet.inference import resolve_device
     from cmgpipe.models.cmgnet.layers import onednn_bf16
-    from cmgpipe.models.cmgnet.train import TrainConfig, Trainer
+    from cmgpipe.models.cmgnet.train import RUN_CONFIG, TrainConfig, Trainer
 
     o = click.get_current_context().obj
     if o.log_level is None and not o.quiet:  # training reports its epochs at INFO unless told otherwise
@@ -219,12 +219,12 @@ def train(
     if bool(run_dir) == bool(resume_dir):
         raise CmgpipeError("give exactly one of -o RUN_DIR (new run) or --resume RUN_DIR")
     folder = Path(resume_dir or run_dir)
-    cfg_file = folder / "train_config.json"
+    cfg_file = folder / RUN_CONFIG
     if export_path:
-        _check_export(Path(export_path), folder, cfg_file.name)
+        _check_export(Path(export_path), folder)
     if resume_dir:
         if not cfg_file.exists():
-            raise CmgpipeError(f"{folder}: not a training run (no train_config.json)")
+            raise CmgpipeError(f"{folder}: not a training run (no {RUN_CONFIG})")
         try:
             saved = json.loads(cfg_file.read_text())
             cfg = TrainConfig(**saved["train"])
@@ -358,12 +358,12 @@ def _command_line(ctx: click.Context) -> str:
     return shlex.join(command_line(ctx))
 
 
-def _check_export(path: Path, folder: Path, config_name: str):
+def _check_export(path: Path, folder: Path):
     """One-line error before any training when ``--export`` (the ``.pt`` or the ``.json`` beside it)
     would write over a file the run folder keeps (checkpoint, best state, log, configuration)."""
     from cmgpipe.models.cmgnet.train import RUN_FILES
 
-    own = {(folder / name).resolve() for name in (*RUN_FILES, config_name)}
+    own = {(folder / name).resolve() for name in RUN_FILES}
     hit = [p for p in (path, path.with_suffix(".json")) if p.resolve() in own]
     if hit:
         raise CmgpipeError(
