@@ -51,6 +51,7 @@ def main():
 
     from cmgpipe.app.evaluate import evaluate, markdown_table
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+    from cmgpipe.models.cmgnet.predenoise import entry_setting
     from cmgpipe.models.cmgnet.weights import (
         default_normal_filter,
         default_refine_deg,
@@ -71,6 +72,9 @@ def main():
         label += f", normal filter k={smooth['k']} where noise ratio ≥ {smooth.get('skip_below', 0):g}"
         for t in smooth.get("tiers", []):
             label += f", k={t['k']}×{t['iterations']} where ≥ {t.get('skip_below', 0):g}"
+    pre = entry_setting(meta)
+    if pre:
+        label += f", points pre-denoised where ≥ {pre.get('gate', 0):g}"
     est = {
         "jet (k=64)": JetEstimator(k=64),
         f"cmgnet fast, default ({label})": CMGNetEstimator(weights=weights, device="cpu"),

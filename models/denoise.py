@@ -44,6 +44,25 @@ def auto_sigma_spatial(points: np.ndarray, idx: np.ndarray) -> float:
     return float(np.median(far)) / 2.0
 
 
+def adaptive_sigma(points: np.ndarray, k: int, samples: int = 20_000) -> float:
+    """The bilateral filter's adaptive spatial sigma (half the median k-th neighbour distance) from a
+    random sample of query points against the whole cloud, for one sigma shared by every tile."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    n = len(points)
+    if n <= 2_000_000:
+        p = np.asarray(points, np.float64)
+        tree, q = cKDTree(p), p[rng.choice(n, size=min(samples, n), replace=False)]
+    else:  # a big cloud: a random fifth of it stands in for the whole, distances rescaled
+        keep = np.sort(rng.choice(n, size=n // 5, replace=False))
+        p = np.asarray(points[keep], np.float64)
+        tree, q = cKDTree(p), p[rng.choice(len(p), size=samples, replace=False)]
+    d, _ = tree.query(q, k=k)
+    scale = 1.0 if n <= 2_000_000 else 1 / np.sqrt(5)  # surface density: spacing ∝ 1/√density
+    return float(np.median(d[:, -1])) * scale / 2.0
+
+
 def bilateral_filter(
     points: np.ndarray,
     normals: np.ndarray,

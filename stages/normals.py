@@ -77,6 +77,9 @@ def _facts(stats: dict) -> str:
     """The estimator's decisions in words, e.g. ``"normal filter on (k 16 ×1, noise ratio R), network on F
     %"``."""
     out = []
+    if stats.get("pre_denoise"):
+        ratio = stats.get("pre_denoise_noise_ratio")
+        out.append("points denoised before the network" + (f" (noise ratio {ratio:.3g})" if ratio else ""))
     if "normal_filter" in stats:
         ratio = stats.get("filter_noise_ratio")
         said = (

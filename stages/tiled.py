@@ -13,6 +13,7 @@ from cmgpipe.core.errors import ConfigError
 from cmgpipe.core.executors import InProcess
 from cmgpipe.core.registry import DENOISERS, parameter_names
 from cmgpipe.geometry.tiling import TileIndex, chain_shortfall, halo_shortfall, iter_chunks, plan_grid
+from cmgpipe.models.denoise import adaptive_sigma
 from cmgpipe.stages.providers import build_estimator
 
 log = logging.getLogger(__name__)
@@ -171,6 +172,11 @@ def tiled_normals(
     if not hasattr(est, "support"):
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
+    if hasattr(est, "pre_denoise_settings"):  # CMG-Net's pre-denoising: the whole cloud, in tiles, first
+        moved = est.pre_denoise_settings(points, stats)
+        params["pre_denoise"] = False
+        if moved:
+            points = tiled_pre_denoise(points, moved, tile_points, executor, progress)
     if hasattr(est, "filter_settings"):  # one decision for the whole cloud, not one per tile
         noise = est.noise_gauge(points)  # measured once for both gates
         settings = est.filter_settings(points, stats, noise)
@@ -188,6 +194,23 @@ def tiled_normals(
     for owned, res in run_tiles(points, estimate_tile, task_args, k, tile_points, executor, progress, stats):
         out[owned] = res["normals"]
     return out
+
+
+def tiled_pre_denoise(points: np.ndarray, setting: dict, tile_points: int, executor=None, progress=False):
+    """(N, 3) points → (N, 3) float32 points after CMG-Net's pre-denoising pass (``setting``: a
+    ``predenoise.decide`` result, sigma fixed), in tiles: PCA normals, then one bilateral pass. Equal to
+    ``predenoise.pre_denoise`` on the whole cloud; held in memory (N × 3 float32 each)."""
+    pca = {"k": int(min(setting["pca_k"], len(points)))}
+    normals = tiled_normals(points, "pca", pca, tile_points, executor, progress=progress)
+    bilateral = {
+        "iterations": 1,
+        "k": int(setting["k"]),
+        "sigma_spatial": float(setting["sigma"]),
+        "sigma_normal_deg": float(setting["angle_deg"]),
+        "fit": setting["fit"],
+    }
+    moved, _ = tiled_denoise(points, normals, "bilateral", bilateral, 1.0, tile_points, executor, progress)
+    return moved
 
 
 def denoise_tile(
@@ -241,22 +264,3 @@ def tiled_denoise(
 
 def _denoise_points_task(method, params, unit, hops, k, points, owned, box, bounds):
     return denoise_tile(method, params, unit, hops, k, points, None, owned, box, bounds)
-
-
-def adaptive_sigma(points: np.ndarray, k: int, samples: int = 20_000) -> float:
-    """The bilateral filter's adaptive spatial sigma (half the median k-th neighbour distance) from a
-    random sample of query points against the whole cloud, for one sigma shared by every tile."""
-    from scipy.spatial import cKDTree
-
-    rng = np.random.default_rng(0)
-    n = len(points)
-    if n <= 2_000_000:
-        p = np.asarray(points, np.float64)
-        tree, q = cKDTree(p), p[rng.choice(n, size=min(samples, n), replace=False)]
-    else:  # a big cloud: a random fifth of it stands in for the whole, distances rescaled
-        keep = np.sort(rng.choice(n, size=n // 5, replace=False))
-        p = np.asarray(points[keep], np.float64)
-        tree, q = cKDTree(p), p[rng.choice(len(p), size=samples, replace=False)]
-    d, _ = tree.query(q, k=k)
-    scale = 1.0 if n <= 2_000_000 else 1 / np.sqrt(5)  # surface density: spacing ∝ 1/√density
-    return float(np.median(d[:, -1])) * scale / 2.0

@@ -124,17 +124,20 @@ def test_tiled_runs_share_a_time_budget_among_their_tiles_by_points(monkeypatch)
 
 
 @pytest.mark.parametrize(
-    "support_scale,geodesic,normal_filter",
-    [(None, 0, False), (3.0, 0, False), (None, 10, False), (None, 0, True)],
+    "support_scale,geodesic,normal_filter,pre_denoise",
+    [(None, 0, False, False), (3.0, 0, False, False), (None, 10, False, False), (None, 0, True, False)]
+    + [(None, 0, False, True)],
 )
-def test_tiled_cmgnet_gives_the_untiled_normals(support_scale, geodesic, normal_filter):
+def test_tiled_cmgnet_gives_the_untiled_normals(support_scale, geodesic, normal_filter, pre_denoise):
     p = noisy_shape("torus", 5000)
     params = {"views": 1, "device": "cpu", "geodesic": geodesic, "normal_filter": normal_filter}
+    params["pre_denoise"] = pre_denoise  # True: the whole cloud is denoised in tiles before the network's
     if support_scale:  # patches from a third of the points: the halo must hold their kept neighbours
         params["support_scale"] = support_scale
     stats = {}
     tiled = tiled_normals(p, "cmgnet", params, tile_points=600, stats=stats)
     assert stats["tiles"] >= 8 and stats["normal_filter"] is normal_filter
+    assert stats["pre_denoise"] is pre_denoise
     assert unoriented_gap(tiled, build_estimator("cmgnet", params).estimate(p)) <= 1e-5
 
 

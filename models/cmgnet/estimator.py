@@ -16,6 +16,8 @@ from cmgpipe.core.errors import ConfigError, InputError
 from cmgpipe.core.progress import interactive
 from cmgpipe.core.registry import ESTIMATORS
 from cmgpipe.geometry.points import check_points
+from cmgpipe.models.cmgnet.predenoise import KEYS as PRE_DENOISE_KEYS
+from cmgpipe.models.cmgnet.predenoise import check_setting, pre_denoise
 
 log = logging.getLogger(__name__)
 FILL_MIN_SEEDS = 64  # fewer seeds than this: the network runs on every point
@@ -91,6 +93,13 @@ class CMGNetEstimator:
             reaches it); False: off; a dict of ``k``, ``angle_deg``, ``iterations``: those settings on
             every cloud (tiled runs pass the whole cloud's choice this way). With query points, the
             network also runs on the neighbours the filter reads.
+        pre_denoise: one PCA-guided bilateral pass over the points before the network
+            (``models/cmgnet/predenoise.py``); the normals are estimated at the moved points. None: the
+            weights' metadata ``inference.pre_denoise`` on clouds whose noise ratio (``cloud_noise_ratio``,
+            32 neighbours) reaches its ``gate`` (no pass when it names none); True: on whatever the
+            cloud's noise (the metadata's settings, else ``predenoise.DEFAULTS``); False: off; a dict of
+            ``pca_k``, ``k``, ``angle_deg``, ``fit`` (and ``sigma``, absolute): those settings on every
+            cloud (tiled runs denoise the whole cloud in tiles first and pass False).
     """
 
     weights: Optional[str] = None
@@ -107,6 +116,7 @@ class CMGNetEstimator:
     views: Optional[int] = None
     refine_deg: Optional[float] = None
     normal_filter: Optional[object] = None  # None, True, False or a dict of settings (FILTER_SET)
+    pre_denoise: Optional[object] = None  # None, True, False or a dict of settings (predenoise.KEYS)
     support_plane: Optional[bool] = None
     seed_pick: Optional[bool] = None
     name = "cmgnet"
@@ -159,6 +169,14 @@ class CMGNetEstimator:
             raise ConfigError(
                 f"cmgnet: normal_filter must be true, false or settings of {sorted(FILTER_SET)}, got {nf!r}"
             )
+        pd = self.pre_denoise
+        if pd is not None and not isinstance(pd, bool):
+            if not (isinstance(pd, dict) and set(pd) <= {*PRE_DENOISE_KEYS, "sigma"}):
+                raise ConfigError(
+                    "cmgnet: pre_denoise must be true, false or settings of "
+                    f"{sorted({*PRE_DENOISE_KEYS, 'sigma'})}, got {pd!r}"
+                )
+            check_setting(pd)
 
     def load(self):
         """(model, metadata) of the weights, from the process's model cache (``weights.MODELS``)."""
@@ -279,6 +297,29 @@ class CMGNetEstimator:
                 stats["normal_filter_k"], stats["normal_filter_passes"] = int(d["k"]), int(d["iterations"])
         return d
 
+    def pre_denoise_settings(self, points: np.ndarray, stats: Optional[dict] = None, noise=None) -> dict:
+        """The pre-denoising pass (``models/cmgnet/predenoise.py``) the (N, 3) cloud gets: {} (none) or its
+        settings with the cloud's ``sigma`` fixed. ``noise``: the cloud's ``noise_gauge``. ``stats``
+        receives ``pre_denoise`` and, when measured, ``pre_denoise_noise_ratio``."""
+        from cmgpipe.models.cmgnet.predenoise import decide, entry_setting
+
+        if self.pre_denoise is False:
+            out = {}
+        elif isinstance(self.pre_denoise, dict):
+            out = decide(points, self.pre_denoise)
+        else:
+            entry = entry_setting(self.load()[1])
+            on = self.pre_denoise is True
+            if not on and entry:
+                ratio = (noise or self.noise_gauge(points))()
+                on = ratio >= float(entry.get("gate", 0.0))
+                if stats is not None:
+                    stats["pre_denoise_noise_ratio"] = ratio
+            out = decide(points, entry) if on else {}
+        if stats is not None:
+            stats["pre_denoise"] = bool(out)
+        return out
+
     def estimate(
         self,
         points: np.ndarray,
@@ -301,6 +342,10 @@ class CMGNetEstimator:
         start = time.perf_counter()  # a time budget counts from here, torch's first import included
         pts = check_points(points, 3)
         noise = self.noise_gauge(pts)
+        moved = self.pre_denoise_settings(pts, stats, noise)
+        if moved:  # the network, its filter and their gates see the moved points; point i keeps normal i
+            pts, index = pre_denoise(pts, **moved), None
+            noise = self.noise_gauge(pts)
         smooth = self.filter_settings(pts, stats, noise)
         k, passes = int(min(smooth.get("k", 0), len(pts))), int(smooth.get("iterations", 0))
         if k < 2 or passes < 1:

@@ -1,0 +1,74 @@
+"""Denoising the noisiest clouds before the network (``inference.pre_denoise`` in a weights entry).
+
+At PCPNet's higher noise levels a patch of a 100k-point cloud is about half as thick as it is wide, and
+the network reads that thickness as shape. One bilateral pass (``models/denoise.py``) guided by PCA
+normals of ``pca_k`` neighbours moves each point along that normal to the weighted mean height of its
+``k`` neighbours whose normals lie within ``angle_deg`` of its own: the normal-direction noise shrinks
+while neighbours across a crease hardly pull. The network then estimates the normals at the moved
+points, and point i keeps normal i. Only clouds whose noise ratio (``cloud_noise_ratio``, 32 neighbours)
+reaches the entry's ``gate`` are moved; the spatial sigma is half the median distance to the k-th
+neighbour (``denoise.adaptive_sigma``), fixed once per cloud so that tiles move points as the whole
+cloud would.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from cmgpipe.core.errors import ConfigError
+
+KEYS = ("pca_k", "k", "angle_deg", "fit")  # a setting; a decided one adds "sigma" (absolute)
+DEFAULTS = {"pca_k": 256, "k": 128, "angle_deg": 25.0, "fit": "symmetric"}  # True with no entry setting
+
+
+def entry_setting(meta: dict) -> dict:
+    """The pre-denoising an entry's metadata asks for (``inference.pre_denoise``: ``KEYS`` and ``gate``);
+    {} when it names none."""
+    d = dict(meta.get("inference", {}).get("pre_denoise", {}))
+    return {key: d[key] for key in (*KEYS, "gate") if key in d}
+
+
+def check_setting(d: dict) -> dict:
+    """``d`` completed from ``DEFAULTS`` and checked → a setting of ``KEYS`` (and ``sigma`` when given)."""
+    from cmgpipe.models.denoise import FITS
+
+    out = {**DEFAULTS, **{key: d[key] for key in (*KEYS, "sigma") if key in d}}
+    if int(out["pca_k"]) < 3 or int(out["k"]) < 2:
+        raise ConfigError("cmgnet: pre_denoise needs pca_k >= 3 and k >= 2")
+    if not 0 < float(out["angle_deg"]) < 180 or out["fit"] not in FITS:
+        raise ConfigError(
+            f"cmgnet: pre_denoise angle_deg must lie in (0, 180) and fit be one of {', '.join(FITS)}"
+        )
+    if "sigma" in out and not float(out["sigma"]) > 0:
+        raise ConfigError("cmgnet: pre_denoise sigma must be positive")
+    return out
+
+
+def decide(points: np.ndarray, setting: dict) -> dict:
+    """A ``check_setting`` result with the cloud's spatial ``sigma`` fixed (one value for all its tiles)."""
+    from cmgpipe.models.denoise import adaptive_sigma
+
+    s = check_setting(setting)
+    if "sigma" not in s:
+        s["sigma"] = adaptive_sigma(points, min(int(s["k"]), len(points)))
+    return s
+
+
+def pre_denoise(
+    points: np.ndarray, pca_k: int, k: int, angle_deg: float, fit: str, sigma: Optional[float] = None
+) -> np.ndarray:
+    """(N, 3) points → (N, 3) float32 points after one PCA-guided bilateral pass (module docstring).
+    ``sigma``: the spatial kernel's width, absolute (None: ``denoise.adaptive_sigma`` of this cloud)."""
+    from cmgpipe.models.denoise import adaptive_sigma, bilateral_filter
+    from cmgpipe.models.pca import PCAEstimator
+
+    pts = np.asarray(points, np.float32)
+    k, pca_k = min(int(k), len(pts)), min(int(pca_k), len(pts))
+    if len(pts) < 3:
+        return pts.copy()
+    normals = PCAEstimator(k=max(pca_k, 3)).estimate(pts)
+    sigma = adaptive_sigma(pts, k) if sigma is None else float(sigma)
+    moved, _ = bilateral_filter(pts, normals, 1, k, sigma, float(angle_deg), fit=fit)
+    return np.asarray(moved, np.float32)
