@@ -66,6 +66,11 @@ def test_the_gate_moves_only_clouds_noisy_enough(monkeypatch):
         assert stats["pre_denoise"] is expected and bool(got) is expected
         assert (stats["pre_denoise_noise_ratio"] >= 0.05) is expected
     assert got["pca_k"] == 64 and got["k"] == 32 and got["sigma"] > 0
+    sparse = ESTIMATORS.build("cmgnet", {"device": "cpu", "seeds": 0.1})  # the network on seeds only
+    stats = {}
+    assert sparse.pre_denoise_settings(noisy, stats) == {} and stats["pre_denoise"] is False
+    forced = ESTIMATORS.build("cmgnet", {"device": "cpu", "seeds": 0.1, "pre_denoise": True})
+    assert forced.pre_denoise_settings(noisy)["pca_k"] == 64
 
 
 def test_normals_come_back_for_the_input_points_in_their_order():

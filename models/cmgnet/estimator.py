@@ -96,7 +96,8 @@ class CMGNetEstimator:
         pre_denoise: one PCA-guided bilateral pass over the points before the network
             (``models/cmgnet/predenoise.py``); the normals are estimated at the moved points. None: the
             weights' metadata ``inference.pre_denoise`` on clouds whose noise ratio (``cloud_noise_ratio``,
-            32 neighbours) reaches its ``gate`` (no pass when it names none); True: on whatever the
+            32 neighbours) reaches its ``gate`` and that get no sparse inference (no pass when it names
+            none); True: on whatever the
             cloud's noise (the metadata's settings, else ``predenoise.DEFAULTS``); False: off; a dict of
             ``pca_k``, ``k``, ``angle_deg``, ``fit`` (and ``sigma``, absolute): those settings on every
             cloud (tiled runs denoise the whole cloud in tiles first and pass False).
@@ -308,9 +309,11 @@ class CMGNetEstimator:
         elif isinstance(self.pre_denoise, dict):
             out = decide(points, self.pre_denoise)
         else:
-            entry = entry_setting(self.load()[1])
+            meta = self.load()[1]
+            entry = entry_setting(meta)
             on = self.pre_denoise is True
-            if not on and entry:
+            # by default only where the network runs on every point: the pass costs more than sparse seeds
+            if not on and entry and self.sparse_settings(meta, len(points))[0] == 1:
                 ratio = (noise or self.noise_gauge(points))()
                 on = ratio >= float(entry.get("gate", 0.0))
                 if stats is not None:
