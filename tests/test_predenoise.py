@@ -69,6 +69,8 @@ def test_the_gate_moves_only_clouds_noisy_enough(monkeypatch):
     sparse = ESTIMATORS.build("cmgnet", {"device": "cpu", "seeds": 0.1})  # the network on seeds only
     stats = {}
     assert sparse.pre_denoise_settings(noisy, stats) == {} and stats["pre_denoise"] is False
+    widened = ESTIMATORS.build("cmgnet", {"device": "cpu", "support_scale": 3.0})  # patches from a third
+    assert widened.pre_denoise_settings(noisy) == {}
     forced = ESTIMATORS.build("cmgnet", {"device": "cpu", "seeds": 0.1, "pre_denoise": True})
     assert forced.pre_denoise_settings(noisy)["pca_k"] == 64
 

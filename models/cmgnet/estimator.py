@@ -96,8 +96,8 @@ class CMGNetEstimator:
         pre_denoise: one PCA-guided bilateral pass over the points before the network
             (``models/cmgnet/predenoise.py``); the normals are estimated at the moved points. None: the
             weights' metadata ``inference.pre_denoise`` on clouds whose noise ratio (``cloud_noise_ratio``,
-            32 neighbours) reaches its ``gate`` and that get no sparse inference (no pass when it names
-            none); True: on whatever the
+            32 neighbours) reaches its ``gate``, that get no sparse inference and whose patches are not
+            widened (no pass when it names none); True: on whatever the
             cloud's noise (the metadata's settings, else ``predenoise.DEFAULTS``); False: off; a dict of
             ``pca_k``, ``k``, ``angle_deg``, ``fit`` (and ``sigma``, absolute): those settings on every
             cloud (tiled runs denoise the whole cloud in tiles first and pass False).
@@ -206,6 +206,21 @@ class CMGNetEstimator:
             stats["geodesic"] = index.geodesic
         return index
 
+    def _widens(self, points: np.ndarray) -> bool:
+        """Whether patches of (N, 3) ``points`` are drawn from a subsample (support scale above 1)."""
+        from cmgpipe.models.cmgnet.patches import PatchIndex
+        from cmgpipe.models.cmgnet.support import rule_scale
+        from cmgpipe.models.cmgnet.weights import default_support
+
+        if self.support_scale is not None:
+            return float(self.support_scale) > 1
+        model, meta = self.load()
+        cfg, rule = model.cfg, default_support(meta)
+        k = cfg.neighbours_needed
+        if not rule or len(points) <= k:
+            return False
+        return rule_scale(PatchIndex(points), rule, k, cfg.patch_size / k) > 1
+
     def _support_index(self, points: np.ndarray, stats: Optional[dict] = None):
         """The ``PatchIndex`` patches of (N, 3) ``points`` are drawn from: over every point, or over the
         kept subsample when the support scale (given, or measured against the weights'
@@ -312,8 +327,14 @@ class CMGNetEstimator:
             meta = self.load()[1]
             entry = entry_setting(meta)
             on = self.pre_denoise is True
-            # by default only where the network runs on every point: the pass costs more than sparse seeds
-            if not on and entry and self.sparse_settings(meta, len(points))[0] == 1:
+            # by default only where the network runs on every point (the pass costs more than sparse
+            # seeds) and on patches as trained (widened ones answer the same noise, and did better)
+            if (
+                not on
+                and entry
+                and self.sparse_settings(meta, len(points))[0] == 1
+                and not self._widens(points)
+            ):
                 ratio = (noise or self.noise_gauge(points))()
                 on = ratio >= float(entry.get("gate", 0.0))
                 if stats is not None:
