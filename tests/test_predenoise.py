@@ -57,7 +57,7 @@ def test_the_gate_moves_only_clouds_noisy_enough(monkeypatch):
     sphere = rng.normal(size=(4000, 3))
     sphere = (sphere / np.linalg.norm(sphere, axis=1, keepdims=True)).astype(np.float32)
     noisy = (sphere + rng.normal(0, 0.05, sphere.shape)).astype(np.float32)
-    est = ESTIMATORS.build("cmgnet", {"device": "cpu", "views": 1, "normal_filter": False})
+    est = ESTIMATORS.build("cmgnet", {"device": "cpu", "support_scale": 1.0})  # patches as trained
     entry = {"inference": {"pre_denoise": {"gate": 0.05, "pca_k": 64, "k": 32}}}
     monkeypatch.setattr(CMGNetEstimator, "load", lambda self: (None, entry))  # an entry naming a gate
     for cloud, expected in ((sphere, False), (noisy, True)):
