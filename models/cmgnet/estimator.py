@@ -329,14 +329,9 @@ class CMGNetEstimator:
             on = self.pre_denoise is True
             # by default only where the network runs on every point (the pass costs more than sparse
             # seeds) and on patches as trained (widened ones answer the same noise, and did better)
-            if (
-                not on
-                and entry
-                and self.sparse_settings(meta, len(points))[0] == 1
-                and not self._widens(points)
-            ):
+            if not on and entry and self.sparse_settings(meta, len(points))[0] == 1:
                 ratio = (noise or self.noise_gauge(points))()
-                on = ratio >= float(entry.get("gate", 0.0))
+                on = ratio >= float(entry.get("gate", 0.0)) and not self._widens(points)
                 if stats is not None:
                     stats["pre_denoise_noise_ratio"] = ratio
             out = decide(points, entry) if on else {}
