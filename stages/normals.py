@@ -79,7 +79,10 @@ def _facts(stats: dict) -> str:
     out = []
     if stats.get("pre_denoise"):
         ratio = stats.get("pre_denoise_noise_ratio")
-        out.append("points denoised before the network" + (f" (noise ratio {ratio:.3g})" if ratio else ""))
+        out.append(
+            "points denoised before the network"
+            + (f" (noise ratio {ratio:.3g})" if ratio is not None else "")
+        )
     if "normal_filter" in stats:
         ratio = stats.get("filter_noise_ratio")
         said = (

@@ -172,13 +172,14 @@ def tiled_normals(
     if not hasattr(est, "support"):
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
+    noise = est.noise_gauge(points) if hasattr(est, "noise_gauge") else None  # measured once for all gates
     if hasattr(est, "pre_denoise_settings"):  # CMG-Net's pre-denoising: the whole cloud, in tiles, first
-        moved = est.pre_denoise_settings(points, stats)
+        moved = est.pre_denoise_settings(points, stats, noise)
         params["pre_denoise"] = False
         if moved:
             points = tiled_pre_denoise(points, moved, tile_points, executor, progress)
+            noise = est.noise_gauge(points)
     if hasattr(est, "filter_settings"):  # one decision for the whole cloud, not one per tile
-        noise = est.noise_gauge(points)  # measured once for both gates
         settings = est.filter_settings(points, stats, noise)
         params["normal_filter"] = settings or False
         if stats is not None:
@@ -200,15 +201,11 @@ def tiled_pre_denoise(points: np.ndarray, setting: dict, tile_points: int, execu
     """(N, 3) points → (N, 3) float32 points after CMG-Net's pre-denoising pass (``setting``: a
     ``predenoise.decide`` result, sigma fixed), in tiles: PCA normals, then one bilateral pass. Equal to
     ``predenoise.pre_denoise`` on the whole cloud; held in memory (N × 3 float32 each)."""
+    from cmgpipe.models.cmgnet.predenoise import bilateral_params
+
     pca = {"k": int(min(setting["pca_k"], len(points)))}
     normals = tiled_normals(points, "pca", pca, tile_points, executor, progress=progress)
-    bilateral = {
-        "iterations": 1,
-        "k": int(setting["k"]),
-        "sigma_spatial": float(setting["sigma"]),
-        "sigma_normal_deg": float(setting["angle_deg"]),
-        "fit": setting["fit"],
-    }
+    bilateral = bilateral_params(setting)
     moved, _ = tiled_denoise(points, normals, "bilateral", bilateral, 1.0, tile_points, executor, progress)
     return moved
 

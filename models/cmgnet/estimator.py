@@ -16,7 +16,6 @@ from cmgpipe.core.errors import ConfigError, InputError
 from cmgpipe.core.progress import interactive
 from cmgpipe.core.registry import ESTIMATORS
 from cmgpipe.geometry.points import check_points
-from cmgpipe.models.cmgnet.predenoise import KEYS as PRE_DENOISE_KEYS
 from cmgpipe.models.cmgnet.predenoise import check_setting, pre_denoise
 
 log = logging.getLogger(__name__)
@@ -117,7 +116,7 @@ class CMGNetEstimator:
     views: Optional[int] = None
     refine_deg: Optional[float] = None
     normal_filter: Optional[object] = None  # None, True, False or a dict of settings (FILTER_SET)
-    pre_denoise: Optional[object] = None  # None, True, False or a dict of settings (predenoise.KEYS)
+    pre_denoise: Optional[object] = None  # None, True, False or a dict of settings (predenoise.KEYS, sigma)
     support_plane: Optional[bool] = None
     seed_pick: Optional[bool] = None
     name = "cmgnet"
@@ -171,13 +170,10 @@ class CMGNetEstimator:
                 f"cmgnet: normal_filter must be true, false or settings of {sorted(FILTER_SET)}, got {nf!r}"
             )
         pd = self.pre_denoise
-        if pd is not None and not isinstance(pd, bool):
-            if not (isinstance(pd, dict) and set(pd) <= {*PRE_DENOISE_KEYS, "sigma"}):
-                raise ConfigError(
-                    "cmgnet: pre_denoise must be true, false or settings of "
-                    f"{sorted({*PRE_DENOISE_KEYS, 'sigma'})}, got {pd!r}"
-                )
+        if isinstance(pd, dict):
             check_setting(pd)
+        elif pd is not None and not isinstance(pd, bool):
+            raise ConfigError(f"cmgnet: pre_denoise must be true, false or settings, got {pd!r}")
 
     def load(self):
         """(model, metadata) of the weights, from the process's model cache (``weights.MODELS``)."""

@@ -13,8 +13,6 @@ cloud would.
 
 from __future__ import annotations
 
-from typing import Optional
-
 import numpy as np
 
 from cmgpipe.core.errors import ConfigError
@@ -31,10 +29,13 @@ def entry_setting(meta: dict) -> dict:
 
 
 def check_setting(d: dict) -> dict:
-    """``d`` completed from ``DEFAULTS`` and checked → a setting of ``KEYS`` (and ``sigma`` when given)."""
+    """``d`` (keys of ``KEYS`` and ``sigma``) completed from ``DEFAULTS`` and checked → a setting."""
     from cmgpipe.models.denoise import FITS
 
-    out = {**DEFAULTS, **{key: d[key] for key in (*KEYS, "sigma") if key in d}}
+    unknown = set(d) - {*KEYS, "sigma"}
+    if unknown:
+        raise ConfigError(f"cmgnet: pre_denoise takes {', '.join((*KEYS, 'sigma'))}, not {sorted(unknown)}")
+    out = {**DEFAULTS, **d}
     if int(out["pca_k"]) < 3 or int(out["k"]) < 2:
         raise ConfigError("cmgnet: pre_denoise needs pca_k >= 3 and k >= 2")
     if not 0 < float(out["angle_deg"]) < 180 or out["fit"] not in FITS:
@@ -47,28 +48,39 @@ def check_setting(d: dict) -> dict:
 
 
 def decide(points: np.ndarray, setting: dict) -> dict:
-    """A ``check_setting`` result with the cloud's spatial ``sigma`` fixed (one value for all its tiles)."""
+    """A ``check_setting`` result with the cloud's spatial ``sigma`` fixed (one value for all its tiles);
+    ``setting`` may hold ``gate``, which the decision has already used."""
     from cmgpipe.models.denoise import adaptive_sigma
 
-    s = check_setting(setting)
+    s = check_setting({key: v for key, v in setting.items() if key != "gate"})
     if "sigma" not in s:
         s["sigma"] = adaptive_sigma(points, min(int(s["k"]), len(points)))
     return s
 
 
+def bilateral_params(setting: dict) -> dict:
+    """The ``bilateral`` denoiser's parameters (``models/denoise.py``, unit 1) for a decided setting."""
+    return {
+        "iterations": 1,
+        "k": int(setting["k"]),
+        "sigma_spatial": float(setting["sigma"]),
+        "sigma_normal_deg": float(setting["angle_deg"]),
+        "fit": setting["fit"],
+    }
+
+
 def pre_denoise(
-    points: np.ndarray, pca_k: int, k: int, angle_deg: float, fit: str, sigma: Optional[float] = None
+    points: np.ndarray, pca_k: int, k: int, angle_deg: float, fit: str, sigma: float
 ) -> np.ndarray:
-    """(N, 3) points → (N, 3) float32 points after one PCA-guided bilateral pass (module docstring).
-    ``sigma``: the spatial kernel's width, absolute (None: ``denoise.adaptive_sigma`` of this cloud)."""
-    from cmgpipe.models.denoise import adaptive_sigma, bilateral_filter
+    """(N, 3) points → (N, 3) float32 points after one PCA-guided bilateral pass (module docstring), for a
+    ``decide`` result's settings (``sigma``: the spatial kernel's width, absolute)."""
+    from cmgpipe.core.registry import DENOISERS
     from cmgpipe.models.pca import PCAEstimator
 
     pts = np.asarray(points, np.float32)
-    k, pca_k = min(int(k), len(pts)), min(int(pca_k), len(pts))
     if len(pts) < 3:
         return pts.copy()
-    normals = PCAEstimator(k=max(pca_k, 3)).estimate(pts)
-    sigma = adaptive_sigma(pts, k) if sigma is None else float(sigma)
-    moved, _ = bilateral_filter(pts, normals, 1, k, sigma, float(angle_deg), fit=fit)
+    setting = {"k": min(int(k), len(pts)), "angle_deg": angle_deg, "fit": fit, "sigma": sigma}
+    normals = PCAEstimator(k=max(min(int(pca_k), len(pts)), 3)).estimate(pts)
+    moved, _ = DENOISERS.build("bilateral", bilateral_params(setting)).denoise(pts, normals, 1.0)
     return np.asarray(moved, np.float32)
