@@ -51,7 +51,7 @@ def main():
 
     from cmgpipe.app.evaluate import evaluate, markdown_table
     from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
-    from cmgpipe.models.cmgnet.predenoise import entry_setting
+    from cmgpipe.models.cmgnet.predenoise import entry_filter, entry_setting
     from cmgpipe.models.cmgnet.weights import (
         default_normal_filter,
         default_refine_deg,
@@ -75,6 +75,9 @@ def main():
     pre = entry_setting(meta)
     if pre:
         label += f", points pre-denoised where ≥ {pre.get('gate', 0):g}"
+        after = entry_filter(meta)
+        if after:
+            label += f" (then filter k={after['k']} θ₀={after['angle_deg']:g}°)"
     est = {
         "jet (k=64)": JetEstimator(k=64),
         f"cmgnet fast, default ({label})": CMGNetEstimator(weights=weights, device="cpu"),

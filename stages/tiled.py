@@ -173,6 +173,7 @@ def tiled_normals(
         raise ConfigError(f"{method}: cannot run in tiles (it reads no bounded neighbourhood)")
     k = est.support()
     noise = est.noise_gauge(points) if hasattr(est, "noise_gauge") else None  # measured once for all gates
+    moved = {}
     if hasattr(est, "pre_denoise_settings"):  # CMG-Net's pre-denoising: the whole cloud, in tiles, first
         moved = est.pre_denoise_settings(points, stats, noise)
         params["pre_denoise"] = False
@@ -180,7 +181,7 @@ def tiled_normals(
             points = tiled_pre_denoise(points, moved, tile_points, executor, progress)
             noise = est.noise_gauge(points)
     if hasattr(est, "filter_settings"):  # one decision for the whole cloud, not one per tile
-        settings = est.filter_settings(points, stats, noise)
+        settings = est.filter_settings(points, stats, noise, moved=bool(moved))
         params["normal_filter"] = settings or False
         if stats is not None:
             stats["normal_filter"] = bool(settings)

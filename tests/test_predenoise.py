@@ -95,3 +95,48 @@ def test_normals_come_back_for_the_input_points_in_their_order():
 def test_bad_pre_denoise_settings_are_refused(bad):
     with pytest.raises(ConfigError, match="pre_denoise"):
         ESTIMATORS.build("cmgnet", {"pre_denoise": bad})
+
+
+def test_moved_points_get_the_filter_the_entry_names_for_them(monkeypatch):
+    """After the pass the filter is the entry's ``pre_denoise.normal_filter`` (not the gated tiers, which
+    read the lowered noise); an explicit ``normal_filter`` still wins, and unmoved clouds keep the tiers."""
+    from cmgpipe.models.cmgnet.estimator import CMGNetEstimator
+
+    p = noisy_plane(n=3000, sigma=0.0)
+    entry = {
+        "inference": {
+            "normal_filter": {"k": 16, "angle_deg": 30, "iterations": 1, "skip_below": 0.0},
+            "pre_denoise": {"gate": 0.45, "normal_filter": {"k": 48, "angle_deg": 45, "iterations": 1}},
+        }
+    }
+    monkeypatch.setattr(CMGNetEstimator, "load", lambda self: (None, entry))
+    est = ESTIMATORS.build("cmgnet", {"device": "cpu"})
+    stats = {}
+    assert est.filter_settings(p, stats, moved=True) == {"k": 48, "angle_deg": 45, "iterations": 1}
+    assert stats["normal_filter_k"] == 48
+    assert est.filter_settings(p, moved=False)["k"] == 16
+    off = ESTIMATORS.build("cmgnet", {"device": "cpu", "normal_filter": False})
+    assert off.filter_settings(p, moved=True) == {}
+    own = ESTIMATORS.build("cmgnet", {"device": "cpu", "normal_filter": {"k": 8}})
+    assert own.filter_settings(p, moved=True)["k"] == 8
+    del entry["inference"]["pre_denoise"]["normal_filter"]  # an entry naming none: the gated filter
+    assert est.filter_settings(p, moved=True)["k"] == 16
+
+
+def test_a_moved_cloud_is_filtered_with_the_pass_filter_end_to_end():
+    """The shipped entry on a noisy sphere: the pass runs, then its own filter; the normals stay radial."""
+    from cmgpipe.models.cmgnet.predenoise import entry_filter
+
+    est = ESTIMATORS.build("cmgnet", {"device": "cpu", "views": 1, "pre_denoise": True})
+    want = entry_filter(est.load()[1])
+    if not want:
+        pytest.skip("the shipped entry names no filter after its pass")
+    rng = np.random.default_rng(4)
+    s = rng.normal(size=(3000, 3))
+    s /= np.linalg.norm(s, axis=1, keepdims=True)
+    p = (s + rng.normal(0, 0.02, s.shape)).astype(np.float32)
+    q = np.arange(0, 3000, 60)
+    stats = {}
+    n = est.estimate(p, q, stats=stats)
+    assert stats["pre_denoise"] is True and stats["normal_filter_k"] == want["k"]
+    assert np.degrees(np.arccos(np.clip(np.abs(np.sum(n * s[q], axis=1)), 0, 1))).mean() < 10

@@ -283,15 +283,25 @@ class CMGNetEstimator:
         return functools.cache(lambda: cloud_noise_ratio(points, FILTER_NOISE_K))
 
     def filter_settings(
-        self, points: np.ndarray, stats: Optional[dict] = None, noise: Optional[Callable[[], float]] = None
+        self,
+        points: np.ndarray,
+        stats: Optional[dict] = None,
+        noise: Optional[Callable[[], float]] = None,
+        moved: bool = False,
     ) -> dict:
         """The normal filter's parameters for (N, 3) ``points`` ({} when it does not run): the weights'
         ``inference.normal_filter`` unless ``normal_filter`` is False, and (``normal_filter`` None) only
-        where the cloud's noise ratio (``noise()``, else ``noise_gauge``'s) reaches its ``skip_below``.
-        ``stats`` receives ``normal_filter`` and, when measured, ``filter_noise_ratio``."""
+        where the cloud's noise ratio (``noise()``, else ``noise_gauge``'s) reaches its ``skip_below``;
+        ``moved`` (the points were pre-denoised) with ``normal_filter`` None: the pass's own filter where the
+        weights name one (``predenoise.entry_filter``). ``stats`` receives ``normal_filter`` and, when
+        measured, ``filter_noise_ratio``."""
+        from cmgpipe.models.cmgnet.predenoise import entry_filter
         from cmgpipe.models.cmgnet.weights import default_normal_filter, reached_normal_filter
 
-        if isinstance(self.normal_filter, dict):
+        after_pass = entry_filter(self.load()[1]) if moved and self.normal_filter is None else {}
+        if after_pass:
+            d = after_pass
+        elif isinstance(self.normal_filter, dict):
             d = {**FILTER_DEFAULTS, **self.normal_filter}
         else:
             d = {} if self.normal_filter is False else default_normal_filter(self.load()[1])
@@ -361,7 +371,7 @@ class CMGNetEstimator:
         if moved:  # the network, its filter and their gates see the moved points; point i keeps normal i
             pts, index = pre_denoise(pts, **moved), None
             noise = self.noise_gauge(pts)
-        smooth = self.filter_settings(pts, stats, noise)
+        smooth = self.filter_settings(pts, stats, noise, moved=bool(moved))
         k, passes = int(min(smooth.get("k", 0), len(pts))), int(smooth.get("iterations", 0))
         if k < 2 or passes < 1:
             return self._network_normals(pts, query, stats, index, start, noise)

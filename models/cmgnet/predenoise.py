@@ -28,6 +28,15 @@ def entry_setting(meta: dict) -> dict:
     return {key: d[key] for key in (*KEYS, "gate") if key in d}
 
 
+def entry_filter(meta: dict) -> dict:
+    """The normal filter an entry names for the points its pass moved
+    (``inference.pre_denoise.normal_filter``: ``k``, ``angle_deg``, ``iterations``, chosen on moved
+    validation clouds; the pass lowers a cloud's noise ratio, so the filter's own gates would give it a
+    weaker tier); {} when it names none."""
+    d = meta.get("inference", {}).get("pre_denoise", {}).get("normal_filter", {})
+    return {key: d[key] for key in ("k", "angle_deg", "iterations") if key in d}
+
+
 def check_setting(d: dict) -> dict:
     """``d`` (keys of ``KEYS`` and ``sigma``) completed from ``DEFAULTS`` and checked → a setting."""
     from cmgpipe.models.denoise import FITS
