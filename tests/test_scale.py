@@ -126,7 +126,7 @@ def test_tiled_runs_share_a_time_budget_among_their_tiles_by_points(monkeypatch)
 @pytest.mark.parametrize(
     "support_scale,geodesic,normal_filter,pre_denoise",
     [(None, 0, False, False), (3.0, 0, False, False), (None, 10, False, False), (None, 0, True, False)]
-    + [(None, 0, False, True)],
+    + [(None, 0, False, True), (None, 0, None, True)],  # None after the pass: the filter chosen for it
 )
 def test_tiled_cmgnet_gives_the_untiled_normals(support_scale, geodesic, normal_filter, pre_denoise):
     p = noisy_shape("torus", 5000)
@@ -136,8 +136,13 @@ def test_tiled_cmgnet_gives_the_untiled_normals(support_scale, geodesic, normal_
         params["support_scale"] = support_scale
     stats = {}
     tiled = tiled_normals(p, "cmgnet", params, tile_points=600, stats=stats)
-    assert stats["tiles"] >= 8 and stats["normal_filter"] is normal_filter
+    assert stats["tiles"] >= 8 and stats["normal_filter"] is (normal_filter is not False)
     assert stats["pre_denoise"] is pre_denoise
+    if normal_filter is None:  # the shipped entry's filter after its pass
+        from cmgpipe.models.cmgnet.predenoise import entry_filter
+
+        after = entry_filter(build_estimator("cmgnet", params).load()[1])
+        assert after and stats["normal_filter_k"] == after["k"]
     assert unoriented_gap(tiled, build_estimator("cmgnet", params).estimate(p)) <= 1e-5
 
 

@@ -90,8 +90,10 @@ class CMGNetEstimator:
             own gate. None: as the metadata says (no filter when it names none); True: on whatever the
             cloud's noise (the metadata's k, angle and passes, else 16, 30° and 1; a tier where the noise
             reaches it); False: off; a dict of ``k``, ``angle_deg``, ``iterations``: those settings on
-            every cloud (tiled runs pass the whole cloud's choice this way). With query points, the
-            network also runs on the neighbours the filter reads.
+            every cloud (tiled runs pass the whole cloud's choice this way). None on points the
+            pre-denoising pass moved: the filter the metadata's ``inference.pre_denoise.normal_filter``
+            names for them, where it names one. With query points, the network also runs on the
+            neighbours the filter reads.
         pre_denoise: one PCA-guided bilateral pass over the points before the network
             (``models/cmgnet/predenoise.py``); the normals are estimated at the moved points. None: the
             weights' metadata ``inference.pre_denoise`` on clouds whose noise ratio (``cloud_noise_ratio``,
