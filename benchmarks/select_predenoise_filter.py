@@ -20,7 +20,7 @@ import argparse
 import itertools
 import json
 import sys
-import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -45,10 +45,9 @@ def moved_cloud(est, cloud, queries: int) -> dict | None:
     pts = pre_denoise(pts, **setting).astype(np.float32)
     q = query_indices(cloud, queries, QUERY_SEED)
     rings, tables = query_rings(pts, q, max(KS), 1)
-    noise = est.noise_gauge(pts)
     n = np.zeros((len(pts), 3), np.float32)
-    n[rings[-1]] = est._network_normals(pts, rings[-1], {}, None, time.perf_counter(), noise)
-    gated = est.filter_settings(pts, None, noise, moved=False)
+    n[rings[-1]] = replace(est, pre_denoise=False, normal_filter=False).estimate(pts, rings[-1])
+    gated = est.filter_settings(pts)  # what the noise gates alone would give the moved points
     return dict(pts=pts, n=n, q=q, nb=tables[0], ann=cloud.annotated[q], cnd=cloud.cnd[q], gated=gated)
 
 
@@ -75,7 +74,7 @@ def main():
     from cmgpipe.models.cmgnet.weights import shipped_weights
 
     weights = a.weights or str(shipped_weights("fast"))
-    est = CMGNetEstimator(weights=weights, device="cpu", normal_filter=None)
+    est = CMGNetEstimator(weights=weights, device="cpu")
     noise = tuple(float(x) for x in a.noise.split(","))
     clouds = load_sources(val_specs() + cad_specs(2), a.points, noise, seed=VAL_SEED)
     moved = {c.name: m for c in clouds if (m := moved_cloud(est, c, a.queries)) is not None}

@@ -181,7 +181,7 @@ def tiled_normals(
             points = tiled_pre_denoise(points, moved, tile_points, executor, progress)
             noise = est.noise_gauge(points)
     if hasattr(est, "filter_settings"):  # one decision for the whole cloud, not one per tile
-        settings = est.filter_settings(points, stats, noise, **({"moved": True} if moved else {}))
+        settings = est.filter_settings(points, stats, noise, moved=bool(moved))
         params["normal_filter"] = settings or False
         if stats is not None:
             stats["normal_filter"] = bool(settings)

@@ -189,7 +189,7 @@ def test_tiles_hold_a_normal_filters_reads(monkeypatch):
         def noise_gauge(points):
             return lambda: 0.0
 
-        def filter_settings(self, points, stats=None, noise=None):
+        def filter_settings(self, points, stats=None, noise=None, moved=False):
             decided.append(self.on)
             return dict(rule) if self.on is not False else {}
 
