@@ -80,19 +80,29 @@ def main():
 
 
 def update_metadata(weights, chosen, gate: float, base: dict, rows: dict, args: str) -> None:
-    """Write the chosen pass into the weights' ``inference.pre_denoise`` (none chosen: removed)."""
+    """Write the chosen pass into the weights' ``inference.pre_denoise`` (none chosen: removed); its
+    ``normal_filter`` stays when the pass is the same."""
+    from cmgpipe.models.cmgnet.predenoise import DEFAULTS
+
     path = Path(weights).with_suffix(".json")
     m = json.loads(path.read_text())
     inference = m.setdefault("inference", {})
-    inference.pop("pre_denoise", None)
+    old = inference.pop("pre_denoise", None) or {}
     if chosen is not None:
+        setting = json.loads(chosen)
+        # the filter after the pass was chosen on points this pass moved: it stays only with the same pass
+        same = all(old.get(key) == setting.get(key, DEFAULTS[key]) for key in DEFAULTS)
+        kept = {"normal_filter": old["normal_filter"]} if same and "normal_filter" in old else {}
+        if old.get("normal_filter") and not kept:
+            print("note: the pass changed; choose its filter again (select_predenoise_filter.py)")
         inference["pre_denoise"] = {
-            **json.loads(chosen),
+            **setting,
             "gate": round(gate, 2),
             "selected_by": f"python benchmarks/select_pre_denoise.py {args}".strip(),
             "rule": f"lowest mean validation CND, no cloud worse by > {WORSE_DEG} deg; gate: the clouds' "
             "lowest noise ratio, rounded down to 0.05",
             "validation_cnd": {"without": base, "chosen": rows[chosen]},
+            **kept,
         }
     path.write_text(json.dumps(m, indent=2))
 
