@@ -644,3 +644,14 @@ def test_a_run_folders_own_state_is_not_taken_for_a_weights_entry(tmp_path):
     for name in ("best.pt", "checkpoint.pt"):
         with pytest.raises(InputError, match=r"training run's own state.*--resume .* --export"):
             load_weights(tmp_path / "r" / name)
+
+
+def test_a_noise_level_is_the_same_cloud_where_the_levels_before_it_are():
+    full = {c.noise: c.points for c in load_sources(["builtin:sphere"], 2000, (0.0, 0.005, 0.01, 0.02))}
+    head = {c.noise: c.points for c in load_sources(["builtin:sphere"], 2000, (0.005, 0.01))}
+    assert np.array_equal(full[0.005], head[0.005]) and np.array_equal(full[0.01], head[0.01])
+    alone = load_sources(["builtin:sphere"], 2000, (0.01,))[0].points
+    assert not np.array_equal(alone, full[0.01])  # drawn first, not after σ = 0.005
+    # the noise is σ × the diagonal: the unit sphere's radial scatter (diagonal 2√3, σ 0.01) about 0.035
+    r = np.linalg.norm(alone, axis=1) - 1.0
+    assert 0.02 < r.std() < 0.05

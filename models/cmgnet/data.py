@@ -65,7 +65,9 @@ class TrainingCloud:
 def clouds_from_mesh(
     mesh, name: str, points: int = 100_000, noise_levels=DEFAULT_NOISE, seed: int = 0
 ) -> List[TrainingCloud]:
-    """Sample ``mesh`` once, then one TrainingCloud per noise level (sigma × GT diagonal)."""
+    """Sample ``mesh`` once, then one TrainingCloud per noise level (sigma × GT diagonal). The levels'
+    noise is drawn in their order from one generator: a level's cloud is the same only where the levels
+    before it are (σ = 0 draws none)."""
     rng = rng_for(seed, f"train:{name}")
     clean, ann, _ = sample_mesh(mesh, points, rng)
     diag = mesh.bbox_diagonal()
