@@ -82,19 +82,24 @@ def main():
 def update_metadata(weights, chosen, gate: float, base: dict, rows: dict, args: str) -> None:
     """Write the chosen pass into the weights' ``inference.pre_denoise`` (none chosen: removed); its
     ``normal_filter`` stays when the pass is the same."""
-    from cmgpipe.models.cmgnet.predenoise import DEFAULTS
+    from cmgpipe.models.cmgnet.predenoise import check_setting, entry_setting
 
     path = Path(weights).with_suffix(".json")
     m = json.loads(path.read_text())
+    before = entry_setting(m)
+    before.pop("gate", None)
     inference = m.setdefault("inference", {})
     old = inference.pop("pre_denoise", None) or {}
     if chosen is not None:
         setting = json.loads(chosen)
         # the filter after the pass was chosen on points this pass moved: it stays only with the same pass
-        same = all(old.get(key) == setting.get(key, DEFAULTS[key]) for key in DEFAULTS)
+        same = bool(before) and check_setting(before) == check_setting(setting)
         kept = {"normal_filter": old["normal_filter"]} if same and "normal_filter" in old else {}
         if old.get("normal_filter") and not kept:
-            print("note: the pass changed; choose its filter again (select_predenoise_filter.py)")
+            print(
+                "note: the pass changed; choose its filter again (select_predenoise_filter.py)",
+                file=sys.stderr,
+            )
         inference["pre_denoise"] = {
             **setting,
             "gate": round(gate, 2),
